@@ -1,0 +1,30 @@
+# `make demo` and `make test` do all the set-up: a .venv with the CPU build of torch, then ddeval in editable mode.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.ddeval-installed
+TORCH_SPEC ?= torch==2.13.0
+DEMO_DIR ?= data/synthetic-mini
+
+.PHONY: setup demo test lint clean
+
+setup: $(STAMP)
+
+$(STAMP): setup.cfg pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet "$(TORCH_SPEC)"
+	$(PY) -m pip install --quiet -e ".[dev]"
+	touch $(STAMP)
+
+demo: setup
+	$(VENV)/bin/ddeval demo --data $(DEMO_DIR)
+
+test: setup
+	$(PY) -m pytest -q
+
+lint: setup
+	$(VENV)/bin/ruff check ddeval plugins tests tools
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,281 @@
+"""One synthetic scene: the ego's drive and the traffic around it, simulated, and queried at sensor times.
+
+Times are seconds from the scene's first keyframe; positions global (map frame) metres; the ego pose is the
+rear axle on the ground (z = 0) as in nuScenes, the ego box centre lies EGO_CENTER_AHEAD m ahead of it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, List, Sequence, Tuple
+
+import numpy as np
+
+from ddeval.data.synthetic.city import LANE_WIDTH, SIDEWALK_WIDTH, City
+from ddeval.data.synthetic.primitives import Cuboids
+from ddeval.data.synthetic.traffic import (
+    SIZES, WARMUP, Agent, Signals, Route, Trajectories, ego_lane_plan, lane_sequence_route, make_route,
+    random_lane_walk, simulate,
+)
+from ddeval.geometry import quat_from_yaw
+
+EGO_WLH = np.array([1.73, 4.08, 1.56])  # Renault Zoe, as the nuScenes ego
+EGO_CENTER_AHEAD = 1.3  # metres from the rear axle to the ego box centre
+ANNOTATION_RANGE = 65.0  # objects farther than this from the ego are not annotated
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """What to generate: name (scene-NNNN), location, number of keyframes, ego manoeuvres, seed."""
+
+    name: str
+    location: str
+    n_keyframes: int
+    turns: Tuple[str, ...]
+    seed: int
+
+
+@dataclass
+class Scene:
+    spec: SceneSpec
+    agents: List[Agent]  # index 0 is the ego
+    traj: Trajectories
+    signal_offsets: Dict[Tuple[int, int], float]
+
+    @property
+    def duration(self) -> float:
+        return 0.5 * (self.spec.n_keyframes - 1)
+
+    def ego_pose(self, t: float) -> Tuple[np.ndarray, np.ndarray]:
+        """Rear-axle translation (3,) and rotation [w, x, y, z] of the ego at time t."""
+        xy, yaw, _ = self.traj.at(t)
+        heading = np.array([np.cos(yaw[0]), np.sin(yaw[0])])
+        rear = xy[0] - EGO_CENTER_AHEAD * heading
+        return np.array([rear[0], rear[1], 0.0]), quat_from_yaw(yaw[0])
+
+    def ego_state(self, t: float) -> Dict[str, float]:
+        """Speed (m/s), acceleration (m/s^2), yaw rate (rad/s) and path curvature (1/m) of the ego at time t."""
+        k = np.clip((t - self.traj.times[0]) / (self.traj.times[1] - self.traj.times[0]), 1, len(self.traj.times) - 2)
+        i = int(round(k))
+        dt = self.traj.times[1] - self.traj.times[0]
+        yaw = np.unwrap(self.traj.yaw[0, i - 1:i + 2])
+        yaw_rate = float((yaw[2] - yaw[0]) / (2 * dt))
+        speed = float(self.traj.speed[0, i])
+        return {"speed": speed, "accel": float(self.traj.accel[0, i]), "yaw_rate": yaw_rate,
+                "curvature": yaw_rate / speed if speed > 0.3 else 0.0}
+
+    def objects_at(self, t: float, max_range: float = ANNOTATION_RANGE) -> Cuboids:
+        """Every non-ego agent within `max_range` of the ego at time t, as cuboids (box centre z = h / 2)."""
+        xy, yaw, _ = self.traj.at(t)
+        near = np.linalg.norm(xy - xy[0], axis=1) <= max_range
+        near[0] = False
+        idx = np.flatnonzero(near)
+        wlh = np.array([self.agents[i].wlh for i in idx]).reshape(-1, 3)
+        center = np.concatenate([xy[idx], wlh[:, 2:3] / 2], axis=1)
+        return Cuboids(center, wlh, yaw[idx], [self.agents[i].category for i in idx], idx.astype(np.int64))
+
+    def speeds_at(self, t: float, ids: np.ndarray) -> np.ndarray:
+        return self.traj.at(t)[2][ids]
+
+    def keyframe_commands(self) -> List[str]:
+        """Driving command of each keyframe from the simulated ego motion (nominal LIDAR_TOP mount, no jitter)."""
+        from ddeval.data.summary import driving_commands
+        from ddeval.data.synthetic.rig import LIDAR_ROTATION, LIDAR_TRANSLATION
+        from ddeval.geometry import transform_matrix
+
+        lidar2ego = transform_matrix(LIDAR_TRANSLATION, LIDAR_ROTATION)
+        poses = [transform_matrix(*self.ego_pose(0.5 * k)) @ lidar2ego for k in range(self.spec.n_keyframes)]
+        return driving_commands(poses)
+
+
+def build_scene(city: City, spec: SceneSpec) -> Scene:
+    """Place the ego and the traffic, then simulate them over the scene."""
+    rng = np.random.default_rng(spec.seed)
+    duration = 0.5 * (spec.n_keyframes - 1) + 0.5
+    ego = _make_ego(city, spec, rng, duration)
+    agents = [ego]
+    _add_leader(agents, ego, rng)
+    _add_vehicles(city, agents, rng, duration)
+    _add_cyclists(city, agents, rng, duration)
+    _add_pedestrians(city, agents, rng, ego)
+    _add_static(city, agents, rng, ego)
+    for k, agent in enumerate(agents):
+        agent.id = k
+    offsets = {key: float(rng.uniform(0, 60)) for key in city.intersections}
+    waits = {1: float(rng.uniform(1.5, 4.0))} if rng.random() < 0.25 else {}  # sometimes a red light to wait at
+    traj = simulate(agents, duration, Signals(offsets, ego.route.stops, waits))
+    return Scene(spec, agents, traj, offsets)
+
+
+def _make_ego(city: City, spec: SceneSpec, rng: np.random.Generator, duration: float) -> Agent:
+    """The ego on a two-lane road; it goes straight through the first intersection (during the warm-up) and
+    reaches the second, where its first planned manoeuvre happens, a few seconds into the scene."""
+    two_lane = [p for p in city.paths.values() if p.kind == "lane" and p.lanes_total == 2 and len(p.outgoing)]
+    v0 = float(rng.uniform(8.0, 11.0))
+    plan = ["straight", *spec.turns]
+    best, best_score = None, -1
+    for _ in range(200):  # a start from which the whole manoeuvre plan can be driven
+        start = two_lane[int(rng.integers(len(two_lane)))]
+        route, tokens = ego_lane_plan(city, start.token, plan, v0 * (duration + WARMUP) + 250.0, rng)
+        done = [city.paths[t].turn for t in tokens if city.paths[t].kind == "connector"]
+        score = next((k for k, (a, b) in enumerate(zip(plan, done)) if a != b), min(len(plan), len(done)))
+        if len(route.stops) >= 2 and score > best_score:
+            best, best_score = route, score
+        if best_score == len(plan):
+            break
+    route = best
+    lead_in = float(rng.uniform(5.0, 20.0))  # metres before the second stop line at t = 0
+    s0 = max(0.0, route.stops[1][0] - lead_in - 0.85 * v0 * WARMUP)
+    return Agent(0, "vehicle.ego", EGO_WLH.copy(), "vehicle", route, s0=s0, v0=v0, is_ego=True)
+
+
+def _size(category: str, rng: np.random.Generator) -> np.ndarray:
+    mean, spread = SIZES[category]
+    return np.maximum(np.array(mean) + rng.normal(0, 1, 3) * np.array(spread), 0.2)
+
+
+def _add_leader(agents: List[Agent], ego: Agent, rng: np.random.Generator) -> None:
+    """A slower car ahead of the ego on the ego's own route: the ego has to follow and brake."""
+    if rng.random() < 0.6:
+        agents.append(Agent(-1, "vehicle.car", _size("vehicle.car", rng), "vehicle", ego.route,
+                            s0=ego.s0 + rng.uniform(18.0, 35.0), v0=float(rng.uniform(7.0, 9.5))))
+
+
+def _add_vehicles(city: City, agents: List[Agent], rng: np.random.Generator, duration: float, count: int = 36) -> None:
+    ego_xy = agents[0].route.position(agents[0].s0)
+    lanes = [p for p in city.paths.values() if p.kind == "lane" and
+             np.linalg.norm(p.points.mean(axis=0) - ego_xy) < 180.0]
+    categories = ["vehicle.car"] * 14 + ["vehicle.truck"] * 2 + ["vehicle.bus.rigid", "vehicle.motorcycle",
+                                                                  "vehicle.trailer"]
+    placed: List[np.ndarray] = [agents[k].route.position(agents[k].s0) for k in range(len(agents))]
+    ego = agents[0]
+    ego_ahead = ego.route.position(ego.s0 + np.arange(0.0, 300.0, 2.0))  # keep the ego's own way clear
+    for _ in range(count * 3):
+        if sum(a.kind == "vehicle" for a in agents) >= count:
+            break
+        lane = lanes[int(rng.integers(len(lanes)))]
+        s0 = float(rng.uniform(0, max(1.0, len(lane.points) * 0.5 - 5)))
+        pos = lane.points[min(int(s0 * 2), len(lane.points) - 1)]
+        if min(np.linalg.norm(p - pos) for p in placed) < 14.0:
+            continue
+        if np.min(np.linalg.norm(ego_ahead - pos, axis=1)) < 2.5:
+            continue
+        category = categories[int(rng.integers(len(categories)))]
+        v0 = float(rng.uniform(7.0, 12.0)) if "bus" not in category and "truck" not in category else float(rng.uniform(6, 9))
+        seq = random_lane_walk(city, lane.token, v0 * (duration + WARMUP) + 100.0 + s0, rng)
+        agents.append(Agent(-1, category, _size(category, rng), "vehicle", lane_sequence_route(city, seq), s0=s0, v0=v0))
+        placed.append(pos)
+
+
+def _offset_route(route: Route, offset: float) -> Route:
+    """The route shifted sideways by `offset` metres (positive = to the right of travel)."""
+    d = np.gradient(route.points, axis=0)
+    d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-12
+    right = np.stack([d[:, 1], -d[:, 0]], axis=1)
+    return make_route(route.points + offset * right, route.stops)
+
+
+def _add_cyclists(city: City, agents: List[Agent], rng: np.random.Generator, duration: float) -> None:
+    ego_xy = agents[0].route.position(agents[0].s0)
+    curb_lanes = [p for p in city.paths.values() if p.kind == "lane" and p.lane_index == p.lanes_total - 1
+                  and np.linalg.norm(p.points.mean(axis=0) - ego_xy) < 120.0]
+    side = -1.0 if city.keep_left else 1.0  # towards the curb
+    for _ in range(int(rng.integers(2, 6))):
+        lane = curb_lanes[int(rng.integers(len(curb_lanes)))]
+        v0 = float(rng.uniform(3.5, 6.0))
+        seq = random_lane_walk(city, lane.token, v0 * (duration + WARMUP) + 80.0, rng)
+        route = _offset_route(lane_sequence_route(city, seq), side * 1.35)
+        category = "vehicle.bicycle" if rng.random() < 0.75 else "vehicle.motorcycle"
+        agents.append(Agent(-1, category, _size(category, rng), "cyclist", route,
+                            s0=float(rng.uniform(0, 60)), v0=v0))
+
+
+def _block_sides(city: City, i: int, j: int) -> Dict[str, Tuple[float, float, float, float]]:
+    """Curb rectangle (x0, y0, x1, y1) of block (i, j)."""
+    x0 = city.xs[i] + city.lanes_ns[i] * LANE_WIDTH
+    x1 = city.xs[i + 1] - city.lanes_ns[i + 1] * LANE_WIDTH
+    y0 = city.ys[j] + city.lanes_ew[j] * LANE_WIDTH
+    y1 = city.ys[j + 1] - city.lanes_ew[j + 1] * LANE_WIDTH
+    return x0, y0, x1, y1
+
+
+def _pedestrian_route(city: City, rng: np.random.Generator, near: np.ndarray) -> Tuple[Route, list]:
+    """A walk along a block's sidewalk that crosses the next road at its zebra crossing, then walks on."""
+    nx, ny = len(city.xs) - 1, len(city.ys) - 1
+    centres = np.array([[(city.xs[i] + city.xs[i + 1]) / 2, (city.ys[j] + city.ys[j + 1]) / 2]
+                        for i in range(nx) for j in range(ny)])
+    order = np.argsort(np.linalg.norm(centres - near, axis=1))
+    k = int(order[int(rng.integers(min(4, len(order))))])
+    i, j = divmod(k, ny)
+    x0, y0, x1, y1 = _block_sides(city, i, j)
+    inset = SIDEWALK_WIDTH * 0.4 + rng.uniform(0, 0.6)
+    walk_east = rng.random() < 0.5
+    on_north = rng.random() < 0.5
+    y_walk = y1 - inset if on_north else y0 + inset
+    waits = []
+    if walk_east and i + 1 < nx:
+        node = (i + 1, j + 1) if on_north else (i + 1, j)
+        inter = city.intersections[node]
+        y_cross = inter.center[1] + (-1 if on_north else 1) * (inter.half_y + 2.0)
+        x_far = city.xs[i + 1] + city.lanes_ns[i + 1] * LANE_WIDTH + inset
+        pts = [(x0 + inset + rng.uniform(0, (x1 - x0) * 0.6), y_walk), (x1 - inset, y_walk), (x1 - inset, y_cross),
+               (x_far, y_cross), (x_far, y_walk), (x_far + 60.0, y_walk)]
+        route = make_route(_densify(np.array(pts)))
+        waits.append((float(_arc_at(route, pts[2])), node, "EW"))
+    else:
+        direction = 1.0 if walk_east else -1.0
+        x_start = x0 + inset + rng.uniform(0.2, 0.8) * (x1 - x0 - 2 * inset)
+        pts = [(x_start, y_walk), (np.clip(x_start + direction * 60.0, x0 + inset, x1 - inset), y_walk)]
+        route = make_route(_densify(np.array(pts)))
+    return route, waits
+
+
+def _densify(points: np.ndarray, step: float = 0.5) -> np.ndarray:
+    out = [points[:1]]
+    for a, b in zip(points[:-1], points[1:]):
+        n = max(2, int(np.ceil(np.linalg.norm(b - a) / step)) + 1)
+        t = np.linspace(0, 1, n)[1:, None]
+        out.append(a * (1 - t) + b * t)
+    return np.concatenate(out)
+
+
+def _arc_at(route: Route, point: Sequence[float]) -> float:
+    return float(route.s[int(np.argmin(np.linalg.norm(route.points - np.asarray(point), axis=1)))]) - 0.2
+
+
+def _add_pedestrians(city: City, agents: List[Agent], rng: np.random.Generator, ego: Agent) -> None:
+    near = ego.route.position(ego.s0 + 60.0)
+    for _ in range(int(rng.integers(14, 24))):
+        route, waits = _pedestrian_route(city, rng, near)
+        category = "human.pedestrian.adult" if rng.random() < 0.85 else "human.pedestrian.child"
+        standing = rng.random() < 0.15
+        agents.append(Agent(-1, category, _size(category, rng), "pedestrian", route, s0=0.0,
+                            v0=0.0 if standing else float(rng.uniform(1.0, 1.6)), waits_at=waits))
+    if rng.random() < 0.6:  # a jaywalker crossing the ego's road ahead of it
+        s_cross = ego.s0 + 0.85 * WARMUP * ego.v0 + rng.uniform(30.0, 45.0)
+        p = ego.route.position(s_cross)
+        h = float(ego.route.heading(s_cross))
+        right = np.array([np.sin(h), -np.cos(h)])
+        start, end = p + right * 9.0, p - right * 9.0
+        route = make_route(_densify(np.stack([start, end])))
+        agents.append(Agent(-1, "human.pedestrian.adult", _size("human.pedestrian.adult", rng), "pedestrian",
+                            route, s0=-WARMUP * 1.3 + float(rng.uniform(0.5, 2.5)) * 1.3, v0=1.3))
+
+
+def _add_static(city: City, agents: List[Agent], rng: np.random.Generator, ego: Agent) -> None:
+    """Cones and barriers on the sidewalk next to the curb along the ego's way, and a parked construction vehicle."""
+    curb_side = -1.0 if city.keep_left else 1.0
+    for _ in range(int(rng.integers(8, 16))):
+        s = ego.s0 + WARMUP * ego.v0 * 0.6 + rng.uniform(0, 120.0)
+        p = ego.route.position(s)
+        h = float(ego.route.heading(s))
+        if abs(np.sin(float(ego.route.heading(s + 8.0)) - float(ego.route.heading(s - 8.0)))) > 0.05:
+            continue  # only beside straight stretches
+        right = np.array([np.sin(h), -np.cos(h)]) * curb_side
+        lane_count = 2
+        category = "movable_object.trafficcone" if rng.random() < 0.65 else "movable_object.barrier"
+        lateral = LANE_WIDTH * lane_count - LANE_WIDTH / 2 + 0.6 + rng.uniform(0, 1.5)
+        pos = p + right * lateral
+        if min(np.linalg.norm(pos - a.route.position(a.s0)) for a in agents[:1]) < 2.0:
+            continue
+        yaw = h if category == "movable_object.barrier" else float(rng.uniform(-np.pi, np.pi))
+        agents.append(Agent(-1, category, _size(category, rng), "static", None, static_pose=(pos[0], pos[1], yaw)))

@@ -1,0 +1,386 @@
+"""Traffic for one scene: routes on the city's lanes, traffic lights, and a car-following simulation.
+
+Vehicles (the ego included) follow lane paths with the Intelligent Driver Model: they keep their distance to
+whatever stands in their path corridor (vehicles, cyclists, pedestrians, static objects), slow down for curves and
+stop at red lights. Pedestrians walk along sidewalks and cross at zebra crossings on their walk phase (one per
+scene may cross mid-block in front of the ego). Barriers and cones stand at the curbs.
+All positions are global (map frame), metres; time in seconds from the scene start.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ddeval.data.synthetic.city import City, LanePath
+
+SIM_DT = 0.05  # seconds per simulation step
+WARMUP = 8.0  # seconds simulated before the scene starts
+CYCLE = (("NS", "through"), ("", ""), ("NS", "far"), ("", ""), ("EW", "through"), ("", ""), ("EW", "far"), ("", ""))
+PHASE_LEN = (7.0, 1.0, 4.0, 1.0, 7.0, 1.0, 4.0, 1.0)
+
+# category: (wlh mean, wlh spread, kind)
+SIZES = {
+    "vehicle.car": ((1.95, 4.6, 1.7), (0.1, 0.3, 0.15)),
+    "vehicle.truck": ((2.5, 7.5, 3.0), (0.1, 1.0, 0.3)),
+    "vehicle.bus.rigid": ((2.9, 11.0, 3.4), (0.05, 0.6, 0.1)),
+    "vehicle.construction": ((2.8, 6.5, 3.2), (0.2, 0.8, 0.3)),
+    "vehicle.trailer": ((2.6, 10.0, 3.6), (0.1, 1.0, 0.2)),
+    "vehicle.motorcycle": ((0.8, 2.1, 1.5), (0.05, 0.1, 0.1)),
+    "vehicle.bicycle": ((0.6, 1.75, 1.3), (0.05, 0.1, 0.1)),
+    "human.pedestrian.adult": ((0.67, 0.73, 1.75), (0.08, 0.1, 0.1)),
+    "human.pedestrian.child": ((0.5, 0.5, 1.2), (0.05, 0.05, 0.1)),
+    "movable_object.barrier": ((2.4, 0.55, 1.0), (0.3, 0.1, 0.1)),
+    "movable_object.trafficcone": ((0.42, 0.42, 0.85), (0.04, 0.04, 0.1)),
+}
+
+
+@dataclass
+class Route:
+    """A path through the lane graph: dense points (n, 2), arc length (n,), and where its red lights may be."""
+
+    points: np.ndarray
+    s: np.ndarray
+    speed_limit: np.ndarray  # (n,) curve speed limit at each point, m/s
+    stops: List[Tuple[float, Tuple[int, int], str, str]]  # (s of the stop line, intersection, axis, turn class)
+
+    def position(self, s: np.ndarray | float) -> np.ndarray:
+        s = np.clip(s, 0.0, self.s[-1])
+        return np.stack([np.interp(s, self.s, self.points[:, 0]), np.interp(s, self.s, self.points[:, 1])], -1)
+
+    def heading(self, s: np.ndarray | float) -> np.ndarray:
+        a = self.position(np.asarray(s) - 0.5)
+        b = self.position(np.asarray(s) + 0.5)
+        d = b - a
+        return np.arctan2(d[..., 1], d[..., 0])
+
+
+@dataclass
+class Agent:
+    """One traffic participant; `route` is None for static objects."""
+
+    id: int
+    category: str
+    wlh: np.ndarray
+    kind: str  # 'vehicle', 'cyclist', 'pedestrian', 'static'
+    route: Optional[Route]
+    s0: float = 0.0
+    v0: float = 0.0  # desired speed
+    is_ego: bool = False
+    static_pose: Optional[Tuple[float, float, float]] = None  # x, y, yaw
+    waits_at: List[Tuple[float, Tuple[int, int], str]] = field(default_factory=list)  # pedestrian crossings
+
+
+@dataclass
+class Trajectories:
+    """Simulated states, sampled every SIM_DT from -WARMUP: xy (A, S, 2), yaw (A, S), speed (A, S), accel (A, S)."""
+
+    times: np.ndarray
+    xy: np.ndarray
+    yaw: np.ndarray
+    speed: np.ndarray
+    accel: np.ndarray
+
+    def at(self, t: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Linear interpolation of (xy (A, 2), yaw (A,), speed (A,)) at time t (s)."""
+        k = np.clip((t - self.times[0]) / SIM_DT, 0, len(self.times) - 1.000001)
+        i, w = int(k), k - int(k)
+        xy = self.xy[:, i] * (1 - w) + self.xy[:, i + 1] * w
+        dyaw = (self.yaw[:, i + 1] - self.yaw[:, i] + np.pi) % (2 * np.pi) - np.pi
+        return xy, self.yaw[:, i] + w * dyaw, self.speed[:, i] * (1 - w) + self.speed[:, i + 1] * w
+
+
+def phase_start(axis: str, turn_class: str) -> float:
+    """Seconds from the start of the cycle to the start of the green phase of (axis, turn class)."""
+    return float(sum(PHASE_LEN[:CYCLE.index((axis, turn_class))]))
+
+
+def signal_state(t: float, offset: float) -> Tuple[str, str]:
+    """(axis, turn class) that has green at time t for an intersection whose cycle starts at -offset."""
+    total = sum(PHASE_LEN)
+    u = (t + offset) % total
+    for phase, length in zip(CYCLE, PHASE_LEN):
+        if u < length:
+            return phase
+        u -= length
+    return ("", "")
+
+
+class Signals:
+    """Fixed-time signals, except that the lights on the ego's route are actuated by the ego.
+
+    When the ego is within 60 m of one of its stop lines, that intersection gives the ego's movement green (and
+    everyone else red), unless the stop is one where the ego must wait: then it stays red until the ego has stood
+    still (queued or at the line) for `wait` seconds. Everybody (vehicles and pedestrians) obeys the same lights.
+    """
+
+    def __init__(self, offsets: Dict[Tuple[int, int], float], ego_stops: Sequence[tuple], waits: Dict[int, float]):
+        self.offsets = offsets
+        self.ego_stops = list(ego_stops)
+        self.waits = dict(waits)
+        self.override: Dict[Tuple[int, int], Tuple[str, str]] = {}
+        self._stopped_since: Optional[float] = None
+
+    def update(self, t: float, ego_front_s: float, ego_speed: float) -> None:
+        self.override = {}
+        self._stopped_since = (self._stopped_since if self._stopped_since is not None else t) if ego_speed < 0.1 \
+            else None
+        for k, (stop_s, node, axis, turn_class) in enumerate(self.ego_stops):
+            if not (-3.0 < stop_s - ego_front_s < 60.0):
+                continue
+            wait = self.waits.get(k, 0.0)
+            held = wait > 0 and not (self._stopped_since is not None and t - self._stopped_since >= wait)
+            if not held:
+                self.waits.pop(k, None)  # once released, the light stays green for the ego
+            other = "EW" if axis == "NS" else "NS"
+            # the ego's whole approach gets green, so that whoever queues ahead of the ego can clear
+            self.override[node] = (other, "through") if held else (axis, "all")
+
+    def state(self, t: float, node: Tuple[int, int]) -> Tuple[str, str]:
+        return self.override.get(node) or signal_state(t, self.offsets[node])
+
+    def is_green(self, t: float, node: Tuple[int, int], axis: str, turn_class: str) -> bool:
+        """Whether movement (axis, turn class) may go; pedestrians walking parallel to `axis` use 'through'."""
+        state_axis, state_class = self.state(t, node)
+        return state_axis == axis and state_class in (turn_class, "all")
+
+
+def _turn_class(turn: str, keep_left: bool) -> str:
+    """Straight and near-side turns share a phase ('through'); far-side turns have their own ('far')."""
+    near = "left" if keep_left else "right"
+    return "through" if turn in ("straight", near) else "far"
+
+
+def _curve_speed_limit(points: np.ndarray, lateral_accel: float = 2.2, v_max: float = 20.0) -> np.ndarray:
+    d1 = np.gradient(points, axis=0)
+    d2 = np.gradient(d1, axis=0)
+    speed = np.linalg.norm(d1, axis=1) + 1e-9
+    curvature = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / speed**3
+    curvature = np.convolve(curvature, np.ones(5) / 5, mode="same")
+    return np.minimum(v_max, np.sqrt(lateral_accel / np.maximum(curvature, 1e-6)))
+
+
+def make_route(points: np.ndarray, stops=()) -> Route:
+    """Route from dense points, dropping repeated points."""
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(points, axis=0), axis=1) > 1e-6])
+    points = points[keep]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    return Route(points, s, _curve_speed_limit(points), list(stops))
+
+
+def _axis_of(path: LanePath) -> str:
+    yaw = path.start_pose[2]
+    return "EW" if abs(np.cos(yaw)) > 0.7 else "NS"
+
+
+def lane_sequence_route(city: City, paths: Sequence[str], lateral: Optional[np.ndarray] = None) -> Route:
+    """Concatenate lane/connector centre lines; record a stop line before every connector."""
+    pieces, stops, s_total = [], [], 0.0
+    for token in paths:
+        p = city.paths[token]
+        pts = p.points if not pieces else p.points[1:]
+        if p.kind == "connector":
+            # the stop line lies 4 + 1 + 0.4 m before the lane end (crossing depth + gap + line)
+            stops.append((s_total - 5.6, p.intersection, _axis_of(city.paths[p.incoming[0]]),
+                          _turn_class(p.turn, city.keep_left)))
+        if len(pts):
+            seg = np.linalg.norm(np.diff(np.concatenate([pieces[-1][-1:], pts]) if pieces else pts, axis=0), axis=1)
+            s_total += float(seg.sum())
+            pieces.append(pts)
+    return make_route(np.concatenate(pieces), stops)
+
+
+def random_lane_walk(city: City, start: str, length: float, rng: np.random.Generator,
+                     turns: Sequence[str] = ()) -> List[str]:
+    """A lane/connector token sequence of at least `length` metres starting on lane `start`.
+
+    `turns` asks for these manoeuvres at the next intersections (in order) when the lane allows them;
+    dead ends are avoided by a short look-ahead.
+    """
+    seq, total, wanted = [start], float(np.linalg.norm(np.diff(city.paths[start].points, axis=0), axis=1).sum()), list(turns)
+    current = start
+    while total < length:
+        options = [o for o in city.paths[current].outgoing if _has_future(city, city.paths[o].outgoing[0], 2)]
+        if not options:
+            break
+        if wanted:
+            match = [o for o in options if city.paths[o].turn == wanted[0]]
+            if match:
+                options = match
+                wanted.pop(0)
+        conn = options[int(rng.integers(len(options)))]
+        lane = city.paths[conn].outgoing[0]
+        seq += [conn, lane]
+        total += sum(float(np.linalg.norm(np.diff(city.paths[t].points, axis=0), axis=1).sum()) for t in (conn, lane))
+        current = lane
+    return seq
+
+
+def _has_future(city: City, lane: str, depth: int) -> bool:
+    if depth == 0:
+        return True
+    return any(_has_future(city, city.paths[o].outgoing[0], depth - 1) for o in city.paths[lane].outgoing)
+
+
+def ego_lane_plan(city: City, start_lane: str, turns: Sequence[str], length: float,
+                  rng: np.random.Generator) -> Tuple[Route, List[str]]:
+    """The ego's route: lanes chosen so that the requested turns are possible, with lane changes where needed.
+
+    On a two-lane stretch the ego changes lanes when the next turn needs the other lane, and sometimes
+    moves out and back (overtaking) when it goes straight on. Returns the route and the lane/connector tokens.
+    """
+    wanted = list(turns)
+    lane = city.paths[start_lane]
+    pieces, tokens, stops = [], [], []
+    total = 0.0
+    while total < length:
+        options = [o for o in _stretch_connectors(city, lane) if _has_future(city, city.paths[o].outgoing[0], 2)]
+        if not options:
+            break
+        match = [o for o in options if wanted and city.paths[o].turn == wanted[0]]
+        if match:
+            wanted.pop(0)
+        pool = match or options
+        conn = city.paths[pool[int(rng.integers(len(pool)))]]
+        exit_lane = city.paths[conn.incoming[0]]
+        neighbours = city.lanes_of_road(lane.road, lane.direction)
+        other = next((p for p in neighbours if p.token != lane.token), None)
+        along = _lane_change_points(lane, exit_lane, other, rng, overtake=conn.turn == "straight")
+        for piece in (along, conn.points):
+            piece = piece[1:] if pieces else piece
+            total += _polyline_length(np.concatenate([pieces[-1][-1:], piece]) if pieces else piece)
+            pieces.append(piece)
+        stop_s = total - _polyline_length(conn.points) - 5.6  # stop line: crossing depth + gap + line width
+        stops.append((stop_s, conn.intersection, _axis_of(exit_lane), _turn_class(conn.turn, city.keep_left)))
+        tokens += [exit_lane.token, conn.token]
+        lane = city.paths[conn.outgoing[0]]
+    pieces.append(lane.points[1:])
+    tokens.append(lane.token)
+    return make_route(np.concatenate(pieces), stops), tokens
+
+
+def _polyline_length(points: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum()) if len(points) > 1 else 0.0
+
+
+def _stretch_connectors(city: City, lane: LanePath) -> List[str]:
+    """Connectors leaving any lane of the stretch (same road and direction) that `lane` is on."""
+    return [o for other in city.lanes_of_road(lane.road, lane.direction) for o in other.outgoing]
+
+
+def _lane_change_points(current: LanePath, target: LanePath, other: Optional[LanePath],
+                        rng: np.random.Generator, overtake: bool) -> np.ndarray:
+    """Centre line (n, 2) along a stretch from `current` to `target` lane, or out to `other` and back."""
+    pts = current.points
+    u = np.linspace(0.0, 1.0, len(pts))
+    length = _polyline_length(pts)
+    span = min(0.4, 30.0 / max(length, 1.0))  # a lane change takes about 30 m
+    if current.token != target.token:
+        start = rng.uniform(0.1, max(0.11, 0.7 - span))
+        return pts + _smoothstep((u - start) / span)[:, None] * (target.points - pts)
+    if overtake and other is not None and length > 70.0 and rng.random() < 0.6:
+        start = rng.uniform(0.05, 0.2)
+        w = _smoothstep((u - start) / span) - _smoothstep((u - start - span - 0.2) / span)
+        return pts + w[:, None] * (other.points - pts)
+    return pts
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+IDM_ACCEL, IDM_BRAKE, IDM_HEADWAY, IDM_MIN_GAP = 1.6, 2.5, 1.3, 2.0
+LOOKAHEAD = np.arange(1.0, 45.0, 1.0)  # metres ahead checked for obstacles
+
+
+def simulate(agents: List[Agent], duration: float, signals: Signals) -> Trajectories:
+    """Run the traffic from -WARMUP to `duration` s; returns every agent's states every SIM_DT."""
+    times = np.arange(-WARMUP, duration + SIM_DT / 2, SIM_DT)
+    n = len(agents)
+    s = np.array([a.s0 for a in agents], dtype=np.float64)
+    v = np.array([a.v0 if a.kind in ("vehicle", "cyclist") else 0.0 for a in agents]) * 0.8
+    width = np.array([a.wlh[0] for a in agents])
+    length = np.array([a.wlh[1] for a in agents])
+    moving = np.array([a.route is not None for a in agents])
+    kinds = np.array([a.kind for a in agents])
+    xy = np.zeros((n, len(times), 2))
+    yaw = np.zeros((n, len(times)))
+    speed = np.zeros((n, len(times)))
+    accel = np.zeros((n, len(times)))
+    for k, t in enumerate(times):
+        signals.update(t, s[0] + 0.5 * length[0], v[0])  # agent 0 is the ego
+        pos, head = _poses(agents, s)
+        xy[:, k], yaw[:, k], speed[:, k] = pos, head, v
+        a = np.zeros(n)
+        for i, agent in enumerate(agents):
+            if not moving[i]:
+                continue
+            if agent.kind == "pedestrian":
+                waiting = any(s[i] <= sw < s[i] + 0.3 and not signals.is_green(t, node, axis, "through")
+                              for sw, node, axis in agent.waits_at)
+                target = 0.0 if waiting else agent.v0
+                a[i] = np.clip((target - v[i]) / 0.5, -3.0, 1.0)
+                continue
+            gap, lead_v = _nearest_obstacle(i, agent, s[i], v[i], pos, head, v, width, length, kinds, t, signals)
+            a[i] = _idm(v[i], _speed_cap(agent.route, s[i], agent.v0), gap, lead_v)
+        accel[:, k] = a
+        v = np.maximum(0.0, v + a * SIM_DT)
+        s = s + v * SIM_DT * moving
+    return Trajectories(times, xy, yaw, speed, accel)
+
+
+def _poses(agents: List[Agent], s: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    pos = np.zeros((len(agents), 2))
+    head = np.zeros(len(agents))
+    for i, agent in enumerate(agents):
+        if agent.route is None:
+            pos[i], head[i] = agent.static_pose[:2], agent.static_pose[2]
+        else:
+            pos[i], head[i] = agent.route.position(s[i]), agent.route.heading(s[i])
+    return pos, head
+
+
+def _speed_cap(route: Route, s: float, v0: float) -> float:
+    """Desired speed: v0, lowered so that the curve limits ahead can be met with comfortable braking."""
+    ahead = s + LOOKAHEAD
+    limit = np.interp(ahead, route.s, route.speed_limit)
+    reachable = np.sqrt(limit**2 + 2 * 1.5 * LOOKAHEAD)
+    return float(min(v0, np.interp(s, route.s, route.speed_limit), reachable.min()))
+
+
+def _nearest_obstacle(i, agent, s_i, v_i, pos, head, v, width, length, kinds, t, signals: Signals) -> Tuple[float, float]:
+    """Gap (m, bumper to bumper) and speed of the nearest obstacle in agent i's path corridor, or a red stop line."""
+    ahead = agent.route.position(s_i + LOOKAHEAD)  # (L, 2)
+    d = np.linalg.norm(ahead[:, None, :] - pos[None, :, :], axis=-1)  # (L, A)
+    d[:, i] = np.inf
+    lateral = d.min(axis=0)
+    along = LOOKAHEAD[d.argmin(axis=0)]
+    heading_i = np.array([np.cos(head[i]), np.sin(head[i])])
+    in_front = (pos - pos[i]) @ heading_i > 0
+    # oncoming vehicles pass by; everything else in the corridor (ahead, crossing, people, static) blocks
+    oncoming = (np.cos(head - head[i]) < -0.2) & (kinds != "pedestrian") & (kinds != "static")
+    blocking = (lateral < 0.5 * (width[i] + width) + 0.15) & in_front & ~oncoming
+    gaps = np.where(blocking, along - 0.5 * (length[i] + length), np.inf)
+    j = int(np.argmin(gaps))
+    gap, lead_v = float(gaps[j]), float(v[j]) if np.isfinite(gaps[j]) else 0.0
+    for stop_s, node, axis, turn_class in agent.route.stops:
+        to_line = stop_s - (s_i + 0.5 * length[i])
+        if -0.5 < to_line < 60.0:
+            red = not signals.is_green(t, node, axis, turn_class)
+            can_stop = to_line > v_i**2 / (2 * 5.0)
+            if red and can_stop and to_line < gap:
+                gap, lead_v = max(to_line, 0.05), 0.0
+            break
+    return gap, lead_v
+
+
+def _idm(v: float, v0: float, gap: float, lead_v: float) -> float:
+    """Intelligent Driver Model acceleration (m/s^2), clipped to [-6, IDM_ACCEL]."""
+    free = 1.0 - (v / max(v0, 0.1)) ** 4
+    if not np.isfinite(gap):
+        return float(np.clip(IDM_ACCEL * free, -6.0, IDM_ACCEL))
+    desired = IDM_MIN_GAP + v * IDM_HEADWAY + v * (v - lead_v) / (2 * np.sqrt(IDM_ACCEL * IDM_BRAKE))
+    a = IDM_ACCEL * (free - (max(desired, 0.0) / max(gap, 0.1)) ** 2)
+    return float(np.clip(a, -6.0, IDM_ACCEL))

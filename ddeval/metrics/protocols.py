@@ -1,0 +1,214 @@
+"""Named, versioned, frozen planning-metric protocols ("protocol cards") and their obstacle selection rules.
+
+Each card records every setting that changes an L2 / collision number under one published convention: horizon, dt,
+averaging rule, collision test, ego size and forward offset, grid layout, rasterisation rule, obstacle selection and
+sample skipping. ``docs/conventions.md`` explains each card and names the reference file it reproduces.
+
+Frames: every public input is in the current LIDAR_TOP frame (x right, y forward, metres). The grid protocols map
+that frame onto their own grid axes; the mapping is part of the card (``grid_axes``).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Dict, Optional, Sequence, Tuple
+
+import numpy as np
+
+#: nuScenes detection classes (SparseDrive / VAD order).
+DETECTION_CLASSES: Tuple[str, ...] = (
+    "car", "truck", "construction_vehicle", "bus", "trailer",
+    "barrier", "motorcycle", "bicycle", "pedestrian", "traffic_cone",
+)
+VEHICLE_CLASSES: Tuple[str, ...] = (
+    "car", "truck", "construction_vehicle", "bus", "trailer", "motorcycle", "bicycle",
+)
+HUMAN_CLASSES: Tuple[str, ...] = ("pedestrian",)
+
+CONVENTIONS: Tuple[str, ...] = ("avg_up_to_t", "at_t", "any_up_to_t")
+
+
+@dataclass(frozen=True)
+class PlanningProtocol:
+    """A frozen description of one published planning-metric convention.
+
+    Attributes:
+        name: registry key, e.g. ``"sparsedrive"``.
+        version: bumped whenever a number computed under this card could change.
+        reference: repository, commit and file(s) whose behaviour this card reproduces.
+        horizon: number of future steps T (6 = 3 s).
+        dt: seconds between steps.
+        report_steps: 1-based steps of the 1 s / 2 s / 3 s columns.
+        l2_convention / col_convention: the convention of the published table ("avg_up_to_t", "at_t" or
+            "any_up_to_t" = fraction of samples with a collision at any step up to t).
+        sample_rule: "full_mask" (skip samples whose T-step GT mask is not all ones) or "all" (keep all, mask steps).
+        collision_test: "box_polygon" (ego box vs obstacle boxes, shapely ``intersects``) or "grid_footprint".
+        ego_length / ego_width: ego box in metres.
+        forward_offset: metres the footprint centre is moved forward from the waypoint.
+        offset_along_yaw: the offset follows the trajectory yaw (SparseDrive) instead of the grid's forward axis.
+        yaw_rule: "sparsedrive_central_diff", "none" (axis aligned) or "bevplanner_segment".
+        grid_bound: grid half-extent in metres (grid covers [-bound, bound]).
+        grid_res: cell size in metres.
+        grid_axes: how the lidar-frame (x right, y forward) maps onto (row, col) of the protocol's grid, e.g.
+            "row=+y,col=-x" (ST-P3: row forward, col left).
+        label_rounding: vertex rule of the obstacle rasteriser: "round" (``np.round((v + bound) / res)``) or
+            "trunc" (``int((v - bx) / res)``).
+        point_lookup: formula of the centre-point check (``obj_col``): "stp3", "vad_bug" or "bevplanner".
+        footprint_rows: "stp3" (row = trunc(fwd/res + r)) or "vad" (row = trunc(H - (fwd/res + r))).
+        obj_col_meaning: what ``obj_col`` counts under this card.
+        obstacles: the obstacle selection rule, see :func:`select_obstacles`.
+        masked_step_occupancy: "ignore_frame" makes a step with GT mask 0 fully occupied (UniAD's 255 frames).
+        lidar_to_grid_frame: extra frame map applied to trajectories and boxes before the grid step.
+        reported_col_key: which counter the published "Col." column is.
+    """
+
+    name: str
+    version: str
+    reference: str
+    horizon: int = 6
+    dt: float = 0.5
+    report_steps: Tuple[int, int, int] = (2, 4, 6)
+    l2_convention: str = "avg_up_to_t"
+    col_convention: str = "avg_up_to_t"
+    sample_rule: str = "full_mask"
+    collision_test: str = "grid_footprint"
+    ego_length: float = 4.084
+    ego_width: float = 1.85
+    forward_offset: float = 0.5
+    offset_along_yaw: bool = False
+    yaw_rule: str = "none"
+    grid_bound: float = 50.0
+    grid_res: float = 0.5
+    grid_axes: str = "row=+y,col=-x"
+    label_rounding: str = "round"
+    point_lookup: str = "stp3"
+    footprint_rows: str = "stp3"
+    obj_col_meaning: str = "predicted centre point on an occupied cell, GT-colliding steps excluded"
+    obstacles: str = "vehicle+human"
+    masked_step_occupancy: str = "none"
+    lidar_to_grid_frame: str = "identity"
+    reported_col_key: str = "obj_box_col"
+    notes: str = ""
+
+    @property
+    def grid_size(self) -> int:
+        """Number of cells per grid side (200 for 0.5 m, 1000 for 0.1 m)."""
+        return int(round(2 * self.grid_bound / self.grid_res))
+
+    def to_dict(self) -> Dict[str, object]:
+        """JSON-serialisable card."""
+        d = dataclasses.asdict(self)
+        d["report_steps"] = list(self.report_steps)
+        d["grid_size"] = self.grid_size if self.collision_test == "grid_footprint" else None
+        return d
+
+
+_SD_REF = ("swc-17/SparseDrive@ec0225d = hustvl/DiffusionDrive@nusc ae54fd8: "
+           "projects/mmdet3d_plugin/datasets/evaluation/planning/planning_eval.py, datasets/utils.py "
+           "(box3d_to_corners)")
+
+PROTOCOLS: Dict[str, PlanningProtocol] = {
+    "sparsedrive": PlanningProtocol(
+        name="sparsedrive", version="1.0", reference=_SD_REF,
+        collision_test="box_polygon", yaw_rule="sparsedrive_central_diff", offset_along_yaw=True,
+        grid_bound=float("nan"), grid_res=float("nan"), grid_axes="n/a", label_rounding="n/a",
+        point_lookup="n/a", footprint_rows="n/a",
+        obj_col_meaning="GT trajectory's own box collision rate (not a prediction metric)",
+        obstacles="all", notes="DiffusionDrive's released nuScenes evaluation; Col. = obj_box_col",
+    ),
+    "stp3": PlanningProtocol(
+        name="stp3", version="1.0",
+        reference="OpenDriveLab/ST-P3@6b11e13: stp3/metrics.py (PlanningMetric), evaluate.py; "
+                  "= E2E-AD/AD-MLP@4b93ba0 deps/stp3/stp3/planning_metrics.py, evaluate_for_mlp.py",
+        grid_axes="row=+y,col=-x", obstacles="vehicle+human",
+        notes="AD-MLP gives identical numbers; the 3-past-frames sample rule (4819 on val) must be applied "
+              "by the caller (the inputs carry no history)",
+    ),
+    "vad": PlanningProtocol(
+        name="vad", version="1.0",
+        reference="hustvl/VAD@1044de3: projects/mmdet3d_plugin/VAD/planner/metric_stp3.py, VAD/VAD.py "
+                  "(compute_planner_metric_stp3), datasets/nuscenes_vad_dataset.py (evaluate)",
+        grid_axes="row=-y,col=+x", footprint_rows="vad", point_lookup="vad_bug",
+        obj_col_meaning="centre point check with VAD's -bx/2 bug (reads a cell ~25 m away): meaningless",
+        obstacles="vad_current_agents",
+    ),
+    "uniad": PlanningProtocol(
+        name="uniad", version="1.0",
+        reference="OpenDriveLab/UniAD@main: uniad/dense_heads/planning_head_plugin/planning_metrics.py, "
+                  "datasets/nuscenes_e2e_dataset.py (evaluate, planning_evaluation_strategy='uniad')",
+        l2_convention="at_t", col_convention="at_t", sample_rule="all", grid_axes="row=+y,col=+x",
+        obstacles="vehicle", masked_step_occupancy="ignore_frame",
+    ),
+    "bevplanner": PlanningProtocol(
+        name="bevplanner", version="1.0",
+        reference="NVlabs/BEV-Planner@01c28d6: mmdet3d/models/fbbev/planner_head/metric_stp3.py, "
+                  "planner_head/naive_planner.py, datasets/pipelines/loading.py (LoadFutBoxInfo)",
+        col_convention="any_up_to_t", forward_offset=0.5 + 0.985793, yaw_rule="bevplanner_segment",
+        grid_res=0.1, grid_axes="row=-x,col=+y", label_rounding="trunc", point_lookup="bevplanner",
+        obstacles="vehicle", lidar_to_grid_frame="ego_axes: (x_e, y_e) = (y_lidar, -x_lidar)",
+        notes="road-boundary intersection = obj_box_col_plus (max over horizon, GT-overlap steps excluded)",
+    ),
+}
+
+
+def get_protocol(protocol: "str | PlanningProtocol") -> PlanningProtocol:
+    """Return the card for a name (or the card itself); unknown names list the available ones."""
+    if isinstance(protocol, PlanningProtocol):
+        return protocol
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown planning protocol {protocol!r}; expected one of {sorted(PROTOCOLS)}")
+    return PROTOCOLS[protocol]
+
+
+def _short_class(name: str) -> str:
+    """Map a nuScenes category ('vehicle.car', 'human.pedestrian.adult') or detection name to a detection name."""
+    n = name.lower()
+    if n in DETECTION_CLASSES:
+        return n
+    if n.startswith("human."):
+        return "pedestrian"
+    table = {"vehicle.car": "car", "vehicle.truck": "truck", "vehicle.bus": "bus", "vehicle.trailer": "trailer",
+             "vehicle.construction": "construction_vehicle", "vehicle.motorcycle": "motorcycle",
+             "vehicle.bicycle": "bicycle", "movable_object.barrier": "barrier",
+             "movable_object.trafficcone": "traffic_cone"}
+    for prefix, short in table.items():
+        if n.startswith(prefix):
+            return short
+    return n
+
+
+def select_obstacles(protocol: "str | PlanningProtocol", boxes: np.ndarray, names: Sequence[str],
+                     num_lidar_pts: Optional[np.ndarray] = None) -> np.ndarray:
+    """Apply a protocol's obstacle selection rule to one frame's boxes.
+
+    Args:
+        protocol: protocol name or card.
+        boxes: (M, 7) [x, y, z, l, w, h, yaw], lidar frame. For ``vad`` these are the *current* agents
+            (the rule is applied before they are moved along their GT futures).
+        names: M class names, nuScenes categories ("vehicle.car") or detection names ("car").
+        num_lidar_pts: optional (M,) counts; ``sparsedrive`` keeps boxes with at least one lidar point.
+
+    Returns:
+        (M,) bool mask of the boxes that are obstacles under this protocol.
+    """
+    card = get_protocol(protocol)
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    if len(names) != len(boxes):
+        raise ValueError(f"select_obstacles: expected {len(boxes)} names, received {len(names)}")
+    short = np.array([_short_class(str(n)) for n in names], dtype=object)
+    rule = card.obstacles
+    if rule == "all":
+        keep = np.ones(len(boxes), dtype=bool)
+        if num_lidar_pts is not None:
+            keep &= np.asarray(num_lidar_pts) > 0
+        return keep
+    if rule == "vehicle+human":
+        return np.isin(short, VEHICLE_CLASSES + HUMAN_CLASSES)
+    if rule == "vehicle":
+        return np.isin(short, VEHICLE_CLASSES)
+    if rule == "vad_current_agents":
+        # CustomObjectRangeFilter (strict inequalities, mmdet3d in_range_bev) with |x| < 15 m, |y| < 30 m,
+        # the 10-class name filter, then vehicle + human categories only.
+        in_range = (boxes[:, 0] > -15.0) & (boxes[:, 0] < 15.0) & (boxes[:, 1] > -30.0) & (boxes[:, 1] < 30.0)
+        return in_range & np.isin(short, VEHICLE_CLASSES + HUMAN_CLASSES)
+    raise ValueError(f"protocol {card.name!r} has an unknown obstacle rule {rule!r}")

@@ -1,0 +1,332 @@
+"""Known-answer, invariant and cross-implementation tests of ddeval.metrics.planning."""
+import math
+
+import numpy as np
+import pytest
+import shapely
+import torch
+
+from ddeval.metrics.diversity import min_over_k_l2, mode_diversity
+from ddeval.metrics.planning import PROTOCOLS, box_corners_bev, evaluate_planning, sparsedrive_yaw
+from ddeval.metrics.protocols import select_obstacles
+from ddeval.metrics.raster import fill_quads
+
+T = 6
+
+
+def straight(n=1, speed=4.0):
+    """(n, 6, 2) straight-ahead trajectories (+y) at ``speed`` m/s."""
+    y = speed * 0.5 * np.arange(1, T + 1)
+    return np.stack([np.zeros(T), y], -1)[None].repeat(n, 0).astype(np.float64)
+
+
+def box(x, y, l=1.0, w=1.0, yaw=0.0):
+    return np.array([[x, y, 0.0, l, w, 1.5, yaw]])
+
+
+def empty_boxes(n=1):
+    return [[np.zeros((0, 7)) for _ in range(T)] for _ in range(n)]
+
+
+def with_box(step, b, n=1):
+    fb = empty_boxes(n)
+    fb[0][step] = b
+    return fb
+
+
+# ------------------------------------------------------------------ sparsedrive (box polygon)
+def test_box_on_path_collides_only_at_its_step():
+    gt = straight(speed=8.0)
+    pred = gt.copy()
+    pred[0, :, 0] += 3.0  # prediction 3 m to the right; GT clear of the box
+    fb = with_box(3, box(3.0, gt[0, 3, 1]))
+    r = evaluate_planning(pred, gt, np.ones((1, T)), fb, protocol="sparsedrive")
+    assert r.per_step["obj_box_col"].tolist() == [0, 0, 0, 1, 0, 0]
+    assert r.per_step["obj_col"].tolist() == [0] * 6  # obj_col = GT's own collision rate
+
+
+def test_box_just_outside_footprint_does_not_collide_and_touching_does():
+    gt = straight(speed=8.0)
+    # ego at x=0, half width 0.925; unit box centred at x = 0.925 + 0.5 + gap
+    for gap, hit in ((0.1, 0), (0.0, 1), (-0.01, 1)):
+        fb = with_box(2, box(0.925 + 0.5 + gap, gt[0, 2, 1] + 0.5))
+        pred = gt.copy()
+        g = gt.copy()
+        g[0, :, 0] -= 10  # GT elsewhere
+        r = evaluate_planning(pred, g, np.ones((1, T)), fb, protocol="sparsedrive")
+        assert r.per_step["obj_box_col"][2] == hit, gap
+
+
+def test_forward_offset_half_metre_along_yaw():
+    gt = straight(speed=8.0)
+    far = gt.copy()
+    far[0, :, 0] -= 10
+    y2 = gt[0, 2, 1]
+    front = y2 + 2.042 + 0.5  # front edge with the +0.5 m offset
+    for dist, hit in ((0.05, 0), (-0.05, 1)):
+        fb = with_box(2, box(0.0, front + 0.5 + dist))
+        r = evaluate_planning(gt, far, np.ones((1, T)), fb, protocol="sparsedrive")
+        assert r.per_step["obj_box_col"][2] == hit
+    # rear edge is at y - 2.042 + 0.5: a box just behind y - 1.542 misses
+    fb = with_box(2, box(0.0, y2 - 1.542 - 0.5 - 0.05))
+    assert evaluate_planning(gt, far, np.ones((1, T)), fb, protocol="sparsedrive").per_step["obj_box_col"][2] == 0
+
+
+def test_sparsedrive_yaw_edge_cases():
+    t = torch.tensor
+    # stationary: ||q6 - q1|| < 0.5 -> pi/2 everywhere (0.49 vs 0.51)
+    q = torch.zeros(2, T, 2, dtype=torch.float64)
+    q[0, :, 0] = torch.linspace(1.0, 1.49, T)
+    q[1, :, 0] = torch.linspace(1.0, 1.51, T)
+    yaw = sparsedrive_yaw(q)
+    assert torch.allclose(yaw[0], t(math.pi / 2, dtype=torch.float64).expand(T))
+    assert abs(float(yaw[1, 0]) - math.atan2(0, 1.0 + 0.098)) < 1e-9  # origin-anchored central difference
+    # stop-and-wait repeats: atan2(0, 0) = 0 (sideways); reversing points backwards
+    s = torch.tensor(straight(speed=4.0))
+    s[0, 4:] = s[0, 3]
+    yaw = sparsedrive_yaw(s)
+    assert float(yaw[0, 3]) == pytest.approx(math.pi / 2) and float(yaw[0, 4]) == 0.0 == float(yaw[0, 5])
+    rev = -torch.tensor(straight(speed=4.0))
+    assert float(sparsedrive_yaw(rev)[0, 2]) == pytest.approx(-math.pi / 2)
+
+
+def test_gt_collision_excluded_but_counted_in_denominator():
+    gt = straight(2, speed=8.0)
+    fb = empty_boxes(2)
+    fb[0][1] = box(0.0, gt[0, 1, 1])  # on both GT and prediction of sample 0
+    r = evaluate_planning(gt, gt, np.ones((2, T)), fb, protocol="sparsedrive")
+    assert r.per_step["obj_box_col"][1] == 0.0
+    assert r.per_step["obj_col"][1] == 0.5  # GT rate over the 2 samples
+
+
+def test_incomplete_mask_skipped_and_reported():
+    gt = straight(3)
+    mask = np.ones((3, T))
+    mask[1, 5] = 0
+    r = evaluate_planning(gt + 1.0, gt, mask, empty_boxes(3), protocol="sparsedrive", tokens=["a", "b", "c"])
+    assert r.num_samples == 2 and r.num_skipped == 1
+    row = r.per_sample.set_index("token").loc["b"]
+    assert not row["evaluated"] and row["skip_reason"] == "incomplete_gt_mask"
+    ru = evaluate_planning(gt + 1.0, gt, mask, empty_boxes(3), protocol="uniad")
+    assert ru.num_samples == 3  # UniAD keeps all samples, masked steps count 0
+    assert ru.per_step["L2"][5] == pytest.approx(2 * math.sqrt(2) / 3, rel=1e-6)
+
+
+def test_at_t_vs_avg_up_to_t_hand_case():
+    gt = straight()
+    pred = gt.copy()
+    pred[0, :, 0] += np.arange(1, T + 1)  # error t metres at step t
+    r = evaluate_planning(pred, gt, np.ones((1, T)), empty_boxes(), protocol="sparsedrive")
+    assert r.table("at_t")["L2"] == pytest.approx([2, 4, 6, 4])
+    assert r.table("avg_up_to_t")["L2"] == pytest.approx([1.5, 2.5, 3.5, 2.5])
+    assert r.table()["L2"] == pytest.approx([1.5, 2.5, 3.5, 2.5])  # SparseDrive publishes avg-up-to-t
+    ru = evaluate_planning(pred, gt, np.ones((1, T)), empty_boxes(), protocol="uniad")
+    assert ru.table()["L2"] == pytest.approx([2, 4, 6, 4])  # UniAD publishes at t
+
+
+# ------------------------------------------------------------------ grid protocols
+def grid(n=1, size=200):
+    return np.zeros((n, T, size, size), dtype=bool)
+
+
+def test_stp3_point_and_box_checks_and_clamping():
+    gt = straight(speed=8.0)
+    far = gt.copy()
+    far[0, :, 0] += 30
+    occ = grid()
+    # cell under the predicted point at step 0 (row = trunc((y + 49.75)/0.5), col = trunc((-x + 49.75)/0.5))
+    y0 = gt[0, 0, 1]
+    occ[0, 0, int((y0 + 49.75) / 0.5), int(49.75 / 0.5)] = True
+    r = evaluate_planning(gt, far, np.ones((1, T)), None, protocol="stp3", occupancy=occ)
+    assert r.per_step["obj_col"][0] == 1 and r.per_step["obj_box_col"][0] == 1
+    # clamping: a prediction 80 m ahead is tested against the border row
+    pred = straight(speed=8.0)
+    pred[0, 5, 1] = 80.0
+    occ = grid()
+    occ[0, 5, 199, 99] = True
+    r = evaluate_planning(pred, far, np.ones((1, T)), None, protocol="stp3", occupancy=occ)
+    assert r.per_step["obj_box_col"][5] == 1 and r.per_step["obj_col"][5] == 0  # point is off-grid
+
+
+def test_vad_point_check_bug_reads_shifted_cell():
+    gt = straight(speed=8.0)
+    far = gt.copy()
+    far[0, :, 0] += 30
+    occ = grid()
+    occ[0, 0, int((24.875 - gt[0, 0, 1]) / 0.5), int(24.875 / 0.5)] = True  # ~25 m away from the ego
+    r = evaluate_planning(gt, far, np.ones((1, T)), None, protocol="vad", occupancy=occ)
+    assert r.table()["obj_col"][0] == pytest.approx(0.5)  # mean over the first 2 steps
+    assert r.per_step["obj_box_col"][0] == 0
+
+
+def test_bevplanner_any_within_horizon_and_rotated_footprint():
+    gt = straight(speed=8.0)
+    far = gt.copy()
+    far[0, :, 0] += 30
+    fb = with_box(4, box(0.0, gt[0, 4, 1]))
+    r = evaluate_planning(gt, far, np.ones((1, T)), fb, protocol="bevplanner")
+    assert r.table()["obj_box_col"][:3] == [0.0, 0.0, 1.0]  # max over first 2k steps
+    assert r.table("avg_up_to_t")["obj_box_col"][2] == pytest.approx(1 / 6)
+
+
+def test_rasterised_box_collides_on_every_grid_protocol():
+    gt = straight(speed=8.0)
+    far = gt.copy()
+    far[0, :, 0] += 30
+    fb = with_box(2, box(0.0, gt[0, 2, 1] + 1.0, l=2.0, w=2.0))
+    for name in ("stp3", "vad", "uniad", "bevplanner"):
+        r = evaluate_planning(gt, far, np.ones((1, T)), fb, protocol=name)
+        assert r.per_step["obj_box_col"].tolist() == [0, 0, 1, 0, 0, 0], name
+
+
+def test_road_boundary_intersection():
+    gt = straight(speed=8.0)
+    pred = gt.copy()
+    pred[0, :, 0] += 3.0
+    bnd = [[np.array([[3.0, -10.0], [3.0, 40.0]])]]  # a boundary line at x = 3 m
+    r = evaluate_planning(pred, gt, np.ones((1, T)), empty_boxes(), protocol="bevplanner", boundaries=bnd)
+    assert r.table()["obj_box_col_plus"][:3] == [1.0, 1.0, 1.0]
+    assert r.table()["obj_box_col"][:3] == [0.0, 0.0, 0.0]
+
+
+# ------------------------------------------------------------------ invariants and API
+@pytest.mark.parametrize("name", sorted(PROTOCOLS))
+def test_gt_as_prediction_and_translation_invariants(name):
+    rng = np.random.default_rng(0)
+    gt = np.cumsum(rng.normal([0, 2], [0.3, 1], (8, T, 2)), 1)
+    fb = [[np.concatenate([rng.uniform(-20, 20, (5, 2)), np.zeros((5, 1)), rng.uniform(1, 4, (5, 3)),
+                           rng.uniform(-3, 3, (5, 1))], 1) for _ in range(T)] for _ in range(8)]
+    mask = np.ones((8, T))
+    args = (gt.copy(), mask.copy(), [[b.copy() for b in s] for s in fb])
+    r = evaluate_planning(gt, *args, protocol=name)
+    assert np.all(r.per_step["L2"] == 0) and np.all(r.per_step["obj_box_col"] == 0)
+    moved = gt + np.array([0.3, 0.4])
+    r = evaluate_planning(moved, gt, mask, fb, protocol=name)
+    assert r.per_step["L2"] == pytest.approx(np.full(T, 0.5), abs=1e-6)
+    assert np.array_equal(args[0], gt) and all(np.array_equal(a, b) for s, s2 in zip(args[2], fb)
+                                                for a, b in zip(s, s2))
+
+
+def test_inputs_not_modified_torch_and_shape_errors():
+    pred = torch.tensor(straight(2) + 1.0, dtype=torch.float32)
+    gt = torch.tensor(straight(2), dtype=torch.float32)
+    p0, g0 = pred.clone(), gt.clone()
+    evaluate_planning(pred, gt, torch.ones(2, T), empty_boxes(2), protocol="sparsedrive")
+    evaluate_planning(pred, gt, torch.ones(2, T), empty_boxes(2), protocol="uniad")
+    assert torch.equal(pred, p0) and torch.equal(gt, g0)
+    with pytest.raises(ValueError, match=r"expected \(N, 6, 2\), received \(2, 5, 2\)"):
+        evaluate_planning(pred[:, :5], gt[:, :5], torch.ones(2, 5), empty_boxes(2))
+    with pytest.raises(ValueError, match="unknown planning protocol"):
+        evaluate_planning(pred, gt, torch.ones(2, T), empty_boxes(2), protocol="nope")
+
+
+def test_zero_samples_gives_nan_result():
+    r = evaluate_planning(np.zeros((0, T, 2)), np.zeros((0, T, 2)), np.zeros((0, T)), [], protocol="sparsedrive")
+    assert r.num_samples == 0 and np.isnan(r.table()["L2"]).all()
+
+
+def test_breakdown_and_to_dict_json():
+    import json
+    gt = straight(3)
+    gt[2] = 0.0  # stationary
+    r = evaluate_planning(gt + 0.1, gt, np.ones((3, T)), empty_boxes(3), protocol="sparsedrive",
+                          commands=np.eye(3)[[0, 2, 2]])
+    assert r.breakdown["command=straight"]["num_samples"] == 2
+    assert r.breakdown["motion=stationary"]["num_samples"] == 1
+    d = json.loads(json.dumps(r.to_dict()))
+    assert d["protocol"]["name"] == "sparsedrive" and d["protocol"]["reference"]
+
+
+# ------------------------------------------------------------------ independent loop implementation
+def _loop_sparsedrive(pred, gt, boxes):
+    """Straightforward per-sample / per-box reference written independently (float64)."""
+    n = len(pred)
+    col = np.zeros((n, T))
+    gcol = np.zeros((n, T))
+    for i in range(n):
+        for traj, out in ((gt[i], gcol), (pred[i], col)):
+            yaw = sparsedrive_yaw(torch.tensor(traj[None]))[0].numpy()
+            for t in range(T):
+                cx = traj[t, 0] + 0.5 * math.cos(yaw[t])
+                cy = traj[t, 1] + 0.5 * math.sin(yaw[t])
+                ego = box_corners_bev(np.array([[cx, cy, 0, 4.084, 1.85, 1.56, yaw[t]]]))[0]
+                ego_p = shapely.Polygon(ego)
+                for b in boxes[i][t]:
+                    if ego_p.intersects(shapely.Polygon(box_corners_bev(b[None])[0])):
+                        out[i, t] = 1
+                        break
+    return (col * (1 - gcol)).mean(0), gcol.mean(0)
+
+
+def test_sparsedrive_agrees_with_loop_on_random_inputs():
+    rng = np.random.default_rng(3)
+    n = 30
+    gt = np.cumsum(rng.normal([0, 2.5], [0.4, 1.5], (n, T, 2)), 1)
+    pred = gt + rng.normal(0, 1.0, gt.shape)
+    fb = [[np.concatenate([gt[i, t] + rng.normal(0, 4, (6, 2)), np.zeros((6, 1)), rng.uniform(0.5, 5, (6, 3)),
+                           rng.uniform(-3, 3, (6, 1))], 1) for t in range(T)] for i in range(n)]
+    r = evaluate_planning(pred, gt, np.ones((n, T)), fb, protocol="sparsedrive")
+    box_col, gt_col = _loop_sparsedrive(pred, gt, fb)
+    assert r.per_step["obj_box_col"] == pytest.approx(box_col)
+    assert r.per_step["obj_col"] == pytest.approx(gt_col)
+    assert gt_col.sum() > 0 and box_col.sum() > 0
+
+
+def _loop_grid_stp3(pred, gt, occ):
+    """Loop implementation of the ST-P3 footprint test (row = forward, col = left)."""
+    cells = [(r, c) for r in range(97, 105) for c in range(98, 102)]
+
+    def hit(traj, i, t):
+        return any(occ[i, t, min(max(int(traj[t, 1] / 0.5 + r), 0), 199),
+                       min(max(int(-traj[t, 0] / 0.5 + c), 0), 199)] for r, c in cells)
+    out = np.zeros(T)
+    for i in range(len(pred)):
+        for t in range(T):
+            out[t] += hit(pred[i], i, t) and not hit(gt[i], i, t)
+    return out / len(pred)
+
+
+def test_stp3_agrees_with_loop_on_random_grids():
+    rng = np.random.default_rng(4)
+    n = 20
+    gt = np.cumsum(rng.normal([0, 3], [0.5, 1.5], (n, T, 2)), 1)
+    pred = gt + rng.normal(0, 1.5, gt.shape)
+    occ = rng.random((n, T, 200, 200)) < 0.05
+    r = evaluate_planning(pred, gt, np.ones((n, T)), None, protocol="stp3", occupancy=occ)
+    assert r.per_step["obj_box_col"] == pytest.approx(_loop_grid_stp3(pred, gt, occ), abs=1e-7)
+
+
+# ------------------------------------------------------------------ rasteriser and helpers
+def test_fill_quads_matches_opencv():
+    cv2 = pytest.importorskip("cv2")
+    rng = np.random.default_rng(5)
+    b = 400
+    verts = np.concatenate([rng.integers(-15, 75, (b // 2, 4, 2)),
+                            np.round(rng.uniform(0, 60, (b // 2, 1, 2)) + rng.normal(0, 6, (b // 2, 4, 2)))])
+    verts = verts.astype(np.int64)
+    mine = fill_quads((b, 60, 60), np.arange(b), verts)
+    for i in range(b):
+        ref = np.zeros((60, 60), np.uint8)
+        cv2.fillPoly(ref, [verts[i].astype(np.int32)], 1)
+        assert np.array_equal(ref > 0, mine[i]), verts[i].tolist()
+
+
+def test_select_obstacles_rules():
+    boxes = np.array([[0, 0, 0, 4, 2, 1.5, 0], [20, 0, 0, 4, 2, 1.5, 0], [0, 0, 0, 0.5, 0.5, 1, 0],
+                      [1, 1, 0, 0.5, 0.5, 1.7, 0]], dtype=float)
+    names = ["vehicle.car", "car", "movable_object.trafficcone", "human.pedestrian.adult"]
+    assert select_obstacles("sparsedrive", boxes, names).tolist() == [True] * 4
+    assert select_obstacles("stp3", boxes, names).tolist() == [True, True, False, True]
+    assert select_obstacles("uniad", boxes, names).tolist() == [True, True, False, False]
+    assert select_obstacles("vad", boxes, names).tolist() == [True, False, False, True]
+
+
+def test_min_over_k_and_diversity():
+    gt = straight(1)
+    cands = np.stack([gt[0] + 2.0, gt[0] + 0.1, gt[0] - 1.0])[None]
+    out = min_over_k_l2(cands, gt)
+    assert out["best_mode"][0] == 1 and out["minADE"][0] == pytest.approx(0.1 * math.sqrt(2))
+    same = np.repeat(gt[:, None], 4, axis=1)
+    assert mode_diversity(same)[0] == pytest.approx(0.0, abs=1e-12)
+    apart = np.stack([gt[0], gt[0] + [20.0, 0.0]])[None]
+    assert 0.45 < mode_diversity(apart)[0] < 0.5  # two disjoint-but-for-the-origin modes -> just under 1/2
