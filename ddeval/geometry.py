@@ -57,7 +57,8 @@ def quat_multiply(a: ArrayLike, b: ArrayLike) -> np.ndarray:
 
 
 def yaw_of_quat(q: ArrayLike) -> np.ndarray:
-    """Heading about +z (ZYX Euler yaw, as pyquaternion's yaw_pitch_roll[0]) of quaternions [w, x, y, z]."""
+    """Heading about +z of quaternions [w, x, y, z]: the ZYX Euler yaw, i.e. the angle of the rotated +x axis in the
+    x-y plane (as the devkit's ``quaternion_yaw``). Equals :func:`pyquaternion_yaw` when pitch = roll = 0 only."""
     w, x, y, z = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
@@ -103,3 +104,72 @@ def box_corners_2d(center_xy: np.ndarray, length: np.ndarray, width: np.ndarray,
     x = center_xy[:, :1] + c * local_f - s * local_l
     y = center_xy[:, 1:] + s * local_f + c * local_l
     return np.stack([x, y], axis=-1)
+
+
+# ------------------------------------------------------------------------------------------ helpers for converters
+
+
+def pyquaternion_yaw(q: ArrayLike) -> np.ndarray:
+    """``Quaternion(q).yaw_pitch_roll[0]`` of pyquaternion, vectorised; q (..., 4) [w, x, y, z] -> (...,) radians.
+
+    pyquaternion's formula is atan2(2 (w z - x y), 1 - 2 (y² + z²)) on the normalised quaternion; it differs from
+    :func:`yaw_of_quat` by O(pitch * roll). nuScenes converters (SparseDrive, mmdet3d) store this value as box yaw.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.arctan2(2 * (w * z - x * y), 1 - 2 * (y * y + z * z))
+
+
+def quat_conjugate(q: ArrayLike) -> np.ndarray:
+    """Conjugate [w, -x, -y, -z] (the inverse rotation for unit quaternions); shape (..., 4)."""
+    q = np.asarray(q, dtype=np.float64)
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def normalize_quat(q: ArrayLike) -> np.ndarray:
+    """Unit quaternions; shape (..., 4)."""
+    q = np.asarray(q, dtype=np.float64)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def matrix_yaw(rotation: np.ndarray) -> np.ndarray:
+    """Heading of the rotated +x axis, atan2(R[1, 0], R[0, 0]), of rotation matrices (..., 3, 3) or transforms
+    (..., 4, 4); radians. This is the devkit's ``quaternion_yaw`` (used for map patches and agent frames)."""
+    rotation = np.asarray(rotation, dtype=np.float64)
+    return np.arctan2(rotation[..., 1, 0], rotation[..., 0, 0])
+
+
+def invert_transform(matrix: np.ndarray) -> np.ndarray:
+    """Inverse of rigid 4 x 4 transforms (..., 4, 4), using R^T (no general matrix inverse)."""
+    matrix = np.asarray(matrix, dtype=np.float64)
+    rot_t = np.swapaxes(matrix[..., :3, :3], -1, -2)
+    out = np.zeros_like(matrix)
+    out[..., :3, :3] = rot_t
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", rot_t, matrix[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def rotation_2d(angle: np.ndarray | float) -> np.ndarray:
+    """2 x 2 counter-clockwise rotation matrices [[c, -s], [s, c]]; angle (...,) radians -> (..., 2, 2)."""
+    angle = np.asarray(angle, dtype=np.float64)
+    c, s = np.cos(angle), np.sin(angle)
+    return np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)
+
+
+def transform_boxes(boxes: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """Move boxes (M, 7+) [x, y, z, l, w, h, yaw, ...] by a 4 x 4 frame change (source frame -> target frame).
+
+    Centres: p' = R p + t (full 3-D). Yaw: the heading vector (cos yaw, sin yaw) rotated by the top-left 2 x 2 of R,
+    then atan2 (as SparseDrive's dataset moves future boxes into the current lidar frame). Sizes are kept.
+    Returns float64 (M, 7+); extra columns are copied.
+    """
+    boxes = np.asarray(boxes, dtype=np.float64)
+    out = boxes.copy()
+    if len(boxes) == 0:
+        return out
+    out[:, :3] = apply_transform(matrix, boxes[:, :3])
+    heading = np.stack([np.cos(boxes[:, 6]), np.sin(boxes[:, 6])], axis=-1) @ matrix[:2, :2].T
+    out[:, 6] = np.arctan2(heading[:, 1], heading[:, 0])
+    return out

@@ -162,12 +162,25 @@ def test_min_ade_known_answer():
 def _args(tmp_path, **kw):
     parser = argparse.ArgumentParser()
     cli.add_arguments(parser)
-    argv = ["--infos", str(tmp_path / "train.pkl"), "--out", str(tmp_path / "anchors"), "--n-init", "1",
-            "--quiet"]
+    argv = ["--infos", str(tmp_path / "train.pkl"), "--out", str(tmp_path / "anchors"), "--n-init", "1"]
     for key, val in kw.items():
         flag = "--" + key.replace("_", "-")
         argv += [flag] if val is True else [flag, str(val)]
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    args.quiet = True  # a global option of `ddeval`
+    return args
+
+
+def test_kmeans_through_the_ddeval_command(tmp_path, capsys):
+    from ddeval.cli import main
+
+    (tmp_path / "train.pkl").write_bytes(pickle.dumps({"infos": _plan_infos(), "metadata": {}}))
+    argv = ["--quiet", "kmeans", "--infos", str(tmp_path / "train.pkl"), "--out", str(tmp_path / "a"),
+            "--kind", "plan", "--k", "4", "--n-init", "1"]
+    assert main(argv) == 0
+    assert (tmp_path / "a" / "kmeans_plan_4.npz").is_file()
+    assert main(argv) == 2  # exists: refused, one line
+    assert "--overwrite" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("kind,k,shape", [("plan", 4, (3, 4, 6, 2)), ("motion", 2, (10, 2, 12, 2)),

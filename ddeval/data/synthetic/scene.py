@@ -140,7 +140,7 @@ def _add_leader(agents: List[Agent], ego: Agent, rng: np.random.Generator) -> No
                             s0=ego.s0 + rng.uniform(18.0, 35.0), v0=float(rng.uniform(7.0, 9.5))))
 
 
-def _add_vehicles(city: City, agents: List[Agent], rng: np.random.Generator, duration: float, count: int = 36) -> None:
+def _add_vehicles(city: City, agents: List[Agent], rng: np.random.Generator, duration: float, count: int = 44) -> None:
     ego_xy = agents[0].route.position(agents[0].s0)
     lanes = [p for p in city.paths.values() if p.kind == "lane" and
              np.linalg.norm(p.points.mean(axis=0) - ego_xy) < 180.0]
@@ -244,7 +244,7 @@ def _arc_at(route: Route, point: Sequence[float]) -> float:
 
 def _add_pedestrians(city: City, agents: List[Agent], rng: np.random.Generator, ego: Agent) -> None:
     near = ego.route.position(ego.s0 + 60.0)
-    for _ in range(int(rng.integers(14, 24))):
+    for _ in range(int(rng.integers(20, 32))):
         route, waits = _pedestrian_route(city, rng, near)
         category = "human.pedestrian.adult" if rng.random() < 0.85 else "human.pedestrian.child"
         standing = rng.random() < 0.15
@@ -264,7 +264,7 @@ def _add_pedestrians(city: City, agents: List[Agent], rng: np.random.Generator, 
 def _add_static(city: City, agents: List[Agent], rng: np.random.Generator, ego: Agent) -> None:
     """Cones and barriers on the sidewalk next to the curb along the ego's way, and a parked construction vehicle."""
     curb_side = -1.0 if city.keep_left else 1.0
-    for _ in range(int(rng.integers(8, 16))):
+    for _ in range(int(rng.integers(12, 22))):
         s = ego.s0 + WARMUP * ego.v0 * 0.6 + rng.uniform(0, 120.0)
         p = ego.route.position(s)
         h = float(ego.route.heading(s))
