@@ -1,0 +1,1 @@
+"""Data: nuScenes (real or synthetic) to infos and the GT cache, dataset summaries, the synthetic generator."""

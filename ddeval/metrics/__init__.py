@@ -1,0 +1,1 @@
+"""Metrics: planning protocols (L2, collisions, boundaries), diversity, and perception metrics."""

@@ -1,0 +1,1 @@
+"""Pictures: dataset previews (cameras, bird's-eye view), anchors."""

@@ -95,6 +95,10 @@ class DeformableFeatureAggregation(nn.Module):
         self.weights_fc = nn.Linear(embed_dims, per_cam if use_camera_embed else per_cam * num_cams)
         self.output_proj = nn.Linear(embed_dims, embed_dims)
         self.proj_drop = nn.Dropout(proj_drop)
+        self.init_weights()
+
+    def init_weights(self) -> None:
+        """The reference's own init, re-applied after a head-wide Xavier pass: zero weights_fc, Xavier output_proj."""
         nn.init.zeros_(self.weights_fc.weight)
         nn.init.zeros_(self.weights_fc.bias)
         nn.init.xavier_uniform_(self.output_proj.weight)

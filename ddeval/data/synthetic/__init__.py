@@ -1,0 +1,1 @@
+"""The synthetic nuScenes-format dataset: city, traffic, sensors and the writer behind `ddeval make-synthetic`."""

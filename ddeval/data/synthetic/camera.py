@@ -8,7 +8,7 @@ How it works (exact geometry, no ray marching):
 
 * ``prepare_ground(layers)`` turns a city's :class:`MapLayers` into flat ground polygons once per city: area layers
   (drivable surface, city blocks, walkways, stop lines) as they are, and every painted line as small world-space
-  quads: dashed lane dividers (3 m on / 5 m off, as the city builder's ``dashed_lane_dividers``), solid yellow road
+  quads: dashed lane dividers (3 m on / 5 m off), solid yellow road
   dividers, bright curbs along the road boundaries, zebra stripes inside every ped crossing.
 * ``render_camera`` paints, per image: a sky gradient; an "infinite" ground quad (so the horizon is exact); the
   ground layers in a fixed order, each polygon clipped against a near plane in camera coordinates
@@ -208,7 +208,7 @@ def dash_polylines(line: np.ndarray, on: float = 3.0, off: float = 5.0, start: f
                    end_margin: float = 1.0) -> list[np.ndarray]:
     """Cut a polyline into dashes: [start + k (on + off), + on] along its arc length, whole dashes only.
 
-    Matches ``city.dashed_lane_dividers`` for straight dividers. line: (n, 2); returns (m_i, 2) polylines.
+    line: (n, 2); returns (m_i, 2) polylines.
     """
     p = _dedupe(line, closed=False)
     if len(p) < 2:

@@ -336,17 +336,6 @@ def _approach_name(away: np.ndarray) -> str:
     return "N" if away[1] > 0 else "S"
 
 
-def _dashes(p0: np.ndarray, p1: np.ndarray, on: float = 3.0, off: float = 5.0) -> List[np.ndarray]:
-    """Split the segment p0->p1 into dash polylines (2, 2)."""
-    length = float(np.linalg.norm(p1 - p0))
-    d = (p1 - p0) / length
-    out, s = [], 1.0
-    while s + on <= length - 1.0:
-        out.append(np.stack([p0 + d * s, p0 + d * (s + on)]))
-        s += on + off
-    return out
-
-
 def _corner_fillets(inter: Intersection, lanes_ns: np.ndarray, lanes_ew: np.ndarray):
     """The four rounded curb corners of an intersection box: box corner squares minus a disk (shapely)."""
     from shapely.geometry import Point, box
@@ -415,11 +404,3 @@ def _build_layers(roads, intersections, xs, ys, lanes_ns, lanes_ew, keep_left) -
                 off = 0.5 * (_lane_offset(k, direction, keep_left) + _lane_offset(k + 1, direction, keep_left))
                 layers.lane_dividers.append(np.stack([a, b]) + off * road.left_normal)
     return layers
-
-
-def dashed_lane_dividers(layers: MapLayers) -> List[np.ndarray]:
-    """The painted dashes of every lane divider, (2, 2) polylines (for rendering)."""
-    out = []
-    for line in layers.lane_dividers:
-        out.extend(_dashes(line[0], line[-1]))
-    return out

@@ -24,8 +24,8 @@ from typing import Dict, List, Tuple
 from ddeval.data.synthetic import rig as rig_mod
 from ddeval.data.synthetic.city import LOCATIONS, build_city
 from ddeval.data.synthetic.map_expansion import city_to_map_json, semantic_prior_mask
-from ddeval.data.synthetic.scene import ANNOTATION_RANGE, SceneSpec, build_scene
-from ddeval.data.synthetic.tables import CATEGORIES, SceneTables, attribute_table, category_table, visibility_table
+from ddeval.data.synthetic.scene import SceneSpec, build_scene
+from ddeval.data.synthetic.tables import SceneTables, attribute_table, category_table, visibility_table
 from ddeval.errors import InputError, OutputExistsError
 
 log = logging.getLogger(__name__)
@@ -162,5 +162,3 @@ def _scene_job(job) -> "SceneTables":
 def _folder_size(path: str) -> int:
     return sum(os.path.getsize(os.path.join(d, f)) for d, _, files in os.walk(path) for f in files)
 
-
-__all__ = ["make_synthetic", "PRESETS", "MINI_SCENES", "CATEGORIES", "ANNOTATION_RANGE", "token"]

@@ -14,6 +14,7 @@ from typing import Dict, List, Tuple
 import cv2
 import numpy as np
 
+from ddeval.data.summary import driving_commands
 from ddeval.data.synthetic import canbus
 from ddeval.data.synthetic.camera import prepare_ground, render_camera
 from ddeval.data.synthetic.city import City
@@ -26,7 +27,6 @@ from ddeval.geometry import apply_transform, quat_from_yaw, transform_matrix
 
 SENSOR_RANGE = 80.0  # objects within this distance of the ego are seen by the sensors
 JPEG_QUALITY = 92
-_GROUND_CACHE: Dict[Tuple[str, int], object] = {}
 
 
 def _token(*key) -> str:
@@ -63,7 +63,7 @@ def record_scene(root: str, city: City, scene: Scene, index: int, image_size: Tu
             "token": calib_tokens[channel], "sensor_token": _token("sensor", channel),
             "translation": list(cal.translation), "rotation": list(cal.rotation),
             "camera_intrinsic": cal.intrinsic.tolist() if cal.intrinsic is not None else []})
-    ground = _ground(city)
+    ground = prepare_ground(city.layers)
     key_times = [0.5 * k + float(rng.normal(0, 0.002)) * (k > 0) for k in range(spec.n_keyframes)]
     sample_tokens = [_token("sample", spec.name, k) for k in range(spec.n_keyframes)]
     chains: Dict[str, List[dict]] = {c: [] for c in rig}
@@ -98,14 +98,6 @@ def record_scene(root: str, city: City, scene: Scene, index: int, image_size: Tu
     out.n_images = len(CAMERAS) * spec.n_keyframes
     _write_can_bus(root, scene, t0_us)
     return out
-
-
-def _ground(city: City):
-    key = (city.location, id(city))
-    if key not in _GROUND_CACHE:
-        _GROUND_CACHE.clear()
-        _GROUND_CACHE[key] = prepare_ground(city.layers)
-    return _GROUND_CACHE[key]
 
 
 def _sensor_pose(scene: Scene, cal: Calibration, t: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -246,19 +238,14 @@ def _link_annotations(out: SceneTables, annotations: Dict[int, List[dict]], scen
 
 
 def _commands(out: SceneTables, lidar: Calibration) -> List[str]:
-    """Driving command of every keyframe: x of the lidar origin 3 s (6 keyframes) ahead, in the current lidar frame."""
+    """Driving command of every keyframe, from the written LIDAR_TOP keyframe poses (the nuScenes rule)."""
     poses = {r["token"]: r for r in out.ego_pose}
-    key_lidar = [r for r in out.sample_data if r["is_key_frame"] and r["fileformat"] == "pcd"]
-    key_lidar.sort(key=lambda r: r["timestamp"])
+    key_lidar = sorted((r for r in out.sample_data if r["is_key_frame"] and r["fileformat"] == "pcd"),
+                       key=lambda r: r["timestamp"])
     lidar2ego = transform_matrix(lidar.translation, lidar.rotation)
-    world = [transform_matrix(poses[r["ego_pose_token"]]["translation"], poses[r["ego_pose_token"]]["rotation"])
-             @ lidar2ego for r in key_lidar]
-    names = []
-    for k, pose in enumerate(world):
-        last = world[min(k + 6, len(world) - 1)]
-        x = apply_transform(np.linalg.inv(pose), last[:3, 3])[0]
-        names.append("right" if x >= 2.0 else "left" if x <= -2.0 else "straight")
-    return names
+    return driving_commands([transform_matrix(poses[r["ego_pose_token"]]["translation"],
+                                              poses[r["ego_pose_token"]]["rotation"]) @ lidar2ego
+                             for r in key_lidar])
 
 
 def _write_can_bus(root: str, scene: Scene, t0_us: int) -> None:

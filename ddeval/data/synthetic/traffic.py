@@ -91,11 +91,6 @@ class Trajectories:
         return xy, self.yaw[:, i] + w * dyaw, self.speed[:, i] * (1 - w) + self.speed[:, i + 1] * w
 
 
-def phase_start(axis: str, turn_class: str) -> float:
-    """Seconds from the start of the cycle to the start of the green phase of (axis, turn class)."""
-    return float(sum(PHASE_LEN[:CYCLE.index((axis, turn_class))]))
-
-
 def signal_state(t: float, offset: float) -> Tuple[str, str]:
     """(axis, turn class) that has green at time t for an intersection whose cycle starts at -offset."""
     total = sum(PHASE_LEN)
