@@ -27,11 +27,15 @@ def test_every_package_folder_is_listed_in_setup_cfg():
 
 
 def test_ddeval_does_not_import_plugins():
+    import re
+
+    pattern = re.compile(r"^\s*(from|import)\s+(ddeval_plugins|plugins)\b", re.MULTILINE)
     for d, _, files in os.walk(os.path.join(ROOT, "ddeval")):
         for f in files:
             if f.endswith(".py"):
                 text = open(os.path.join(d, f)).read()
-                assert "ddeval_plugins" not in text and "import plugins" not in text, f
+                code = re.sub(r'"""[\s\S]*?"""', "", text)  # docstrings may show config examples
+                assert not pattern.search(code), f
 
 
 def test_help_lists_subcommands(capsys):

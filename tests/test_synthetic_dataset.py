@@ -118,14 +118,9 @@ def test_lidar_points_on_boxes_and_ground(tiny_nusc):
 
 def _scene_world(scene_name: str, seed: int = 0):
     """Rebuild the simulated world of one tiny scene (generation is deterministic)."""
-    from ddeval.data.synthetic.generate import TURN_PLANS
-    from ddeval.data.synthetic.scene import SceneSpec, build_scene
+    from ddeval.data.synthetic.generate import scene_world
 
-    scenes = PRESETS["tiny"].scenes
-    k = [s[0] for s in scenes].index(scene_name)
-    name, location, n = scenes[k]
-    city = build_city(location, seed)
-    return city, build_scene(city, SceneSpec(name, location, n, TURN_PLANS[k % len(TURN_PLANS)], seed * 1000 + k))
+    return scene_world("tiny", scene_name, seed)
 
 
 def test_projected_box_centres_land_on_their_painted_pixels(tiny_nusc):
@@ -256,15 +251,11 @@ def test_generation_is_deterministic(tmp_path, seed):
 
 def test_mini_command_mix_covers_every_command():
     """Each driving command covers at least 15% of the mini preset's keyframes (simulation only, no sensors)."""
-    from ddeval.data.synthetic.generate import TURN_PLANS
-    from ddeval.data.synthetic.scene import SceneSpec, build_scene
+    from ddeval.data.synthetic.generate import scene_world
 
     commands = []
-    cities = {}
-    for k, (name, location, n) in enumerate(PRESETS["mini"].scenes):
-        city = cities.setdefault(location, build_city(location, 0))
-        scene = build_scene(city, SceneSpec(name, location, n, TURN_PLANS[k % len(TURN_PLANS)], k))
-        commands += scene.keyframe_commands()
+    for name, _, _ in PRESETS["mini"].scenes:
+        commands += scene_world("mini", name, seed=0)[1].keyframe_commands()
     assert len(commands) == 404
     for name in ("right", "left", "straight"):
         assert commands.count(name) / len(commands) >= 0.15, name

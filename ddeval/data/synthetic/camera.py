@@ -215,7 +215,8 @@ def dash_polylines(line: np.ndarray, on: float = 3.0, off: float = 5.0, start: f
         return []
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
     length = s[-1]
-    n_dash = int(np.floor((length - end_margin - start - on) / (on + off))) + 1 if length - end_margin >= start + on else 0
+    fits = length - end_margin >= start + on
+    n_dash = int(np.floor((length - end_margin - start - on) / (on + off))) + 1 if fits else 0
     out = []
     for k in range(max(n_dash, 0)):
         a, b = start + k * (on + off), start + k * (on + off) + on

@@ -24,7 +24,7 @@ from typing import Dict, List, Tuple
 from ddeval.data.synthetic import rig as rig_mod
 from ddeval.data.synthetic.city import LOCATIONS, build_city
 from ddeval.data.synthetic.map_expansion import city_to_map_json, semantic_prior_mask
-from ddeval.data.synthetic.scene import SceneSpec, build_scene
+from ddeval.data.synthetic.scene import SceneSpec, drive_scene
 from ddeval.data.synthetic.tables import SceneTables, attribute_table, category_table, visibility_table
 from ddeval.errors import InputError, OutputExistsError
 
@@ -48,10 +48,11 @@ class Preset:
 
     scenes: Tuple[Tuple[str, str, int], ...]
     sweeps: int
+    min_turn_share: float = 0.0  # re-draw a scene until left and right each cover this share of its keyframes
 
 
 PRESETS: Dict[str, Preset] = {
-    "mini": Preset(MINI_SCENES, sweeps=1),
+    "mini": Preset(MINI_SCENES, sweeps=1, min_turn_share=0.16),
     # one mini_train and one mini_val scene, small enough for unit tests
     "tiny": Preset((("scene-0061", "singapore-onenorth", 10), ("scene-0103", "boston-seaport", 10)), sweeps=1),
 }
@@ -88,7 +89,8 @@ def make_synthetic(out: str, preset: "str | Preset" = "mini", seed: int = 0, ima
     from ddeval.data.summary import dataset_summary
 
     summary.update(dataset_summary(out, VERSION))  # counted again by the devkit, as a user would
-    summary.update(path=out, preset=preset if isinstance(preset, str) else "custom", seed=seed, seconds=round(time.time() - started, 1),
+    summary.update(path=out, preset=preset if isinstance(preset, str) else "custom", seed=seed,
+                   seconds=round(time.time() - started, 1),
                    size_mb=round(_folder_size(out) / 1e6, 1))
     with open(os.path.join(out, "synthetic_summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
@@ -96,11 +98,12 @@ def make_synthetic(out: str, preset: "str | Preset" = "mini", seed: int = 0, ima
 
 
 def _generate(root: str, preset: Preset, seed: int, image_size, workers: int, progress: bool) -> Dict:
-    for sub in ["samples/" + c for c in rig_mod.channels()] + ["sweeps/LIDAR_TOP", "maps/expansion", "can_bus", VERSION]:
+    folders = ["samples/" + c for c in rig_mod.channels()] + ["sweeps/LIDAR_TOP", "maps/expansion", "can_bus", VERSION]
+    for sub in folders:
         os.makedirs(os.path.join(root, sub), exist_ok=True)
     map_tokens = _write_maps(root, seed)
-    jobs = [(root, SceneSpec(name, location, n, TURN_PLANS[k % len(TURN_PLANS)], seed * 1000 + k), k,
-             image_size, preset.sweeps) for k, (name, location, n) in enumerate(preset.scenes)]
+    jobs = [(root, scene_spec(preset, k, seed), k, image_size, preset.sweeps, preset.min_turn_share)
+            for k in range(len(preset.scenes))]
     results = _run_jobs(jobs, workers, progress)
     tables = SceneTables.merge(results)
     tables.map = [{"token": map_tokens[loc], "log_tokens": [lg["token"] for lg in tables.log if lg["location"] == loc],
@@ -108,8 +111,8 @@ def _generate(root: str, preset: Preset, seed: int, image_size, workers: int, pr
     tables.category = category_table()
     tables.attribute = attribute_table()
     tables.visibility = visibility_table()
-    tables.sensor = [{"token": token("sensor", c), "channel": c, "modality": "lidar" if c == rig_mod.LIDAR else "camera"}
-                     for c in rig_mod.channels()]
+    tables.sensor = [{"token": token("sensor", c), "channel": c,
+                      "modality": "lidar" if c == rig_mod.LIDAR else "camera"} for c in rig_mod.channels()]
     tables.finalize_instances()
     tables.write(os.path.join(root, VERSION))
     commands = [c for r in results for c in r.commands]
@@ -150,13 +153,27 @@ def _run_jobs(jobs, workers: int, progress: bool) -> List["SceneTables"]:
     return results
 
 
+def scene_spec(preset: Preset, index: int, seed: int) -> SceneSpec:
+    """The spec of scene `index` of a preset: its name, location, length, manoeuvre plan and seed."""
+    name, location, n = preset.scenes[index]
+    return SceneSpec(name, location, n, TURN_PLANS[index % len(TURN_PLANS)], seed * 1000 + index)
+
+
+def scene_world(preset: "str | Preset", scene_name: str, seed: int = 0):
+    """(city, scene) exactly as `make_synthetic` simulated them, e.g. to re-render a camera in a test."""
+    preset = PRESETS[preset] if isinstance(preset, str) else preset
+    index = [s[0] for s in preset.scenes].index(scene_name)
+    spec = scene_spec(preset, index, seed)
+    city = build_city(spec.location, seed)
+    return city, drive_scene(city, spec, preset.min_turn_share)
+
+
 def _scene_job(job) -> "SceneTables":
     from ddeval.data.synthetic.sensors import record_scene
 
-    root, spec, index, image_size, sweeps = job
+    root, spec, index, image_size, sweeps, min_turn_share = job
     city = build_city(spec.location, spec.seed // 1000)
-    scene = build_scene(city, spec)
-    return record_scene(root, city, scene, index, image_size, sweeps)
+    return record_scene(root, city, drive_scene(city, spec, min_turn_share), index, image_size, sweeps)
 
 
 def _folder_size(path: str) -> int:

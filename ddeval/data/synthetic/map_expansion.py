@@ -96,7 +96,8 @@ def city_to_map_json(city: City) -> Dict:
             out["lane"].append(_lane_record(b, path))
         else:
             ring = LineString(path.points).buffer(LANE_WIDTH / 2, cap_style="flat")
-            out["lane_connector"].append({"token": path.token, "polygon_token": b.add_polygon(ring, ("lc", path.token))})
+            polygon = b.add_polygon(ring, ("lc", path.token))
+            out["lane_connector"].append({"token": path.token, "polygon_token": polygon})
     out["lane_divider"] = [{"token": b.token("lane_divider", k), "line_token": b.add_line(line, ("ld", k)),
                             "lane_divider_segments": [{"node_token": None, "segment_type": "DOUBLE_DASHED_WHITE"}]}
                            for k, line in enumerate(layers.lane_dividers)]
@@ -116,8 +117,9 @@ def city_to_map_json(city: City) -> Dict:
                                      b.add_polygon(stop, ("sl", key, approach)), "stop_line_type": "TRAFFIC_LIGHT",
                                      "ped_crossing_tokens": [pc], "traffic_light_tokens": [tl],
                                      "road_block_token": None})
-    out["walkway"] = [{"token": b.token("walkway", k), "polygon_token": b.add_polygon(
-        Polygon(ring, [block[::-1]]), ("ww", k))} for k, (ring, block) in enumerate(zip(layers.walkways, layers.blocks))]
+    out["walkway"] = [{"token": b.token("walkway", k),
+                       "polygon_token": b.add_polygon(Polygon(ring, [block[::-1]]), ("ww", k))}
+                      for k, (ring, block) in enumerate(zip(layers.walkways, layers.blocks))]
     out["carpark_area"] = []
     out["arcline_path_3"] = {p.token: [_arcline(p)] for p in city.paths.values()}
     out["connectivity"] = {p.token: {"incoming": list(p.incoming), "outgoing": list(p.outgoing)}

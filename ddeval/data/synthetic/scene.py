@@ -5,6 +5,7 @@ rear axle on the ground (z = 0) as in nuScenes, the ego box centre lies EGO_CENT
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Dict, List, Sequence, Tuple
 
@@ -87,6 +88,25 @@ class Scene:
         return driving_commands(poses)
 
 
+def drive_scene(city: City, spec: SceneSpec, min_share: float = 0.0, attempts: int = 8) -> Scene:
+    """The scene of `spec`, re-drawn (deterministically) until its ego turns both left and right often enough.
+
+    Traffic and lights can keep the ego from driving its whole manoeuvre plan; to keep the mini preset's command
+    mix balanced, a scene is accepted when 'left' and 'right' each cover at least `min_share` of its keyframes.
+    The attempt seeds are derived from spec.seed; after `attempts` the most balanced draw is kept.
+    """
+    best, best_share = None, -1.0
+    for attempt in range(attempts):
+        scene = build_scene(city, dataclasses.replace(spec, seed=spec.seed + 100_003 * attempt))
+        commands = scene.keyframe_commands()
+        share = min(commands.count("left"), commands.count("right")) / len(commands)
+        if share > best_share:
+            best, best_share = scene, share
+        if share >= min_share:  # min_share 0: the first draw
+            break
+    return best
+
+
 def build_scene(city: City, spec: SceneSpec) -> Scene:
     """Place the ego and the traffic, then simulate them over the scene."""
     rng = np.random.default_rng(spec.seed)
@@ -160,9 +180,11 @@ def _add_vehicles(city: City, agents: List[Agent], rng: np.random.Generator, dur
         if np.min(np.linalg.norm(ego_ahead - pos, axis=1)) < 2.5:
             continue
         category = categories[int(rng.integers(len(categories)))]
-        v0 = float(rng.uniform(7.0, 12.0)) if "bus" not in category and "truck" not in category else float(rng.uniform(6, 9))
+        heavy = "bus" in category or "truck" in category or "trailer" in category
+        v0 = float(rng.uniform(6.0, 9.0)) if heavy else float(rng.uniform(7.0, 12.0))
         seq = random_lane_walk(city, lane.token, v0 * (duration + WARMUP) + 100.0 + s0, rng)
-        agents.append(Agent(-1, category, _size(category, rng), "vehicle", lane_sequence_route(city, seq), s0=s0, v0=v0))
+        route = lane_sequence_route(city, seq)
+        agents.append(Agent(-1, category, _size(category, rng), "vehicle", route, s0=s0, v0=v0))
         placed.append(pos)
 
 

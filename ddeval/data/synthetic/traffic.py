@@ -193,7 +193,7 @@ def random_lane_walk(city: City, start: str, length: float, rng: np.random.Gener
     `turns` asks for these manoeuvres at the next intersections (in order) when the lane allows them;
     dead ends are avoided by a short look-ahead.
     """
-    seq, total, wanted = [start], float(np.linalg.norm(np.diff(city.paths[start].points, axis=0), axis=1).sum()), list(turns)
+    seq, total, wanted = [start], _polyline_length(city.paths[start].points), list(turns)
     current = start
     while total < length:
         options = [o for o in city.paths[current].outgoing if _has_future(city, city.paths[o].outgoing[0], 2)]
@@ -207,7 +207,7 @@ def random_lane_walk(city: City, start: str, length: float, rng: np.random.Gener
         conn = options[int(rng.integers(len(options)))]
         lane = city.paths[conn].outgoing[0]
         seq += [conn, lane]
-        total += sum(float(np.linalg.norm(np.diff(city.paths[t].points, axis=0), axis=1).sum()) for t in (conn, lane))
+        total += _polyline_length(city.paths[conn].points) + _polyline_length(city.paths[lane].points)
         current = lane
     return seq
 
@@ -345,7 +345,9 @@ def _speed_cap(route: Route, s: float, v0: float) -> float:
     return float(min(v0, np.interp(s, route.s, route.speed_limit), reachable.min()))
 
 
-def _nearest_obstacle(i, agent, s_i, v_i, pos, head, v, width, length, kinds, t, signals: Signals) -> Tuple[float, float]:
+def _nearest_obstacle(i: int, agent: Agent, s_i: float, v_i: float, pos: np.ndarray, head: np.ndarray,
+                      v: np.ndarray, width: np.ndarray, length: np.ndarray, kinds: np.ndarray, t: float,
+                      signals: Signals) -> Tuple[float, float]:
     """Gap (m, bumper to bumper) and speed of the nearest obstacle in agent i's path corridor, or a red stop line."""
     ahead = agent.route.position(s_i + LOOKAHEAD)  # (L, 2)
     d = np.linalg.norm(ahead[:, None, :] - pos[None, :, :], axis=-1)  # (L, A)

@@ -1,0 +1,196 @@
+"""Comparison tables: several runs and published rows in one table, one column group per protocol.
+
+Every column group is a (quantity, protocol) pair -- ``L2 [sparsedrive]``, ``Col [stp3]``... -- so numbers of
+different protocols can never share a column. A run's protocol is identified by its card
+(``PlanningResult.to_dict()["protocol"]``); a card whose content differs from ddeval's registry card of the same name
+(or from another run's card of that name) is a different protocol under a reused name, and :func:`compare` refuses
+it. Published rows carry protocol names (``ddeval.eval.published``); L2 and collision may come from different
+protocols in one row (SparseDrive's pre-release collision code).
+
+Units: L2 in m; collision rates in % (ddeval results carry fractions and are multiplied by 100 here).
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
+
+from ddeval.errors import InputError
+from ddeval.eval.published import PUBLISHED_ONLY_PROTOCOLS, PUBLISHED_PLANNING, PublishedRow, known_protocol
+from ddeval.metrics.protocols import PROTOCOLS
+
+__all__ = ["compare", "table_rows", "FORMATS"]
+
+FORMATS = ("markdown", "latex", "csv")
+STEPS = ("1s", "2s", "3s", "avg")
+QUANTITIES = ("L2", "Col")
+UNITS = {"L2": "m", "Col": "%"}
+
+
+@dataclass
+class _Row:
+    name: str
+    kind: str  # "published" or "run"
+    source: str
+    values: Dict[Tuple[str, str], Tuple[float, ...]]  # (quantity, protocol) -> 4 values
+    note: str = ""
+
+
+def _card_json(card: Mapping[str, Any]) -> str:
+    """Canonical text of a card (NaN-safe equality)."""
+    return json.dumps(dict(card), sort_keys=True, default=str)
+
+
+def _result_items(results: Sequence[Any]) -> List[Tuple[str, Mapping[str, Any]]]:
+    """Normalise runs to (name, metrics dict) pairs."""
+    out = []
+    for i, item in enumerate(results):
+        name: Optional[str] = None
+        if isinstance(item, tuple) and len(item) == 2:
+            name, item = item
+        if hasattr(item, "to_dict"):
+            item = item.to_dict()
+        if not isinstance(item, Mapping) or "protocol" not in item or "table" not in item:
+            raise InputError(f"compare: results[{i}]", "a metrics dict with 'protocol' (card) and 'table' "
+                             "(PlanningResult.to_dict()), optionally with 'name'", type(item).__name__)
+        out.append((str(name or item.get("name") or f"run {i + 1}"), item))
+    return out
+
+
+def _check_card(name: str, card: Mapping[str, Any], seen: Dict[str, str]) -> str:
+    """The protocol key of a run's card; refuses a reused name with different content."""
+    proto = card.get("name")
+    if not isinstance(proto, str):
+        raise InputError(f"compare: {name}.protocol.name", "a protocol name", repr(proto))
+    text = _card_json(card)
+    reference = _card_json(PROTOCOLS[proto].to_dict()) if proto in PROTOCOLS else seen.get(proto)
+    if reference is not None and reference != text:
+        mine, ref = json.loads(text), json.loads(reference)
+        diff = sorted(k for k in set(mine) | set(ref) if json.dumps(mine.get(k)) != json.dumps(ref.get(k)))
+        raise InputError(f"compare: {name}.protocol {proto!r}",
+                         "the same card as every other number in that column",
+                         f"a card differing in {diff}",
+                         "numbers of different protocols cannot share a column; give the modified card its own name")
+    seen.setdefault(proto, text)
+    return proto
+
+
+def table_rows(results: Sequence[Any] = (), published: Union[None, str, Sequence[Any]] = None) -> List[_Row]:
+    """The rows of a comparison: published rows first (in the given order), then one row per run name."""
+    rows: List[_Row] = []
+    if published == "all":
+        published = PUBLISHED_PLANNING
+    for r in published or ():
+        if not isinstance(r, PublishedRow):
+            raise InputError("compare: published", "PublishedRow objects or 'all'", type(r).__name__)
+        for proto in (r.l2_protocol, r.col_protocol):
+            if not known_protocol(proto):
+                raise InputError(f"compare: published row {r.method!r}", "a known protocol name", repr(proto))
+        rows.append(_Row(r.method, "published", r.source, {("L2", r.l2_protocol): r.l2, ("Col", r.col_protocol): r.col},
+                         "" if r.verified else "protocol reported, not verified"))
+    seen: Dict[str, str] = {}
+    runs: Dict[str, _Row] = {}
+    for name, res in _result_items(results):
+        card = res["protocol"]
+        proto = _check_card(name, card, seen)
+        table = res["table"]
+        col_key = card.get("reported_col_key", "obj_box_col")
+        row = runs.setdefault(name, _Row(name, "run", "this run", {}))
+        for qty, key, scale in (("L2", "L2", 1.0), ("Col", col_key, 100.0)):
+            if key not in table:
+                continue
+            if (qty, proto) in row.values:
+                raise InputError(f"compare: run {name!r}", f"one result per protocol, {proto!r} given twice", "2")
+            vals = tuple(float(v) * scale for v in table[key])
+            if len(vals) != 4:
+                raise InputError(f"compare: {name}.table.{key}", "[1 s, 2 s, 3 s, avg]", f"{len(vals)} values")
+            row.values[(qty, proto)] = vals
+    return rows + list(runs.values())
+
+
+def _groups(rows: Sequence[_Row]) -> List[Tuple[str, str]]:
+    """Column groups present, ordered by protocol (registry order, published-only, custom) then L2 before Col."""
+    present = {k for r in rows for k in r.values}
+    order = list(PROTOCOLS) + list(PUBLISHED_ONLY_PROTOCOLS)
+    protos = sorted({p for _, p in present}, key=lambda p: (order.index(p) if p in order else len(order), p))
+    return [(q, p) for p in protos for q in QUANTITIES if (q, p) in present]
+
+
+def _fmt(v: Optional[float], digits: int) -> str:
+    return "" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
+
+
+def _protocol_notes(groups: Sequence[Tuple[str, str]]) -> List[str]:
+    notes = []
+    for p in dict.fromkeys(p for _, p in groups):
+        if p in PROTOCOLS:
+            card = PROTOCOLS[p]
+            notes.append(f"{p} v{card.version}: {card.reference}")
+        elif p in PUBLISHED_ONLY_PROTOCOLS:
+            notes.append(f"{p}: {PUBLISHED_ONLY_PROTOCOLS[p]}")
+        else:
+            notes.append(f"{p}: custom card (see the run's metrics file)")
+    return notes
+
+
+def _latex_escape(text: str) -> str:
+    text = text.replace("\\", "\x00")
+    for a, b in (("&", r"\&"), ("%", r"\%"), ("_", r"\_"), ("#", r"\#"), ("$", r"\$"), ("{", r"\{"), ("}", r"\}")):
+        text = text.replace(a, b)
+    return text.replace("\x00", r"\textbackslash{}")
+
+
+def compare(results: Sequence[Any] = (), published: Union[None, str, Sequence[Any]] = None, fmt: str = "markdown",
+            digits: int = 2) -> str:
+    """A comparison table of runs and published rows.
+
+    Args:
+        results: metrics dicts with their protocol card (``PlanningResult.to_dict()``, optionally with ``"name"``),
+            ``(name, dict)`` pairs, or ``(name, PlanningResult)`` pairs. One run may appear under several protocols.
+        published: ``"all"``, a sequence of :class:`~ddeval.eval.published.PublishedRow` (see ``published_rows``),
+            or None.
+        fmt: ``"markdown"``, ``"latex"`` or ``"csv"``.
+        digits: decimals shown.
+
+    Returns:
+        The table as text; Markdown and LaTeX end with the protocol of every column group and the row sources.
+
+    Raises:
+        InputError: an unknown format, a malformed result, or a card that reuses a protocol name with different
+            settings (its numbers would share a column with another protocol's).
+    """
+    if fmt not in FORMATS:
+        raise InputError("compare: fmt", f"one of {FORMATS}", repr(fmt))
+    rows = table_rows(results, published)
+    groups = _groups(rows)
+    cells = [[_fmt(v, digits) for g in groups for v in (r.values.get(g) or (None,) * 4)] for r in rows]
+    if fmt == "csv":
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(["method", "kind", "source"] + [f"{q}_{s}[{p}]" for q, p in groups for s in STEPS])
+        for r, c in zip(rows, cells):
+            w.writerow([r.name, r.kind, r.source] + c)
+        return buf.getvalue()
+    sources = list(dict.fromkeys(r.source for r in rows if r.kind == "published"))
+    labels = [r.name + (f" [{sources.index(r.source) + 1}]" if r.kind == "published" else "")
+              + (" (unverified protocol)" if r.note else "") for r in rows]
+    notes = _protocol_notes(groups)
+    if fmt == "markdown":
+        head = ["method"] + [f"{q} {s} ({UNITS[q]}) [{p}]" for q, p in groups for s in STEPS]
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        lines += ["| " + " | ".join([lab] + [c or "–" for c in cs]) + " |" for lab, cs in zip(labels, cells)]
+        lines += ["", "Column groups are protocols:"] + [f"- {n}" for n in notes]
+        lines += ["", "Sources:"] + [f"[{i + 1}] {s}" for i, s in enumerate(sources)] if sources else []
+        return "\n".join(lines) + "\n"
+    spec = "l" + "".join("|cccc" for _ in groups)
+    top = " & ".join([""] + [rf"\multicolumn{{4}}{{c}}{{{q} ({_latex_escape(UNITS[q])}), "
+                             rf"\texttt{{{_latex_escape(p)}}}}}" for q, p in groups])
+    sub = " & ".join(["Method"] + list(STEPS) * len(groups))
+    body = [" & ".join([_latex_escape(lab)] + [c or "--" for c in cs]) + r" \\" for lab, cs in zip(labels, cells)]
+    lines = [rf"\begin{{tabular}}{{{spec}}}", r"\hline", top + r" \\", sub + r" \\", r"\hline", *body, r"\hline",
+             r"\end{tabular}", "", "% Column groups are protocols:"]
+    lines += [f"% {n}" for n in notes] + [f"% [{i + 1}] {s}" for i, s in enumerate(sources)]
+    return "\n".join(lines) + "\n"
