@@ -1,10 +1,12 @@
 """`ddeval demo` / `make demo`: the main job on the synthetic dataset (for now: generate, summarise, preview)."""
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import os
 
+from ddeval.argtypes import integer, positive_int
 from ddeval.data.summary import dataset_summary, format_summary
 
 log = logging.getLogger(__name__)
@@ -36,3 +38,16 @@ def run_demo(data: str, preset: str, out: str, seed: int, workers: int, progress
         json.dump(summary, f, indent=2)
     print(f"preview           {cams}\n                  {bev}")
     return 0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `ddeval demo`."""
+    p.add_argument("--data", default="data/synthetic-mini", help="dataset folder; generated there if absent")
+    p.add_argument("--preset", choices=["mini", "tiny"], default="mini", help="preset used when generating")
+    p.add_argument("--out", default="work/demo", help="folder for the demo's pictures and reports")
+    p.add_argument("--seed", type=integer, default=0, help="world seed when generating")
+    p.add_argument("--workers", type=positive_int, default=2, help="processes when generating")
+
+
+def run(args: argparse.Namespace) -> int:
+    return run_demo(args.data, args.preset, args.out, args.seed, args.workers, progress=not args.quiet)

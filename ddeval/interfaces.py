@@ -36,8 +36,10 @@ class InputSpec:
     gt_future: bool = False  # only oracles; their numbers are floors, not results
 
     def to_dict(self) -> Dict[str, object]:
+        """The predictions file's `meta.inputs` (docs/predictions.md); the command is the one derived from the GT
+        future (x at +3 s beyond +-2 m), as in SparseDrive / DiffusionDrive."""
         out: Dict[str, object] = {k: getattr(self, k) for k in self.__dataclass_fields__}
-        out["command_source"] = "derived from the GT future (x at +3 s beyond +-2 m)" if self.command else None
+        out["command_source"] = "gt_future" if self.command else "none"
         return out
 
 

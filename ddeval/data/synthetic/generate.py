@@ -10,6 +10,7 @@ Everything is written under a temporary folder and renamed at the end, so a fail
 """
 from __future__ import annotations
 
+import argparse
 import hashlib
 import json
 import logging
@@ -26,6 +27,7 @@ from ddeval.data.synthetic.city import LOCATIONS, build_city
 from ddeval.data.synthetic.map_expansion import city_to_map_json, semantic_prior_mask
 from ddeval.data.synthetic.scene import SceneSpec, drive_scene
 from ddeval.data.synthetic.tables import SceneTables, attribute_table, category_table, visibility_table
+from ddeval.argtypes import integer, positive_int
 from ddeval.errors import InputError, OutputExistsError
 
 log = logging.getLogger(__name__)
@@ -179,3 +181,23 @@ def _scene_job(job) -> "SceneTables":
 def _folder_size(path: str) -> int:
     return sum(os.path.getsize(os.path.join(d, f)) for d, _, files in os.walk(path) for f in files)
 
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `ddeval make-synthetic`."""
+    p.add_argument("--out", required=True, help="folder to write the dataset to (a nuScenes dataroot)")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="mini",
+                   help="mini: the 10 v1.0-mini scenes, ~40 keyframes each; tiny: 2 short scenes for tests")
+    p.add_argument("--seed", type=integer, default=0, help="world seed; the same seed gives the same files")
+    p.add_argument("--image-size", nargs=2, type=positive_int, metavar=("W", "H"), default=[1600, 900],
+                   help="camera image size in pixels (intrinsics are scaled to it)")
+    p.add_argument("--workers", type=positive_int, default=2, help="processes, one scene each")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ddeval.data.summary import format_summary
+
+    summary = make_synthetic(args.out, args.preset, args.seed, tuple(args.image_size), args.overwrite,
+                             args.workers, progress=not args.quiet)
+    print(format_summary(summary))
+    return 0

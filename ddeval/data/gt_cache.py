@@ -1,0 +1,314 @@
+"""The GT cache: per-sample ground truth for scoring, in a safe, versioned format (npz + JSON, never pickle).
+
+Layout (written by ``ddeval create-data``)::
+
+    DIR/gt_cache/index.json     {"format": "ddeval-gt-cache", "format_version": 1, "frame": ..., "splits":
+                                 {"train": {"file": "train.npz", "samples": 323, "sha256": ...}, "val": {...}}, ...}
+    DIR/gt_cache/<split>.npz    flat arrays (below); loads with ``np.load(allow_pickle=False)``
+
+Everything is in the sample's own (current keyframe) LIDAR_TOP frame: x right, y forward, z up, metres; yaw in
+radians (raw nuScenes yaw, as ``gt_boxes``); boxes [x, y, z, l, w, h, yaw] with the geometric centre. Samples are
+sorted by timestamp (as SparseDrive's dataset sorts its infos). Variable-length parts are stored CSR-style: a flat
+array plus offsets, so the file is a handful of arrays whatever the number of samples.
+
+npz arrays (N samples, S = 6 ego steps, T = 12 agent steps):
+
+=======================  ==================  =========================================================================
+key                      dtype, shape        meaning
+=======================  ==================  =========================================================================
+format_version           int64 ()            :data:`FORMAT_VERSION`
+token                    str (N,)            sample token
+scene_token, scene_name  str (N,)
+timestamp                int64 (N,)          µs
+ego_fut                  float64 (N, S, 2)   absolute lidar-origin waypoints at +0.5 s .. +3 s (past the scene end the
+                                             last one is repeated)
+ego_fut_mask             bool (N, S)         waypoint exists
+command                  int64 (N,)          0 right, 1 left, 2 straight (derived from the GT future, spec §1.7)
+fut_boxes                float64 (B, 7)      boxes of the next keyframes with >= 1 lidar point (any class, no range
+                                             filter), moved into this sample's lidar frame
+fut_box_names            str (B,)            their (mapped) class names
+fut_box_offsets          int64 (N * S + 1,)  boxes of sample i at step t (0 = +0.5 s) are rows
+                                             ``fut_box_offsets[i*S+t] : fut_box_offsets[i*S+t+1]``
+fut_steps                int64 (N,)          number of future steps with boxes (= ego_fut_mask.sum, within the scene)
+agent_boxes              float64 (A, 7)      current boxes (all annotations, ``gt_boxes``)
+agent_names              str (A,)            mapped names (unmapped categories keep their raw name)
+agent_num_lidar_pts      int64 (A,)
+agent_fut                float64 (A, T, 2)   absolute future centres (PredictHelper route, spec §1.5); steps past the
+                                             last valid one repeat it
+agent_fut_mask           bool (A, T)
+agent_offsets            int64 (N + 1,)      agents of sample i are rows ``agent_offsets[i] : agent_offsets[i+1]``
+<kind>_points            float64 (P, 2)      kind in {boundary, divider}: polyline vertices (map_annos labels 2 / 1)
+<kind>_point_offsets     int64 (L + 1,)      polyline j = points[point_offsets[j] : point_offsets[j+1]]
+<kind>_line_offsets      int64 (N + 1,)      polylines of sample i = lines line_offsets[i] : line_offsets[i+1]
+=======================  ==================  =========================================================================
+
+Read with :func:`load_gt_cache`, which checks the format name and version (and the file's SHA-256 against the
+index) and returns a :class:`GTCache`; ``cache[i]`` or ``cache[token]`` gives a :class:`GTSample`.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Sequence, Union
+
+import numpy as np
+
+from ddeval.errors import InputError
+
+FORMAT = "ddeval-gt-cache"
+#: Bump when the arrays or their meaning change; readers refuse other versions.
+FORMAT_VERSION = 1
+EGO_STEPS = 6
+AGENT_STEPS = 12
+MAP_KINDS = ("boundary", "divider")
+FRAME = ("current keyframe LIDAR_TOP frame: x right, y forward, z up, metres; yaw radians; boxes [x, y, z, l, w, "
+         "h, yaw] geometric centre")
+INDEX_NAME = "index.json"
+_FIX = "re-create it with `ddeval create-data --overwrite`"
+
+
+@dataclass(frozen=True)
+class GTSample:
+    """Ground truth of one sample (views into the cache arrays; lidar frame, metres, radians).
+
+    Attributes:
+        token, scene_token, scene_name: identity; timestamp: µs.
+        ego_fut: (6, 2) absolute waypoints; ego_fut_mask: (6,) bool; command: 0 right, 1 left, 2 straight.
+        fut_boxes: list over steps t = 0.. (+0.5 s ..) of (M_t, 7) boxes; fut_box_names: matching name arrays.
+        agent_boxes (A, 7), agent_names (A,), agent_num_lidar_pts (A,), agent_fut (A, 12, 2), agent_fut_mask (A, 12).
+        boundaries, dividers: lists of (n, 2) polylines.
+    """
+
+    token: str
+    scene_token: str
+    scene_name: str
+    timestamp: int
+    ego_fut: np.ndarray
+    ego_fut_mask: np.ndarray
+    command: int
+    fut_boxes: List[np.ndarray]
+    fut_box_names: List[np.ndarray]
+    agent_boxes: np.ndarray
+    agent_names: np.ndarray
+    agent_num_lidar_pts: np.ndarray
+    agent_fut: np.ndarray
+    agent_fut_mask: np.ndarray
+    boundaries: List[np.ndarray]
+    dividers: List[np.ndarray]
+
+
+class GTCache:
+    """A loaded GT cache split: the npz arrays (``arrays``), the index metadata (``meta``) and per-sample access.
+
+    ``len(cache)``, ``cache.tokens`` (timestamp order), ``cache.index_of(token)``, ``cache[i]`` / ``cache[token]``.
+    Whole-split arrays for vectorised scoring: ``cache.arrays['ego_fut']`` (N, 6, 2), ``['ego_fut_mask']``, etc.
+    """
+
+    def __init__(self, arrays: Dict[str, np.ndarray], meta: Dict[str, Any], split: str):
+        self.arrays = arrays
+        self.meta = meta
+        self.split = split
+        self.tokens: List[str] = arrays["token"].tolist()
+        self._index = {t: i for i, t in enumerate(self.tokens)}
+
+    def __len__(self) -> int:
+        return len(self.tokens)
+
+    def index_of(self, token: str) -> int:
+        """Position of a sample token; InputError if absent."""
+        if token not in self._index:
+            raise InputError(f"GT cache split {self.split!r}", "a sample token of this split",
+                             f"unknown token {token!r}", "check that predictions and cache come from the same split")
+        return self._index[token]
+
+    def __getitem__(self, key: Union[int, str]) -> GTSample:
+        i = self.index_of(key) if isinstance(key, str) else int(key)
+        a = self.arrays
+        off = a["fut_box_offsets"]
+        steps = int(a["fut_steps"][i])
+        fut = [(int(off[i * EGO_STEPS + t]), int(off[i * EGO_STEPS + t + 1])) for t in range(steps)]
+        lo, hi = int(a["agent_offsets"][i]), int(a["agent_offsets"][i + 1])
+        return GTSample(
+            token=self.tokens[i], scene_token=str(a["scene_token"][i]), scene_name=str(a["scene_name"][i]),
+            timestamp=int(a["timestamp"][i]), ego_fut=a["ego_fut"][i], ego_fut_mask=a["ego_fut_mask"][i],
+            command=int(a["command"][i]),
+            fut_boxes=[a["fut_boxes"][s:e] for s, e in fut], fut_box_names=[a["fut_box_names"][s:e] for s, e in fut],
+            agent_boxes=a["agent_boxes"][lo:hi], agent_names=a["agent_names"][lo:hi],
+            agent_num_lidar_pts=a["agent_num_lidar_pts"][lo:hi], agent_fut=a["agent_fut"][lo:hi],
+            agent_fut_mask=a["agent_fut_mask"][lo:hi],
+            boundaries=_lines(a, "boundary", i), dividers=_lines(a, "divider", i),
+        )
+
+
+# ------------------------------------------------------------------------------------------------------- writing
+def pack_records(records: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
+    """Per-sample GT records (from :func:`ddeval.data.infos.build_scene`, sorted by timestamp) -> npz arrays."""
+    n = len(records)
+    out: Dict[str, np.ndarray] = {"format_version": np.array(FORMAT_VERSION, dtype=np.int64)}
+    for key in ("token", "scene_token", "scene_name"):
+        out[key] = _str_array([r[key] for r in records])
+    out["timestamp"] = np.array([r["timestamp"] for r in records], dtype=np.int64).reshape(n)
+    out["ego_fut"] = _stack([r["ego_fut"] for r in records], (EGO_STEPS, 2), np.float64)
+    out["ego_fut_mask"] = _stack([r["ego_fut_mask"] for r in records], (EGO_STEPS,), bool)
+    out["command"] = np.array([r["command"] for r in records], dtype=np.int64).reshape(n)
+
+    step_boxes: List[np.ndarray] = []
+    step_names: List[np.ndarray] = []
+    counts = np.zeros((n, EGO_STEPS), dtype=np.int64)
+    for i, r in enumerate(records):
+        for t, (b, nm) in enumerate(zip(r["fut_boxes"], r["fut_box_names"])):
+            step_boxes.append(np.asarray(b, dtype=np.float64).reshape(-1, 7))
+            step_names.append(np.asarray(nm))
+            counts[i, t] = len(step_boxes[-1])
+    out["fut_boxes"] = _concat(step_boxes, (7,), np.float64)
+    out["fut_box_names"] = _str_array([s for nm in step_names for s in nm.tolist()])
+    out["fut_box_offsets"] = _offsets(counts.reshape(-1))
+    out["fut_steps"] = np.array([len(r["fut_boxes"]) for r in records], dtype=np.int64).reshape(n)
+
+    out["agent_boxes"] = _concat([np.asarray(r["agent_boxes"]).reshape(-1, 7) for r in records], (7,), np.float64)
+    out["agent_names"] = _str_array([s for r in records for s in np.asarray(r["agent_names"]).tolist()])
+    out["agent_num_lidar_pts"] = _concat([np.asarray(r["agent_num_lidar_pts"]).reshape(-1) for r in records], (),
+                                         np.int64)
+    out["agent_fut"] = _concat([np.asarray(r["agent_fut"]).reshape(-1, AGENT_STEPS, 2) for r in records],
+                               (AGENT_STEPS, 2), np.float64)
+    out["agent_fut_mask"] = _concat([np.asarray(r["agent_fut_mask"]).reshape(-1, AGENT_STEPS) for r in records],
+                                    (AGENT_STEPS,), bool)
+    out["agent_offsets"] = _offsets([len(np.asarray(r["agent_boxes"]).reshape(-1, 7)) for r in records])
+
+    for kind, key in (("boundary", "boundaries"), ("divider", "dividers")):
+        lines = [np.asarray(line, dtype=np.float64).reshape(-1, 2) for r in records for line in r[key]]
+        out[f"{kind}_points"] = _concat(lines, (2,), np.float64)
+        out[f"{kind}_point_offsets"] = _offsets([len(line) for line in lines])
+        out[f"{kind}_line_offsets"] = _offsets([len(r[key]) for r in records])
+    return out
+
+
+def write_npz(path: Union[str, Path], arrays: Mapping[str, np.ndarray]) -> str:
+    """Write arrays as a compressed npz at ``path`` via a temporary file and rename; returns its SHA-256."""
+    path = Path(path)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    data = buf.getvalue()
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return hashlib.sha256(data).hexdigest()
+
+
+def index_json(splits: Mapping[str, Mapping[str, Any]], source: Mapping[str, Any]) -> Dict[str, Any]:
+    """The index document: format, version, frame, per split {file, samples, sha256}, and the source dataset."""
+    return {"format": FORMAT, "format_version": FORMAT_VERSION, "frame": FRAME, "ego_steps": EGO_STEPS,
+            "agent_steps": AGENT_STEPS, "dt_s": 0.5, "commands": ["right", "left", "straight"],
+            "splits": {k: dict(v) for k, v in splits.items()}, "source": dict(source)}
+
+
+# ------------------------------------------------------------------------------------------------------- reading
+def load_gt_cache(path_or_dir: Union[str, Path], split: str = "val", verify: bool = True) -> GTCache:
+    """Load one split of a GT cache.
+
+    Args:
+        path_or_dir: the ``create-data`` output folder, its ``gt_cache`` folder, ``gt_cache/index.json``, or a
+            ``<split>.npz`` file directly (then only the npz's own format_version is checked).
+        split: "val" or "train" (ignored when an npz file is given).
+        verify: check the npz's SHA-256 against the index.
+
+    Returns:
+        A :class:`GTCache`. Raises :class:`InputError` naming the file when it is missing, of another format or
+        version, or damaged.
+    """
+    path = Path(path_or_dir)
+    if path.is_file() and path.suffix == ".npz":
+        arrays = _read_npz(path)
+        return GTCache(arrays, {"format": FORMAT, "format_version": FORMAT_VERSION, "file": str(path)},
+                       path.stem)
+    index_path = path if path.is_file() else (path / INDEX_NAME if (path / INDEX_NAME).is_file()
+                                              else path / "gt_cache" / INDEX_NAME)
+    if not index_path.is_file():
+        raise InputError("GT cache", f"a folder with gt_cache/{INDEX_NAME} (written by `ddeval create-data`)",
+                         f"nothing at {path}" if not path.exists() else f"no {INDEX_NAME} under {path}",
+                         "run `ddeval create-data --dataroot D --version V --out DIR` and pass DIR")
+    try:
+        meta = json.loads(index_path.read_text())
+    except (ValueError, OSError) as exc:
+        raise InputError(f"GT cache index {index_path}", "valid JSON", f"{type(exc).__name__}: {exc}", _FIX) from None
+    _check_version(meta, index_path)
+    splits = meta.get("splits", {})
+    if split not in splits:
+        raise InputError(f"GT cache {index_path}", f"a split {split!r}", f"splits {sorted(splits)}",
+                         "pass one of those as split")
+    npz_path = index_path.parent / splits[split]["file"]
+    if not npz_path.is_file():
+        raise InputError(f"GT cache split {split!r}", "its npz file", f"no file at {npz_path}", _FIX)
+    if verify and splits[split].get("sha256"):
+        digest = hashlib.sha256(npz_path.read_bytes()).hexdigest()
+        if digest != splits[split]["sha256"]:
+            raise InputError(f"GT cache file {npz_path}", f"SHA-256 {splits[split]['sha256'][:12]}… (from the index)",
+                             f"{digest[:12]}… (the file changed or is damaged)", _FIX)
+    arrays = _read_npz(npz_path)
+    if len(arrays["token"]) != splits[split].get("samples", len(arrays["token"])):
+        raise InputError(f"GT cache file {npz_path}", f"{splits[split]['samples']} samples (index)",
+                         f"{len(arrays['token'])}", _FIX)
+    return GTCache(arrays, meta, split)
+
+
+REQUIRED_KEYS = ("format_version", "token", "scene_token", "scene_name", "timestamp", "ego_fut", "ego_fut_mask",
+                 "command", "fut_boxes", "fut_box_names", "fut_box_offsets", "fut_steps", "agent_boxes",
+                 "agent_names", "agent_num_lidar_pts", "agent_fut", "agent_fut_mask", "agent_offsets") + tuple(
+    f"{k}_{s}" for k in MAP_KINDS for s in ("points", "point_offsets", "line_offsets"))
+
+
+def _read_npz(path: Path) -> Dict[str, np.ndarray]:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception as exc:
+        raise InputError(f"GT cache file {path}", "an npz written by `ddeval create-data`",
+                         f"unreadable ({type(exc).__name__}: {exc})", _FIX) from None
+    missing = [k for k in REQUIRED_KEYS if k not in arrays]
+    if missing:
+        raise InputError(f"GT cache file {path}", f"arrays {list(REQUIRED_KEYS)}", f"missing {missing}", _FIX)
+    _check_version({"format": FORMAT, "format_version": int(arrays["format_version"])}, path)
+    return arrays
+
+
+def _check_version(meta: Mapping[str, Any], where: Path) -> None:
+    if meta.get("format") != FORMAT:
+        raise InputError(f"GT cache {where}", f"format {FORMAT!r}", f"{meta.get('format')!r}", _FIX)
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise InputError(f"GT cache {where}", f"format_version {FORMAT_VERSION}",
+                         f"{meta.get('format_version')!r}",
+                         "re-create it with this ddeval (`ddeval create-data --overwrite`) or use the ddeval "
+                         "version that wrote it")
+
+
+def _lines(a: Mapping[str, np.ndarray], kind: str, i: int) -> List[np.ndarray]:
+    lo, hi = int(a[f"{kind}_line_offsets"][i]), int(a[f"{kind}_line_offsets"][i + 1])
+    po = a[f"{kind}_point_offsets"]
+    pts = a[f"{kind}_points"]
+    return [pts[po[j]:po[j + 1]] for j in range(lo, hi)]
+
+
+def _offsets(counts: Sequence[int]) -> np.ndarray:
+    return np.concatenate([[0], np.cumsum(np.asarray(counts, dtype=np.int64))]).astype(np.int64)
+
+
+def _str_array(items: List[str]) -> np.ndarray:
+    return np.array(items, dtype=str) if items else np.zeros((0,), dtype="<U1")
+
+
+def _stack(items: List[Any], shape: tuple, dtype) -> np.ndarray:
+    return np.stack([np.asarray(x, dtype=dtype) for x in items]) if items else np.zeros((0,) + shape, dtype=dtype)
+
+
+def _concat(items: List[np.ndarray], shape: tuple, dtype) -> np.ndarray:
+    items = [np.asarray(x, dtype=dtype) for x in items]
+    return np.concatenate(items).astype(dtype) if items else np.zeros((0,) + shape, dtype=dtype)

@@ -1,0 +1,109 @@
+"""GT cache format: round trip of hand-made records, version and integrity checks, CLI help."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ddeval.data import gt_cache as gtc
+from ddeval.errors import InputError
+
+
+def _record(i: int, n_agents: int, steps: int) -> dict:
+    rng = np.random.default_rng(i)
+    fut_boxes = [rng.normal(size=(k, 7)) for k in range(1, steps + 1)]
+    return {
+        "token": f"tok{i}", "scene_token": "sc", "scene_name": "scene-0001", "timestamp": 1000 + i,
+        "ego_fut": rng.normal(size=(6, 2)), "ego_fut_mask": np.arange(6) < steps, "command": i % 3,
+        "fut_boxes": fut_boxes, "fut_box_names": [np.array(["car"] * len(b)) for b in fut_boxes],
+        "agent_boxes": rng.normal(size=(n_agents, 7)), "agent_names": np.array(["pedestrian"] * n_agents),
+        "agent_num_lidar_pts": np.arange(n_agents), "agent_fut": rng.normal(size=(n_agents, 12, 2)),
+        "agent_fut_mask": rng.random((n_agents, 12)) > 0.5,
+        "boundaries": [rng.normal(size=(k + 2, 2)) for k in range(i % 3)], "dividers": [rng.normal(size=(4, 2))],
+    }
+
+
+def _write(tmp_path, records, split="val"):
+    folder = tmp_path / "gt_cache"
+    folder.mkdir(exist_ok=True)
+    sha = gtc.write_npz(folder / f"{split}.npz", gtc.pack_records(records))
+    index = gtc.index_json({split: {"file": f"{split}.npz", "samples": len(records), "sha256": sha}}, {"x": 1})
+    (folder / gtc.INDEX_NAME).write_text(json.dumps(index))
+    return folder
+
+
+def test_round_trip(tmp_path):
+    records = [_record(0, 3, 6), _record(1, 0, 0), _record(2, 5, 2)]
+    _write(tmp_path, records)
+    for where in (tmp_path, tmp_path / "gt_cache", tmp_path / "gt_cache" / "index.json",
+                  tmp_path / "gt_cache" / "val.npz"):
+        cache = gtc.load_gt_cache(where, "val")
+        assert len(cache) == 3 and cache.tokens == ["tok0", "tok1", "tok2"]
+        for rec in records:
+            s = cache[rec["token"]]
+            assert (s.token, s.scene_token, s.scene_name, s.timestamp, s.command) == (
+                rec["token"], "sc", "scene-0001", rec["timestamp"], rec["command"])
+            for key in ("ego_fut", "ego_fut_mask", "agent_boxes", "agent_names", "agent_num_lidar_pts", "agent_fut",
+                        "agent_fut_mask"):
+                np.testing.assert_array_equal(getattr(s, key), np.asarray(rec[key]).reshape(getattr(s, key).shape))
+            assert len(s.fut_boxes) == len(rec["fut_boxes"])
+            for a, b in zip(s.fut_boxes + s.boundaries + s.dividers,
+                            rec["fut_boxes"] + rec["boundaries"] + rec["dividers"]):
+                np.testing.assert_array_equal(a, b)
+            assert [list(n) for n in s.fut_box_names] == [list(n) for n in rec["fut_box_names"]]
+    assert cache.arrays["ego_fut"].shape == (3, 6, 2)
+
+
+def test_empty_split_round_trip(tmp_path):
+    _write(tmp_path, [], "train")
+    assert len(gtc.load_gt_cache(tmp_path, "train")) == 0
+
+
+def test_npz_has_no_pickled_objects(tmp_path):
+    folder = _write(tmp_path, [_record(0, 2, 3)])
+    with np.load(folder / "val.npz", allow_pickle=False) as z:
+        assert all(z[k].dtype != object for k in z.files)
+
+
+def test_version_mismatch(tmp_path):
+    folder = _write(tmp_path, [_record(0, 1, 1)])
+    index = json.loads((folder / "index.json").read_text())
+    index["format_version"] = 99
+    (folder / "index.json").write_text(json.dumps(index))
+    with pytest.raises(InputError, match="format_version 1.*found 99"):
+        gtc.load_gt_cache(tmp_path)
+
+
+def test_not_a_gt_cache(tmp_path):
+    with pytest.raises(InputError, match="gt_cache/index.json"):
+        gtc.load_gt_cache(tmp_path)
+    (tmp_path / "index.json").write_text(json.dumps({"format": "something-else"}))
+    with pytest.raises(InputError, match="format 'ddeval-gt-cache'"):
+        gtc.load_gt_cache(tmp_path)
+
+
+def test_unknown_split_and_damaged_file(tmp_path):
+    folder = _write(tmp_path, [_record(0, 1, 1)])
+    with pytest.raises(InputError, match=r"splits \['val'\]"):
+        gtc.load_gt_cache(tmp_path, "train")
+    data = bytearray((folder / "val.npz").read_bytes())
+    data[-10] ^= 0xFF
+    (folder / "val.npz").write_bytes(bytes(data))
+    with pytest.raises(InputError, match="SHA-256"):
+        gtc.load_gt_cache(tmp_path)
+
+
+def test_unknown_token(tmp_path):
+    _write(tmp_path, [_record(0, 1, 1)])
+    with pytest.raises(InputError, match="unknown token 'nope'"):
+        gtc.load_gt_cache(tmp_path)["nope"]
+
+
+def test_cli_help_mentions_trust(capsys):
+    from ddeval.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["create-data", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "trusted" in text and "--dataroot" in text and "--overwrite" in text and "v1.0-trainval" in text
