@@ -29,8 +29,14 @@ COMMANDS: Dict[str, tuple] = {
                     "pickles can run code when loaded: trusted sources only"),
     "kmeans": ("ddeval.anchors.cli", "add_arguments", "run",
                "cluster plan / motion / det / map anchors from an info pickle (SparseDrive schema)"),
+    "train": ("ddeval.engine.cli", "add_train_arguments", "run_train",
+              "train a model from a config (iteration based, resumable; torchrun for several processes)"),
+    "test": ("ddeval.engine.cli", "add_test_arguments", "run_test",
+             "run a model over a split and write a predictions file (JSON)"),
     "score": ("ddeval.eval.score", "add_arguments", "run",
               "L2 / collision tables of a predictions file under every published protocol"),
+    "compare": ("ddeval.eval.compare", "add_arguments", "run",
+                "one table of several runs (and the published rows), one column group per protocol"),
     "demo": ("ddeval.demo", "add_arguments", "run", "the main job on the synthetic dataset (generates it if absent)"),
 }
 

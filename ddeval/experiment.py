@@ -11,6 +11,10 @@ class DataConfig:
 
     loader: 'infos' = image-free batches from the info records (ddeval.data.info_batches);
             'images' = the full camera Dataset (ddeval.data.dataset).
+    batch_size: the global batch (all processes together); `torchrun` with W processes gives each
+            batch_size / W of the sampler's batch slots (docs/training.md).
+    sequences_split_num: training sequences per scene (the sequence sampler's chunks; reference 2).
+    dataset: a ddeval.data.dataset.DatasetConfig for loader 'images' (None: defaults with `input_size`).
     """
 
     infos_dir: str = "data/infos"
@@ -20,6 +24,8 @@ class DataConfig:
     batch_size: int = 8
     num_workers: int = 0
     input_size: Tuple[int, int] = (704, 256)  # W, H of the network input (images loader)
+    sequences_split_num: int = 2
+    dataset: Any = None
 
 
 @dataclass(frozen=True)
@@ -35,6 +41,7 @@ class TrainConfig:
     min_lr_ratio: float = 1e-3
     grad_clip: float = 25.0
     amp: bool = True  # used on CUDA only
+    amp_dtype: Literal["float16", "bfloat16"] = "float16"  # float16 uses a dynamic GradScaler
     seed: int = 0
     deterministic: bool = False
     checkpoint_interval: int = 500

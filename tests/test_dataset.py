@@ -221,9 +221,11 @@ def test_rotation_3d_keeps_projection_and_global_frame_consistent(val):
     b = ds[dict(index=1, aug=dict(base, rotate_3d=0.3))]
     pa, pb = a["gt_bboxes_3d"][:, :3].double().numpy(), b["gt_bboxes_3d"][:, :3].double().numpy()
     assert not np.allclose(pa, pb)
-    for c in range(6):  # the rotated boxes project where the original ones did
+    for c in range(6):  # the rotated boxes project where the original ones did (float32 matrices and boxes:
+        # points near a camera's plane project far outside the image, hence the relative tolerance)
         np.testing.assert_allclose(project_points(b["projection_mat"][c].double().numpy(), pb)[0],
-                                   project_points(a["projection_mat"][c].double().numpy(), pa)[0], atol=1e-2)
+                                   project_points(a["projection_mat"][c].double().numpy(), pa)[0],
+                                   rtol=1e-4, atol=1e-2)
     ga = pa @ a["T_global"][:3, :3].numpy().T + a["T_global"][:3, 3].numpy()
     gb = pb @ b["T_global"][:3, :3].numpy().T + b["T_global"][:3, 3].numpy()
     np.testing.assert_allclose(ga, gb, atol=1e-4)

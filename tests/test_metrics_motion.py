@@ -109,6 +109,9 @@ def test_ground_truth_as_prediction_on_synthetic_nuscenes(tiny_nusc, tmp_path):
             name = category_to_detection_name(ann["category_name"])
             if name is None:
                 continue
+            if ann["num_lidar_pts"] + ann["num_radar_pts"] == 0:  # a perfect detector of what the sensors see:
+                g += 1  # submitting unseen objects would add false positives (EPA penalises them)
+                continue
             dets.append({"translation": ann["translation"], "size": ann["size"], "rotation": ann["rotation"],
                          "velocity": [0.0, 0.0], "detection_name": name, "detection_score": 0.9,
                          "attribute_name": ""})

@@ -11,6 +11,7 @@ Units: L2 in m; collision rates in % (ddeval results carry fractions and are mul
 """
 from __future__ import annotations
 
+import argparse
 import csv
 import io
 import json
@@ -194,3 +195,42 @@ def compare(results: Sequence[Any] = (), published: Union[None, str, Sequence[An
              r"\end{tabular}", "", "% Column groups are protocols:"]
     lines += [f"% {n}" for n in notes] + [f"% [{i + 1}] {s}" for i, s in enumerate(sources)]
     return "\n".join(lines) + "\n"
+
+
+def load_metrics_runs(paths: Sequence[str], protocol: Optional[str] = None) -> List[Tuple[str, Mapping[str, Any]]]:
+    """(run name, planning result dict) pairs from `ddeval score` metrics.json files, optionally one protocol."""
+    runs: List[Tuple[str, Mapping[str, Any]]] = []
+    for path in paths:
+        try:
+            with open(path) as f:
+                doc = json.load(f)
+        except (OSError, ValueError) as exc:
+            raise InputError(path, "a metrics.json written by `ddeval score`", f"{type(exc).__name__}: {exc}") from None
+        if not isinstance(doc, dict) or doc.get("schema") != "ddeval.metrics":
+            raise InputError(path, "schema 'ddeval.metrics' (a `ddeval score` output)",
+                             repr(doc.get("schema") if isinstance(doc, dict) else type(doc).__name__))
+        for name, result in doc.get("planning", {}).items():
+            if protocol is None or name == protocol:
+                runs.append((str(doc.get("model") or path), result))
+    if protocol is not None and not runs:
+        raise InputError("--protocol", f"a protocol scored in {list(paths)}", repr(protocol),
+                         "run `ddeval score --protocol all` or choose one of those scored")
+    return runs
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `ddeval compare`."""
+    p.add_argument("metrics", nargs="*", help="metrics.json files written by `ddeval score`")
+    p.add_argument("--published", action="store_true", help="add the published rows (with their protocols)")
+    p.add_argument("--protocol", default=None, help="only this protocol's columns from the runs")
+    p.add_argument("--format", dest="fmt", default="md", choices=["md", "latex", "csv"], help="table format")
+    p.add_argument("--digits", type=int, default=2, help="decimals shown")
+
+
+def run(args: argparse.Namespace) -> int:
+    if not args.metrics and not args.published:
+        raise InputError("ddeval compare", "metrics.json files and/or --published", "neither")
+    runs = load_metrics_runs(args.metrics, args.protocol)
+    fmt = {"md": "markdown"}.get(args.fmt, args.fmt)
+    print(compare(runs, "all" if args.published else None, fmt, args.digits), end="")
+    return 0

@@ -6,7 +6,8 @@ box. This module reproduces that rasterisation without a Python loop over boxes:
 * the outline: OpenCV draws each edge ``v[i-1] -> v[i]`` with its 8-connected ``LineIterator`` (left to right,
   Bresenham error term ``err = dx - 2 dy``);
 * the interior: OpenCV's scan-line fill in 16.16 fixed point (``x = x_top << 16``, ``dx = ((x1 - x0) << 16) /
-  (y1 - y0)`` truncated toward zero, rows ``y0 <= y < y1`` per edge, spans from ``ceil(x_left)`` to ``floor(x_right)``), as in OpenCV 4.11.
+  (y1 - y0)`` truncated toward zero, rows ``y0 <= y < y1`` per edge, spans from ``ceil(x_left)`` to
+  ``floor(x_right)``), as in OpenCV 4.11.
 
 Edges that leave the image are clipped first with OpenCV's ``clipLine`` (integer / double arithmetic reproduced), and
 OpenCV then builds both the outline and the scan-line edge from the clipped end points; this is reproduced too, so

@@ -124,6 +124,15 @@ class City:
     layers: MapLayers
     bounds: Tuple[float, float, float, float]
 
+    def drivable_contains(self, points: np.ndarray) -> np.ndarray:
+        """(n,) bool: which of the points (n, 2) lie on the drivable surface."""
+        import shapely
+
+        if not hasattr(self, "_drivable"):
+            self._drivable = shapely.unary_union([shapely.Polygon(p) for p in self.layers.drivable])
+            shapely.prepare(self._drivable)
+        return shapely.contains_xy(self._drivable, points[:, 0], points[:, 1])
+
     def lanes_of_road(self, road: str, direction: int) -> List[LanePath]:
         """Lanes of one road in one direction, ordered from the divider (index 0) to the curb."""
         found = [p for p in self.paths.values() if p.road == road and p.direction == direction]

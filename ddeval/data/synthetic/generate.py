@@ -54,7 +54,7 @@ class Preset:
 
 
 PRESETS: Dict[str, Preset] = {
-    "mini": Preset(MINI_SCENES, sweeps=1, min_turn_share=0.16),
+    "mini": Preset(MINI_SCENES, sweeps=1, min_turn_share=0.15),
     # one mini_train and one mini_val scene, small enough for unit tests
     "tiny": Preset((("scene-0061", "singapore-onenorth", 10), ("scene-0103", "boston-seaport", 10)), sweeps=1),
 }

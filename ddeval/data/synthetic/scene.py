@@ -164,8 +164,8 @@ def _add_vehicles(city: City, agents: List[Agent], rng: np.random.Generator, dur
     ego_xy = agents[0].route.position(agents[0].s0)
     lanes = [p for p in city.paths.values() if p.kind == "lane" and
              np.linalg.norm(p.points.mean(axis=0) - ego_xy) < 180.0]
-    categories = ["vehicle.car"] * 14 + ["vehicle.truck"] * 2 + ["vehicle.bus.rigid", "vehicle.motorcycle",
-                                                                  "vehicle.trailer"]
+    categories = (["vehicle.car"] * 14 + ["vehicle.truck"] * 2
+                  + ["vehicle.bus.rigid", "vehicle.motorcycle", "vehicle.construction", "vehicle.trailer"])
     placed: List[np.ndarray] = [agents[k].route.position(agents[k].s0) for k in range(len(agents))]
     ego = agents[0]
     ego_ahead = ego.route.position(ego.s0 + np.arange(0.0, 300.0, 2.0))  # keep the ego's own way clear
@@ -180,7 +180,7 @@ def _add_vehicles(city: City, agents: List[Agent], rng: np.random.Generator, dur
         if np.min(np.linalg.norm(ego_ahead - pos, axis=1)) < 2.5:
             continue
         category = categories[int(rng.integers(len(categories)))]
-        heavy = "bus" in category or "truck" in category or "trailer" in category
+        heavy = any(word in category for word in ("bus", "truck", "trailer", "construction"))
         v0 = float(rng.uniform(6.0, 9.0)) if heavy else float(rng.uniform(7.0, 12.0))
         seq = random_lane_walk(city, lane.token, v0 * (duration + WARMUP) + 100.0 + s0, rng)
         route = lane_sequence_route(city, seq)
@@ -203,12 +203,19 @@ def _add_cyclists(city: City, agents: List[Agent], rng: np.random.Generator, dur
     side = -1.0 if city.keep_left else 1.0  # towards the curb
     for _ in range(int(rng.integers(2, 6))):
         lane = curb_lanes[int(rng.integers(len(curb_lanes)))]
+        if rng.random() < 0.3:  # motorcycles ride in the lane, with the traffic
+            v0 = float(rng.uniform(7.0, 11.0))
+            seq = random_lane_walk(city, lane.token, v0 * (duration + WARMUP) + 80.0, rng)
+            agents.append(Agent(-1, "vehicle.motorcycle", _size("vehicle.motorcycle", rng), "vehicle",
+                                lane_sequence_route(city, seq), s0=float(rng.uniform(0, 60)), v0=v0))
+            continue
         v0 = float(rng.uniform(3.5, 6.0))
         seq = random_lane_walk(city, lane.token, v0 * (duration + WARMUP) + 80.0, rng)
-        route = _offset_route(lane_sequence_route(city, seq), side * 1.35)
-        category = "vehicle.bicycle" if rng.random() < 0.75 else "vehicle.motorcycle"
-        agents.append(Agent(-1, category, _size(category, rng), "cyclist", route,
-                            s0=float(rng.uniform(0, 60)), v0=v0))
+        wlh = _size("vehicle.bicycle", rng)
+        # at the curb edge of the lane, just clear of a car's corridor (cars pass close by)
+        offset = 0.5 * EGO_WLH[0] + 0.5 * wlh[0] + 0.2
+        route = _offset_route(lane_sequence_route(city, seq), side * offset)
+        agents.append(Agent(-1, "vehicle.bicycle", wlh, "cyclist", route, s0=float(rng.uniform(0, 60)), v0=v0))
 
 
 def _block_sides(city: City, i: int, j: int) -> Dict[str, Tuple[float, float, float, float]]:
@@ -283,21 +290,35 @@ def _add_pedestrians(city: City, agents: List[Agent], rng: np.random.Generator, 
                             route, s0=-WARMUP * 1.3 + float(rng.uniform(0.5, 2.5)) * 1.3, v0=1.3))
 
 
+def _curb_distance(city: City, point: np.ndarray, direction: np.ndarray) -> float:
+    """Metres from `point` along the unit `direction` to the edge of the drivable surface (0.25 m steps)."""
+    steps = np.arange(0.0, 15.0, 0.25)
+    probes = point[None] + steps[:, None] * direction[None]
+    inside = city.drivable_contains(probes)
+    outside = np.flatnonzero(~inside)
+    return float(steps[outside[0]]) if len(outside) else 15.0
+
+
 def _add_static(city: City, agents: List[Agent], rng: np.random.Generator, ego: Agent) -> None:
-    """Cones and barriers on the sidewalk next to the curb along the ego's way, and a parked construction vehicle."""
+    """Cones and barriers on the sidewalk next to the curb along the ego's way, and parked construction vehicles
+    in the blocks behind the sidewalk."""
     curb_side = -1.0 if city.keep_left else 1.0
-    for _ in range(int(rng.integers(12, 22))):
+    parked = 0
+    for _ in range(int(rng.integers(14, 24))):
         s = ego.s0 + WARMUP * ego.v0 * 0.6 + rng.uniform(0, 120.0)
         p = ego.route.position(s)
         h = float(ego.route.heading(s))
         if abs(np.sin(float(ego.route.heading(s + 8.0)) - float(ego.route.heading(s - 8.0)))) > 0.05:
             continue  # only beside straight stretches
         right = np.array([np.sin(h), -np.cos(h)]) * curb_side
-        lane_count = 2
-        category = "movable_object.trafficcone" if rng.random() < 0.65 else "movable_object.barrier"
-        lateral = LANE_WIDTH * lane_count - LANE_WIDTH / 2 + 0.6 + rng.uniform(0, 1.5)
+        curb = _curb_distance(city, p, right)
+        if parked < 2 and rng.random() < 0.2:
+            category, lateral, yaw = "vehicle.construction", curb + SIDEWALK_WIDTH + rng.uniform(2.5, 4.0), h
+            parked += 1
+        else:
+            category = "movable_object.trafficcone" if rng.random() < 0.65 else "movable_object.barrier"
+            lateral = curb + rng.uniform(0.5, 1.5)
+            # a barrier's long side (its width) runs along the curb
+            yaw = h + np.pi / 2 if category == "movable_object.barrier" else float(rng.uniform(-np.pi, np.pi))
         pos = p + right * lateral
-        if min(np.linalg.norm(pos - a.route.position(a.s0)) for a in agents[:1]) < 2.0:
-            continue
-        yaw = h if category == "movable_object.barrier" else float(rng.uniform(-np.pi, np.pi))
         agents.append(Agent(-1, category, _size(category, rng), "static", None, static_pose=(pos[0], pos[1], yaw)))

@@ -148,6 +148,8 @@ def _turn_class(turn: str, keep_left: bool) -> str:
 
 
 def _curve_speed_limit(points: np.ndarray, lateral_accel: float = 2.2, v_max: float = 20.0) -> np.ndarray:
+    if len(points) < 5:
+        return np.full(len(points), v_max)
     d1 = np.gradient(points, axis=0)
     d2 = np.gradient(d1, axis=0)
     speed = np.linalg.norm(d1, axis=1) + 1e-9
@@ -290,85 +292,129 @@ IDM_ACCEL, IDM_BRAKE, IDM_HEADWAY, IDM_MIN_GAP = 1.6, 2.5, 1.3, 2.0
 LOOKAHEAD = np.arange(1.0, 45.0, 1.0)  # metres ahead checked for obstacles
 
 
+class RouteBank:
+    """All agents' routes in one concatenated arc-length axis, so positions of every agent come from one interp.
+
+    Agent i's arc length s maps to offset[i] + clip(s, 0, length[i]); static agents get a one-point route.
+    """
+
+    GAP = 10.0  # metres between consecutive routes on the shared axis (keeps interpolation inside a route)
+
+    def __init__(self, agents: List[Agent]):
+        xs, ys, ss, limits, offsets, lengths, start = [], [], [], [], [], [], 0.0
+        for a in agents:
+            route = a.route or make_route(np.array([a.static_pose[:2], a.static_pose[:2]]) + [[0, 0], [1e-3, 0]])
+            xs.append(route.points[:, 0])
+            ys.append(route.points[:, 1])
+            ss.append(route.s + start)
+            limits.append(route.speed_limit)
+            offsets.append(start)
+            lengths.append(route.s[-1])
+            start += route.s[-1] + self.GAP
+        self.x, self.y, self.s = np.concatenate(xs), np.concatenate(ys), np.concatenate(ss)
+        self.limit = np.concatenate(limits)
+        self.offset, self.length = np.array(offsets), np.array(lengths)
+
+    def _axis(self, s: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        return self.offset[rows] + np.clip(s, 0.0, self.length[rows])
+
+    def position(self, s: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Positions (..., 2) of agents `rows` at arc lengths s (same shape as rows, broadcast)."""
+        u = self._axis(s, rows)
+        return np.stack([np.interp(u, self.s, self.x), np.interp(u, self.s, self.y)], axis=-1)
+
+    def heading(self, s: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        d = self.position(s + 0.5, rows) - self.position(s - 0.5, rows)
+        return np.arctan2(d[..., 1], d[..., 0])
+
+    def speed_limit(self, s: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        return np.interp(self._axis(s, rows), self.s, self.limit)
+
+
 def simulate(agents: List[Agent], duration: float, signals: Signals) -> Trajectories:
     """Run the traffic from -WARMUP to `duration` s; returns every agent's states every SIM_DT."""
     times = np.arange(-WARMUP, duration + SIM_DT / 2, SIM_DT)
     n = len(agents)
+    bank = RouteBank(agents)
+    everyone = np.arange(n)
     s = np.array([a.s0 for a in agents], dtype=np.float64)
     v = np.array([a.v0 if a.kind in ("vehicle", "cyclist") else 0.0 for a in agents]) * 0.8
-    width = np.array([a.wlh[0] for a in agents])
-    length = np.array([a.wlh[1] for a in agents])
-    moving = np.array([a.route is not None for a in agents])
-    kinds = np.array([a.kind for a in agents])
-    xy = np.zeros((n, len(times), 2))
-    yaw = np.zeros((n, len(times)))
-    speed = np.zeros((n, len(times)))
-    accel = np.zeros((n, len(times)))
+    v0 = np.array([a.v0 for a in agents])
+    shape = {"width": np.array([a.wlh[0] for a in agents]), "length": np.array([a.wlh[1] for a in agents]),
+             "kinds": np.array([a.kind for a in agents])}
+    static = np.array([a.route is None for a in agents])
+    drivers = np.flatnonzero(np.isin(shape["kinds"], ("vehicle", "cyclist")) & ~static)
+    walkers = np.flatnonzero((shape["kinds"] == "pedestrian") & ~static)
+    xy, yaw = np.zeros((n, len(times), 2)), np.zeros((n, len(times)))
+    speed, accel = np.zeros((n, len(times))), np.zeros((n, len(times)))
     for k, t in enumerate(times):
-        signals.update(t, s[0] + 0.5 * length[0], v[0])  # agent 0 is the ego
-        pos, head = _poses(agents, s)
+        signals.update(t, s[0] + 0.5 * shape["length"][0], v[0])  # agent 0 is the ego
+        pos, head = bank.position(s, everyone), bank.heading(s, everyone)
+        pos[static] = [agents[i].static_pose[:2] for i in np.flatnonzero(static)]
+        head[static] = [agents[i].static_pose[2] for i in np.flatnonzero(static)]
         xy[:, k], yaw[:, k], speed[:, k] = pos, head, v
         a = np.zeros(n)
-        for i, agent in enumerate(agents):
-            if not moving[i]:
-                continue
-            if agent.kind == "pedestrian":
-                waiting = any(s[i] <= sw < s[i] + 0.3 and not signals.is_green(t, node, axis, "through")
-                              for sw, node, axis in agent.waits_at)
-                target = 0.0 if waiting else agent.v0
-                a[i] = np.clip((target - v[i]) / 0.5, -3.0, 1.0)
-                continue
-            gap, lead_v = _nearest_obstacle(i, agent, s[i], v[i], pos, head, v, width, length, kinds, t, signals)
-            a[i] = _idm(v[i], _speed_cap(agent.route, s[i], agent.v0), gap, lead_v)
+        gap, lead_v = _nearest_obstacles(drivers, bank, s, pos, head, v, shape)
+        for m, i in enumerate(drivers):
+            gap[m], lead_v[m] = _red_light(agents[i].route.stops, s[i], v[i], shape["length"][i], t, signals,
+                                           gap[m], lead_v[m])
+        cap = _speed_caps(drivers, bank, s, v0)
+        a[drivers] = [_idm(v[i], cap[m], gap[m], lead_v[m]) for m, i in enumerate(drivers)]
+        for i in walkers:
+            waiting = any(s[i] <= sw < s[i] + 0.3 and not signals.is_green(t, node, axis, "through")
+                          for sw, node, axis in agents[i].waits_at)
+            a[i] = np.clip(((0.0 if waiting else v0[i]) - v[i]) / 0.5, -3.0, 1.0)
         accel[:, k] = a
         v = np.maximum(0.0, v + a * SIM_DT)
-        s = s + v * SIM_DT * moving
+        s = s + v * SIM_DT * ~static
     return Trajectories(times, xy, yaw, speed, accel)
 
 
-def _poses(agents: List[Agent], s: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    pos = np.zeros((len(agents), 2))
-    head = np.zeros(len(agents))
-    for i, agent in enumerate(agents):
-        if agent.route is None:
-            pos[i], head[i] = agent.static_pose[:2], agent.static_pose[2]
-        else:
-            pos[i], head[i] = agent.route.position(s[i]), agent.route.heading(s[i])
-    return pos, head
+def _speed_caps(rows: np.ndarray, bank: RouteBank, s: np.ndarray, v0: np.ndarray) -> np.ndarray:
+    """Desired speeds (R,): v0, lowered so that the curve limits ahead can be met with comfortable braking."""
+    ahead = s[rows, None] + LOOKAHEAD[None]
+    limit = bank.speed_limit(ahead, np.broadcast_to(rows[:, None], ahead.shape))
+    reachable = np.sqrt(limit**2 + 2 * 1.5 * LOOKAHEAD[None]).min(axis=1)
+    return np.minimum(np.minimum(v0[rows], bank.speed_limit(s[rows], rows)), reachable)
 
 
-def _speed_cap(route: Route, s: float, v0: float) -> float:
-    """Desired speed: v0, lowered so that the curve limits ahead can be met with comfortable braking."""
-    ahead = s + LOOKAHEAD
-    limit = np.interp(ahead, route.s, route.speed_limit)
-    reachable = np.sqrt(limit**2 + 2 * 1.5 * LOOKAHEAD)
-    return float(min(v0, np.interp(s, route.s, route.speed_limit), reachable.min()))
+def _nearest_obstacles(rows: np.ndarray, bank: RouteBank, s: np.ndarray, pos: np.ndarray, head: np.ndarray,
+                       v: np.ndarray, shape: dict) -> Tuple[np.ndarray, np.ndarray]:
+    """Gap (m, bumper to bumper) to, and speed of, the nearest obstacle in each agent's path corridor: (R,), (R,).
+
+    Oncoming vehicles pass by; everything else in the corridor (ahead, crossing, people, static objects) blocks.
+    """
+    width, length, kinds = shape["width"], shape["length"], shape["kinds"]
+    ahead_s = s[rows, None] + LOOKAHEAD[None]
+    ahead = bank.position(ahead_s, np.broadcast_to(rows[:, None], ahead_s.shape))  # (R, L, 2)
+    dx = ahead[:, :, None, 0].astype(np.float32) - pos[None, None, :, 0].astype(np.float32)  # (R, L, A)
+    dy = ahead[:, :, None, 1].astype(np.float32) - pos[None, None, :, 1].astype(np.float32)
+    d2 = dx * dx + dy * dy
+    d2[np.arange(len(rows)), :, rows] = np.inf
+    closest = d2.argmin(axis=1)  # (R, A)
+    lateral = np.sqrt(np.take_along_axis(d2, closest[:, None], axis=1)[:, 0]).astype(np.float64)
+    along = LOOKAHEAD[closest]
+    forward = np.stack([np.cos(head[rows]), np.sin(head[rows])], axis=-1)  # (R, 2)
+    in_front = np.einsum("rad,rd->ra", pos[None] - pos[rows, None], forward) > 0
+    rel = head[None] - head[rows, None]  # (R, A)
+    oncoming = (np.cos(rel) < -0.2) & (kinds != "pedestrian")[None] & (kinds != "static")[None]
+    across = 0.5 * (np.abs(length[None] * np.sin(rel)) + np.abs(width[None] * np.cos(rel)))
+    blocking = (lateral < 0.5 * width[rows, None] + across + 0.15) & in_front & ~oncoming
+    gaps = np.where(blocking, along - 0.5 * (length[rows, None] + length[None]), np.inf)
+    nearest = gaps.argmin(axis=1)
+    gap = gaps[np.arange(len(rows)), nearest]
+    return gap, np.where(np.isfinite(gap), v[nearest], 0.0)
 
 
-def _nearest_obstacle(i: int, agent: Agent, s_i: float, v_i: float, pos: np.ndarray, head: np.ndarray,
-                      v: np.ndarray, width: np.ndarray, length: np.ndarray, kinds: np.ndarray, t: float,
-                      signals: Signals) -> Tuple[float, float]:
-    """Gap (m, bumper to bumper) and speed of the nearest obstacle in agent i's path corridor, or a red stop line."""
-    ahead = agent.route.position(s_i + LOOKAHEAD)  # (L, 2)
-    d = np.linalg.norm(ahead[:, None, :] - pos[None, :, :], axis=-1)  # (L, A)
-    d[:, i] = np.inf
-    lateral = d.min(axis=0)
-    along = LOOKAHEAD[d.argmin(axis=0)]
-    heading_i = np.array([np.cos(head[i]), np.sin(head[i])])
-    in_front = (pos - pos[i]) @ heading_i > 0
-    # oncoming vehicles pass by; everything else in the corridor (ahead, crossing, people, static) blocks
-    oncoming = (np.cos(head - head[i]) < -0.2) & (kinds != "pedestrian") & (kinds != "static")
-    blocking = (lateral < 0.5 * (width[i] + width) + 0.15) & in_front & ~oncoming
-    gaps = np.where(blocking, along - 0.5 * (length[i] + length), np.inf)
-    j = int(np.argmin(gaps))
-    gap, lead_v = float(gaps[j]), float(v[j]) if np.isfinite(gaps[j]) else 0.0
-    for stop_s, node, axis, turn_class in agent.route.stops:
-        to_line = stop_s - (s_i + 0.5 * length[i])
+def _red_light(stops, s_i: float, v_i: float, length_i: float, t: float, signals: Signals, gap: float,
+               lead_v: float) -> Tuple[float, float]:
+    """The obstacle gap, shortened to the next stop line when its light is red and the agent can still stop."""
+    for stop_s, node, axis, turn_class in stops:
+        to_line = stop_s - (s_i + 0.5 * length_i)
         if -0.5 < to_line < 60.0:
             red = not signals.is_green(t, node, axis, turn_class)
-            can_stop = to_line > v_i**2 / (2 * 5.0)
-            if red and can_stop and to_line < gap:
-                gap, lead_v = max(to_line, 0.05), 0.0
+            if red and to_line > v_i**2 / (2 * 5.0) and to_line < gap:
+                return max(to_line, 0.05), 0.0
             break
     return gap, lead_v
 

@@ -1,0 +1,283 @@
+"""Checkpoints: atomic writing, safe loading (``weights_only=True``), strict model loading, RNG state capture.
+
+A ddeval training checkpoint is a dict of tensors and plain Python values only (so ``torch.load(weights_only=True)``
+reads it)::
+
+    format, format_version   "ddeval.checkpoint", 1
+    iteration                iterations completed (the next one to run)
+    model                    the model's state_dict
+    optimizer, scheduler     AdamW state_dict; WarmupCosineLR state (base lr, last iteration, schedule)
+    scaler                   torch.amp.GradScaler state_dict ({} when AMP fp16 is off)
+    rng                      per rank: {"python", "numpy", "torch", "cuda"} generator states
+    sampler                  SequenceStreamSampler.state_at(iteration) (the next step and its settings)
+    nonfinite_streak         skipped (nan / inf) steps in a row at save time
+    world_size, global_batch processes and samples per step of the run that wrote it
+    config                   the resolved config, JSON text of ddeval.config.config_to_dict
+    anchors                  JSON text of the model's ``anchor_metadata`` (or null)
+    torch_version, ddeval_version, created (unix seconds)
+
+Files are written to a temporary name in the destination folder, flushed, fsync'ed and renamed (``os.replace``):
+a run killed at any moment leaves either the previous file or the new one, never half a file.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pickle
+import random
+import tempfile
+from typing import Any, Dict, List, Mapping, Optional, Tuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from ddeval.errors import DdevalError, InputError
+
+FORMAT = "ddeval.checkpoint"
+FORMAT_VERSION = 1
+LIST_LIMIT = 12  # keys shown per category in a mismatch message
+
+
+class CheckpointMismatchError(DdevalError):
+    """A state dict does not fit the model: lists the missing, unexpected and mis-shaped keys."""
+
+    def __init__(self, where: str, missing: List[str], unexpected: List[str],
+                 mis_shaped: List[Tuple[str, Tuple[int, ...], Tuple[int, ...]]]):
+        parts = [f"{where}: the checkpoint does not match the model"]
+        parts.append(f"missing in checkpoint ({len(missing)}): {_clip(missing)}")
+        parts.append(f"unexpected in checkpoint ({len(unexpected)}): {_clip(unexpected)}")
+        shapes = [f"{k} checkpoint {list(c)} vs model {list(m)}" for k, c, m in mis_shaped]
+        parts.append(f"mis-shaped ({len(mis_shaped)}): {_clip(shapes)}")
+        parts.append("build the model with the config the checkpoint was trained with (its config is stored in "
+                     "the checkpoint under 'config'), or convert the weights explicitly")
+        super().__init__("; ".join(parts))
+        self.missing, self.unexpected, self.mis_shaped = missing, unexpected, mis_shaped
+
+
+def _clip(items: List[str]) -> str:
+    if not items:
+        return "none"
+    shown = ", ".join(items[:LIST_LIMIT])
+    return shown + (f", ... (+{len(items) - LIST_LIMIT} more)" if len(items) > LIST_LIMIT else "")
+
+
+# ------------------------------------------------------------------------------------------------ writing / reading
+def atomic_torch_save(obj: Any, path: str) -> None:
+    """``torch.save`` to a temporary file in ``path``'s folder, fsync, then ``os.replace`` onto ``path``."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp_" + os.path.basename(path) + ".", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(text: str, path: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically (temporary file + fsync + ``os.replace``)."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp_" + os.path.basename(path) + ".", dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_checkpoint(path: str, map_location: str | torch.device = "cpu") -> Dict[str, Any]:
+    """Read a checkpoint with ``torch.load(weights_only=True)`` (never runs pickled code).
+
+    Returns the dict as stored. A file that is not a torch checkpoint, or that needs arbitrary unpickling, raises
+    :class:`InputError` naming the file.
+    """
+    if not os.path.isfile(path):
+        raise InputError("checkpoint", "an existing checkpoint file", f"no file at {path}",
+                         "pass a file written by `ddeval train` (WORK_DIR/iter_*.pt) or its work dir")
+    try:
+        obj = torch.load(path, map_location=map_location, weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as exc:
+        text = str(exc).strip()
+        detail = [line.strip() for line in text.splitlines() if "WeightsUnpickler error" in line]
+        first = detail[0] if detail else (text.splitlines()[0] if text else type(exc).__name__)
+        raise InputError(f"checkpoint {path}", "a torch checkpoint of tensors and plain values "
+                         "(loadable with weights_only=True)", first,
+                         "re-save the weights as a plain state_dict; ddeval never unpickles arbitrary objects"
+                         ) from None
+    if not isinstance(obj, dict):
+        raise InputError(f"checkpoint {path}", "a dict", type(obj).__name__)
+    return obj
+
+
+def model_state_from(obj: Mapping[str, Any], path: str) -> Dict[str, torch.Tensor]:
+    """The model weights in a loaded checkpoint: ddeval's ``model``, mmcv's ``state_dict``, or a bare state dict."""
+    if obj.get("format") == FORMAT:
+        return dict(obj["model"])
+    if isinstance(obj.get("state_dict"), Mapping):
+        return dict(obj["state_dict"])
+    if all(isinstance(v, torch.Tensor) for v in obj.values()):
+        return dict(obj)  # type: ignore[arg-type]
+    raise InputError(f"checkpoint {path}", "a ddeval checkpoint, a {'state_dict': ...} dict or a bare state dict",
+                     f"a dict with keys {sorted(obj)[:10]}")
+
+
+def load_model_strict(model: nn.Module, state: Mapping[str, torch.Tensor], where: str = "checkpoint") -> None:
+    """Load ``state`` into ``model`` only if keys and shapes match exactly; otherwise raise
+    :class:`CheckpointMismatchError` listing every missing, unexpected and mis-shaped key at once."""
+    own = model.state_dict()
+    missing = sorted(k for k in own if k not in state)
+    unexpected = sorted(k for k in state if k not in own)
+    mis_shaped = sorted((k, tuple(state[k].shape), tuple(own[k].shape)) for k in own
+                        if k in state and tuple(state[k].shape) != tuple(own[k].shape))
+    if missing or unexpected or mis_shaped:
+        raise CheckpointMismatchError(where, missing, unexpected, mis_shaped)
+    model.load_state_dict(state, strict=True)
+
+
+def sha256_file(path: str, chunk: int = 1 << 20) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(chunk), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+# ------------------------------------------------------------------------------------------------ RNG state
+def capture_rng_state() -> Dict[str, Any]:
+    """Python, numpy, torch (CPU) and CUDA generator states, as weights_only-safe values (ints, tensors)."""
+    version, internal, gauss = random.getstate()
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    return {
+        "python": [version, list(internal), gauss],
+        "numpy": {"name": name, "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)), "pos": int(pos),
+                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+    }
+
+
+def restore_rng_state(state: Mapping[str, Any]) -> None:
+    """Inverse of :func:`capture_rng_state` (CUDA states are restored when this process has CUDA)."""
+    version, internal, gauss = state["python"]
+    random.setstate((int(version), tuple(int(v) for v in internal), gauss))
+    n = state["numpy"]
+    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
+    torch.set_rng_state(state["torch"].cpu())
+    if state.get("cuda") and torch.cuda.is_available():
+        cuda = list(state["cuda"])
+        if len(cuda) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all([c.cpu() for c in cuda])
+
+
+# ------------------------------------------------------------------------------------------------ metadata
+def anchor_metadata(model: nn.Module) -> Optional[str]:
+    """JSON text of the model's ``anchor_metadata`` (attribute or method), or None when it has none."""
+    meta = getattr(model, "anchor_metadata", None)
+    if callable(meta):
+        meta = meta()
+    if meta is None:
+        return None
+    return json.dumps(meta, sort_keys=True, default=_json_default)
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, (np.ndarray, np.generic)):
+        return value.tolist()
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu().tolist()
+    return str(value)
+
+
+def check_format(obj: Mapping[str, Any], path: str) -> None:
+    """Refuse a dict that is not a ddeval training checkpoint of this format version (resume needs one)."""
+    if obj.get("format") != FORMAT:
+        raise InputError(f"checkpoint {path}", f"format {FORMAT!r} (written by `ddeval train`)",
+                         repr(obj.get("format")), "resume only from ddeval training checkpoints")
+    if obj.get("format_version") != FORMAT_VERSION:
+        raise InputError(f"checkpoint {path}", f"format_version {FORMAT_VERSION}", repr(obj.get("format_version")))
+
+
+# ------------------------------------------------------------------------------------------------ work dir
+class WorkDir:
+    """The files of a training run: ``config.json``, ``log.jsonl``, ``iter_<N>.pt`` checkpoints, ``latest.json``."""
+
+    PATTERN = "iter_{:07d}.pt"
+
+    def __init__(self, root: str):
+        self.root = os.path.abspath(root)
+        self.config_json = os.path.join(self.root, "config.json")
+        self.log = os.path.join(self.root, "log.jsonl")
+        self.latest_json = os.path.join(self.root, "latest.json")
+
+    def checkpoint(self, iteration: int) -> str:
+        """Path of the checkpoint after ``iteration`` iterations."""
+        return os.path.join(self.root, self.PATTERN.format(iteration))
+
+    def checkpoints(self) -> List[Tuple[int, str]]:
+        """(iteration, path) of the complete checkpoints here, by iteration."""
+        if not os.path.isdir(self.root):
+            return []
+        out = []
+        for name in os.listdir(self.root):
+            if name.startswith("iter_") and name.endswith(".pt") and name[5:-3].isdigit():
+                out.append((int(name[5:-3]), os.path.join(self.root, name)))
+        return sorted(out)
+
+    def latest(self) -> Optional[str]:
+        """The checkpoint ``latest.json`` names (if it exists), else the highest ``iter_*.pt``, else None."""
+        if os.path.isfile(self.latest_json):
+            try:
+                with open(self.latest_json, encoding="utf-8") as f:
+                    path = os.path.join(self.root, json.load(f)["checkpoint"])
+                if os.path.isfile(path):
+                    return path
+            except (ValueError, KeyError, TypeError):
+                pass
+        found = self.checkpoints()
+        return found[-1][1] if found else None
+
+    def mark_latest(self, path: str, iteration: int) -> None:
+        """Point ``latest.json`` at ``path`` (atomically)."""
+        atomic_write_text(json.dumps({"checkpoint": os.path.basename(path), "iteration": int(iteration)}) + "\n",
+                          self.latest_json)
+
+    def is_empty(self) -> bool:
+        """True when the folder does not exist or holds nothing."""
+        return not os.path.isdir(self.root) or not os.listdir(self.root)
+
+    def clear(self) -> None:
+        """Remove the files a run writes here (other files are left alone)."""
+        for _, path in self.checkpoints():
+            os.unlink(path)
+        for path in (self.config_json, self.log, self.latest_json):
+            if os.path.exists(path):
+                os.unlink(path)
+        for name in os.listdir(self.root) if os.path.isdir(self.root) else []:
+            if name.startswith(".tmp_"):
+                os.unlink(os.path.join(self.root, name))
+
+
+def resolve_checkpoint(path: str) -> str:
+    """A checkpoint file, or the latest checkpoint of a work dir."""
+    if os.path.isdir(path):
+        latest = WorkDir(path).latest()
+        if latest is None:
+            raise InputError("checkpoint", "a checkpoint file or a work dir with iter_*.pt files",
+                             f"no checkpoint in {path}")
+        return latest
+    return path

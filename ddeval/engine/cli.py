@@ -1,0 +1,88 @@
+"""Arguments and entry points of ``ddeval train`` and ``ddeval test`` (wired into :mod:`ddeval.cli`)."""
+from __future__ import annotations
+
+import argparse
+import logging
+from typing import Any
+
+from ddeval.config import ConfigError, load_config
+
+log = logging.getLogger("ddeval")
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("config", help="Python config file that defines `config = Experiment(...)` (see configs/)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config field, e.g. --set train.lr=3e-4 (repeatable)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
+                   help="auto: CUDA when available (NCCL under torchrun), else CPU (gloo)")
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="torch intra-op CPU threads (default: torch's choice, or OMP_NUM_THREADS); 1 is fastest "
+                        "for small models on a busy CPU")
+
+
+def _set_threads(args: argparse.Namespace) -> None:
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ConfigError(f"--threads: expected a positive integer, found {args.threads}")
+        import torch
+
+        torch.set_num_threads(args.threads)
+
+
+def _load_experiment(path: str, overrides: Any) -> Any:
+    config = load_config(path, overrides)
+    for name in ("model", "data", "train"):
+        if not hasattr(config, name):
+            raise ConfigError(f"config file {path}: expected `config = Experiment(model=..., data=..., train=...)` "
+                              f"(ddeval.experiment), found a {type(config).__name__} without '{name}'")
+    return config
+
+
+def add_train_arguments(p: argparse.ArgumentParser) -> None:
+    """``ddeval train CONFIG --work-dir W [--resume | --overwrite] [--set k=v ...] [--device ...]``."""
+    _add_common(p)
+    p.add_argument("--work-dir", required=True, help="folder for checkpoints, log.jsonl and config.json")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--resume", action="store_true",
+                      help="continue from the latest checkpoint in --work-dir (starts fresh if there is none)")
+    mode.add_argument("--overwrite", action="store_true", help="delete the previous run's files in --work-dir")
+
+
+def run_train(args: argparse.Namespace) -> int:
+    """Load the config (with --set overrides) and train; 0 on success (errors are DdevalErrors)."""
+    from ddeval.engine.train import train
+
+    experiment = _load_experiment(args.config, args.set)
+    _set_threads(args)
+    result = train(experiment, args.work_dir, resume=args.resume, overwrite=args.overwrite, device=args.device,
+                   progress=not getattr(args, "quiet", False))
+    log.info("finished %d iterations in %s; last checkpoint %s", result.iterations, result.work_dir,
+             result.checkpoint)
+    return 0
+
+
+def add_test_arguments(p: argparse.ArgumentParser) -> None:
+    """``ddeval test CONFIG --data INFOS_DIR --out PRED.json [--checkpoint C] [--split val] [--set k=v ...]``."""
+    _add_common(p)
+    p.add_argument("--data", default=None, help="folder with <split>.pkl info files (default: data.infos_dir)")
+    p.add_argument("--checkpoint", default=None,
+                   help="checkpoint file or training work dir (its latest); optional for models without "
+                        "parameters (constant velocity, GT oracle)")
+    p.add_argument("--out", required=True, help="predictions file to write (JSON)")
+    p.add_argument("--split", default=None, help="info split to run on (default: data.test_split, e.g. val)")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+
+
+def run_test(args: argparse.Namespace) -> int:
+    """Load the config (with --set overrides) and write the predictions file; 0 on success."""
+    from ddeval.engine.test import run_test as _run
+
+    experiment = _load_experiment(args.config, args.set)
+    _set_threads(args)
+    summary = _run(experiment, args.out, checkpoint=args.checkpoint, infos_dir=args.data, split=args.split,
+                   config_path=args.config, overwrite=args.overwrite, device=args.device,
+                   progress=not getattr(args, "quiet", False))
+    if "path" in summary:
+        print(f"wrote {summary['samples']} predictions ({summary['split']} split) to {summary['path']}")
+    return 0

@@ -1,0 +1,177 @@
+"""``ddeval test``: a model over one split -> a predictions file (:mod:`ddeval.eval.predictions`).
+
+The model is built from the config (``config.model.build()``) and, when given, the checkpoint is loaded strictly
+with ``torch.load(weights_only=True)`` (any missing, unexpected or mis-shaped key is one error listing them all). A
+model with parameters needs a checkpoint; the sensor-free baselines without parameters (constant velocity, GT
+oracle) run without one. Under torchrun every rank takes a contiguous block of whole scenes, rank 0 gathers the
+results and writes the file; batches never cross a scene boundary, so the file is the same for any number of
+processes.
+
+``meta`` (beyond the required fields): ``config`` = the config file's path, ``config_resolved`` = the resolved
+config (``config_to_dict``), ``checkpoint`` (absolute path) and ``checkpoint_sha256``, ``checkpoint_iteration``,
+``inputs`` = ``model.inputs.to_dict()`` (``command_source`` "gt_future" / "navigation" / "none"), ``model_class``,
+``split``, ``num_samples``, ``world_size``, ``ddeval_version``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ddeval import __version__
+from ddeval.config import config_to_dict
+from ddeval.engine import checkpoint as ck
+from ddeval.engine import distributed as D
+from ddeval.engine.data import Source, build_source, infer_loader, scene_batches, to_device
+from ddeval.errors import InputError, OutputExistsError
+
+log = logging.getLogger("ddeval")
+
+
+def build_model(experiment: Any, checkpoint: Optional[str], device: torch.device) -> Dict[str, Any]:
+    """The model in eval mode with its weights; returns {"model", "checkpoint" (abs path or None), "sha256",
+    "iteration"}."""
+    model = experiment.model.build()
+    info: Dict[str, Any] = {"model": model, "checkpoint": None, "sha256": None, "iteration": None}
+    if checkpoint is None:
+        n = sum(p.numel() for p in model.parameters())
+        if n:
+            raise InputError("--checkpoint", f"a checkpoint for {type(model).__name__} ({n} parameters)",
+                             "none", "pass --checkpoint WORK_DIR/iter_*.pt (or the work dir) from `ddeval train`")
+    else:
+        path = os.path.abspath(ck.resolve_checkpoint(checkpoint))
+        obj = ck.load_checkpoint(path)
+        _warn_config_change(obj, experiment, path)
+        ck.load_model_strict(model, ck.model_state_from(obj, path), f"checkpoint {path}")
+        info.update(checkpoint=path, sha256=ck.sha256_file(path), iteration=obj.get("iteration"))
+    info["model"] = model.to(device).eval()
+    return info
+
+
+def _warn_config_change(obj: Dict[str, Any], experiment: Any, path: str) -> None:
+    saved = obj.get("config")
+    if not isinstance(saved, str):
+        return
+    was = json.loads(saved).get("model")
+    now = json.loads(json.dumps(config_to_dict(experiment.model)))
+    if was is not None and was != now:
+        log.warning("checkpoint %s was trained with another model config (%s); loading it strictly anyway",
+                    path, _diff(was, now))
+
+
+def _diff(a: Dict[str, Any], b: Dict[str, Any]) -> str:
+    keys = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    return ", ".join(f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in keys[:6])
+
+
+def sample_results(out: Any, batch: Dict[str, Any], uses_command: bool) -> Dict[str, Dict[str, Any]]:
+    """Per-token result dicts from a PlanOutput: plan (T, 2), optional candidates (M, T, 2), scores (M,), command."""
+    plan = out.plan.detach().float().cpu().numpy().astype(np.float64)
+    cands = None if out.candidates is None else out.candidates.detach().float().cpu().numpy().astype(np.float64)
+    scores = None if out.scores is None else out.scores.detach().float().cpu().numpy().astype(np.float64)
+    command = batch.get("command") if uses_command else None
+    results: Dict[str, Dict[str, Any]] = {}
+    for i, token in enumerate(batch["token"]):
+        r: Dict[str, Any] = {"plan": plan[i]}
+        if cands is not None:
+            r["candidates"] = cands[i]
+            if scores is not None:
+                r["scores"] = scores[i]
+        if isinstance(command, torch.Tensor):
+            r["command"] = int(command[i])
+        results[str(token)] = r
+    return results
+
+
+def predict(model: Any, source: Source, batches: List[List[int]], ctx: D.DistContext, workers: int = 0,
+            progress: bool = True) -> Dict[str, Dict[str, Any]]:
+    """Run ``model`` over this rank's batches; token -> result."""
+    results: Dict[str, Dict[str, Any]] = {}
+    loader = infer_loader(source, batches, workers)
+    if loader is None:
+        return results
+    uses_command = bool(getattr(model.inputs, "command", False))
+    bar = tqdm(loader, total=len(batches), desc="test", unit="batch", disable=not (progress and ctx.is_main))
+    with torch.inference_mode():
+        for batch in bar:
+            out = model(to_device(batch, ctx.device))
+            results.update(sample_results(out, batch, uses_command))
+    return results
+
+
+def make_test_meta(experiment: Any, model: Any, info: Dict[str, Any], config_path: Optional[str], split: str,
+                   n: int, ctx: D.DistContext) -> Dict[str, Any]:
+    """The predictions file's meta block (see the module docstring)."""
+    from ddeval.eval.predictions import COMMAND_SOURCES, make_meta
+
+    inputs = dict(model.inputs.to_dict())
+    source = inputs.get("command_source")
+    if source not in COMMAND_SOURCES:  # a free-text description: the engine's batches derive it from the GT
+        source = "gt_future" if inputs.get("command") else "none"
+    meta = make_meta(str(experiment.name), checkpoint=info["checkpoint"],
+                     config=os.path.abspath(config_path) if config_path else None,
+                     camera=bool(inputs.get("camera")), ego_status=bool(inputs.get("ego_status")),
+                     command=bool(inputs.get("command")), command_source=source)
+    meta["inputs"] = {**inputs, "command_source": source}
+    meta.update(checkpoint_sha256=info["sha256"], checkpoint_iteration=info["iteration"],
+                config_resolved=config_to_dict(experiment), model_class=f"{type(model).__module__}:"
+                f"{type(model).__qualname__}", split=split, num_samples=n, world_size=ctx.world_size,
+                ddeval_version=__version__)
+    return meta
+
+
+def run_test(experiment: Any, out: str, checkpoint: Optional[str] = None, infos_dir: Optional[str] = None,
+             split: Optional[str] = None, config_path: Optional[str] = None, overwrite: bool = False,
+             device: str = "auto", progress: bool = True, ctx: Optional[D.DistContext] = None) -> Dict[str, Any]:
+    """Write the predictions of ``experiment.model`` over ``split`` to ``out``; returns a summary dict (rank 0:
+    path, samples, seconds; other ranks: their sample count)."""
+    import time
+
+    t0 = time.time()
+    if os.path.exists(out) and not overwrite:
+        raise OutputExistsError(out)
+    own = ctx is None
+    ctx = ctx or D.init_distributed(device)
+    try:
+        if infos_dir is not None:
+            experiment = dataclasses.replace(experiment, data=dataclasses.replace(experiment.data,
+                                                                                  infos_dir=infos_dir))
+        split = split or experiment.data.test_split
+        info = build_model(experiment, checkpoint, ctx.device)
+        source = build_source(experiment.data, split, train=False)
+        batches = scene_batches(source, experiment.data.batch_size, ctx.rank, ctx.world_size)
+        mine = predict(info["model"], source, batches, ctx, int(experiment.data.num_workers), progress)
+        gathered = D.all_gather_objects(mine, ctx)
+        summary: Dict[str, Any] = {"samples": len(mine)}
+        if ctx.is_main:
+            summary = _write(gathered, source, experiment, info, config_path, split, out, overwrite, ctx)
+            summary["seconds"] = round(time.time() - t0, 2)
+        D.barrier(ctx)
+        return summary
+    finally:
+        if own:
+            D.shutdown(ctx)
+
+
+def _write(gathered: List[Dict[str, Dict[str, Any]]], source: Source, experiment: Any, info: Dict[str, Any],
+           config_path: Optional[str], split: str, out: str, overwrite: bool, ctx: D.DistContext) -> Dict[str, Any]:
+    from ddeval.eval.predictions import write_predictions
+
+    merged: Dict[str, Dict[str, Any]] = {}
+    for part in gathered:
+        merged.update(part)
+    missing = [t for t in source.tokens if t not in merged]
+    if missing:
+        raise InputError("inference", f"a prediction for each of the {len(source.tokens)} samples",
+                         f"{len(missing)} missing (e.g. {missing[0]})")
+    ordered = {t: merged[t] for t in source.tokens}
+    meta = make_test_meta(experiment, info["model"], info, config_path, split, len(ordered), ctx)
+    write_predictions(out, meta, ordered, overwrite=overwrite)
+    log.info("wrote %d predictions of %s (%s split) to %s", len(ordered), experiment.name, split, out)
+    return {"path": out, "samples": len(ordered), "split": split, "model": experiment.name}

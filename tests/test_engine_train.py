@@ -1,0 +1,184 @@
+"""`ddeval train`: NaN guard, work-dir rules, checkpoint contents, exact resume after SIGKILL, 2 processes == 1."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import time
+from dataclasses import dataclass
+
+import pytest
+import torch
+from ddeval_plugins.baselines.planners import EgoMLP
+from engine_utils import EGO_MLP, GT_ORACLE, ROOT, ddeval_cmd, engine_infos, env, final_weights, run, torch_threads
+
+from ddeval.config import ConfigError, load_config
+from ddeval.engine import checkpoint as ck
+from ddeval.engine.logging import read_jsonl
+from ddeval.engine.train import NonFiniteLossError, train
+from ddeval.errors import InputError
+
+
+@pytest.fixture(scope="module")
+def infos(tiny_root, tmp_path_factory):
+    return engine_infos(tiny_root, tmp_path_factory)
+
+
+def _experiment(infos_dir, **train_changes):
+    exp = load_config(EGO_MLP, [f"data.infos_dir={infos_dir}", "model.hidden=32", "data.batch_size=8"])
+    return dataclasses.replace(exp, train=dataclasses.replace(exp.train, **train_changes))
+
+
+class _Flaky(EgoMLP):
+    """An ego MLP whose loss is nan on chosen calls (counted from 1)."""
+
+    def __init__(self, bad):
+        super().__init__(hidden=32, layers=2)
+        self.bad, self.calls = set(bad), 0
+
+    def loss(self, batch):
+        self.calls += 1
+        out = super().loss(batch)
+        if self.calls in self.bad:
+            out["loss_plan_l1"] = out["loss_plan_l1"] * float("nan")
+        return out
+
+
+@dataclass(frozen=True)
+class _FlakyConfig:
+    bad: tuple = ()
+
+    def build(self):
+        return _Flaky(self.bad)
+
+
+def test_nonfinite_steps_are_skipped_logged_then_stop(infos, tmp_path):
+    exp = dataclasses.replace(_experiment(infos, iterations=12, checkpoint_interval=4, log_interval=1,
+                                          max_nonfinite_steps=3), model=_FlakyConfig(bad=(2, 3, 6, 7, 8)))
+    with torch_threads(1), pytest.raises(NonFiniteLossError, match="3 steps in a row.*iteration 8") as err:
+        train(exp, str(tmp_path / "w"), progress=False)
+    assert "last good checkpoint" in str(err.value) and "iter_0000004.pt" in str(err.value)
+    records = read_jsonl(str(tmp_path / "w" / "log.jsonl"))
+    assert [r["iter"] for r in records if r["event"] == "nonfinite"] == [2, 3, 6, 7, 8]
+    assert [r["streak"] for r in records if r["event"] == "nonfinite"] == [1, 2, 1, 2, 3]
+    assert [r["iter"] for r in records if r["event"] == "train"] == [1, 4, 5]  # skipped steps log no train record
+
+
+def test_a_skipped_step_leaves_the_weights_alone(infos, tmp_path):
+    exp = dataclasses.replace(_experiment(infos, iterations=2, checkpoint_interval=1, log_interval=1),
+                              model=_FlakyConfig(bad=(2,)))
+    with torch_threads(1):
+        train(exp, str(tmp_path / "w"), progress=False)
+    w1, w2 = final_weights(str(tmp_path / "w"), 1), final_weights(str(tmp_path / "w"), 2)
+    assert all(torch.equal(w1[k], w2[k]) for k in w1)
+
+
+def test_work_dir_rules_and_checkpoint_contents(infos, tmp_path):
+    wd = str(tmp_path / "w")
+    exp = _experiment(infos, iterations=3, checkpoint_interval=2)
+    with torch_threads(1):
+        result = train(exp, wd, progress=False)
+        assert sorted(os.listdir(wd)) == ["config.json", "iter_0000002.pt", "iter_0000003.pt", "latest.json",
+                                          "log.jsonl"]
+        with pytest.raises(InputError, match="not empty; pass --resume"):
+            train(exp, wd, progress=False)
+        train(dataclasses.replace(exp, train=dataclasses.replace(exp.train, iterations=1)), wd, overwrite=True,
+              progress=False)
+    assert sorted(os.listdir(wd)) == ["config.json", "iter_0000001.pt", "latest.json", "log.jsonl"]
+    assert result.iterations == 3 and result.checkpoint.endswith("iter_0000003.pt")
+    obj = torch.load(os.path.join(wd, "iter_0000001.pt"), weights_only=True)
+    assert obj["format"] == ck.FORMAT and obj["iteration"] == 1 and obj["world_size"] == 1
+    assert set(obj) >= {"model", "optimizer", "scheduler", "scaler", "rng", "sampler", "config", "anchors"}
+    assert set(obj["rng"][0]) == {"python", "numpy", "torch", "cuda"}
+    assert obj["sampler"]["step"] == 1 and obj["scheduler"]["last_iter"] == 0
+    saved = json.loads(obj["config"])
+    assert saved["model"]["hidden"] == 32 and saved["train"]["iterations"] == 1
+    with open(os.path.join(wd, "config.json")) as f:
+        assert json.load(f) == saved
+
+
+def test_resume_refuses_a_changed_config(infos, tmp_path):
+    wd = str(tmp_path / "w")
+    with torch_threads(1):
+        train(_experiment(infos, iterations=2, checkpoint_interval=1), wd, progress=False)
+        with pytest.raises(ConfigError, match="train.lr: 0.001 -> 0.5"):
+            train(_experiment(infos, iterations=3, lr=0.5), wd, resume=True, progress=False)
+    with open(os.path.join(wd, "config.json")) as f:
+        assert json.load(f)["train"]["lr"] == 0.001  # the refused run wrote nothing
+
+
+def test_a_model_without_loss_is_refused(infos, tmp_path):
+    exp = load_config(GT_ORACLE, [f"data.infos_dir={infos}"])
+    with pytest.raises(ConfigError, match="has nothing to train"):
+        train(exp, str(tmp_path / "w"), progress=False)
+
+
+def _train_args(infos, wd, iterations, extra=()):
+    return ddeval_cmd("train", EGO_MLP, "--work-dir", wd, "--set", f"data.infos_dir={infos}",
+                      "--set", f"train.iterations={iterations}", "--set", "train.checkpoint_interval=25",
+                      "--set", "train.log_interval=1", "--set", "train.deterministic=True",
+                      "--set", "model.hidden=64", "--device", "cpu", *extra)
+
+
+def _last_logged_iter(wd):
+    try:
+        with open(os.path.join(wd, "log.jsonl"), "rb") as f:
+            f.seek(max(0, os.path.getsize(f.name) - 4096))
+            lines = f.read().decode("utf-8", "replace").splitlines()
+        return max((json.loads(line).get("iter", -1) for line in lines[1:-1] if line.startswith("{")), default=-1)
+    except (OSError, ValueError):
+        return -1
+
+
+def _kill_mid_run(cmd, wd, at_least):
+    """Start `cmd` and SIGKILL it once its log shows iteration >= at_least; returns the last logged iteration."""
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            if _last_logged_iter(wd) >= at_least:
+                proc.send_signal(signal.SIGKILL)
+                break
+            time.sleep(0.005)
+    finally:
+        proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL, f"run ended before the kill: {proc.returncode}"
+    return _last_logged_iter(wd)
+
+
+def test_resume_after_sigkill_is_bit_identical(infos, tmp_path):
+    total = 400
+    ref, cut = str(tmp_path / "ref"), str(tmp_path / "cut")
+    run(_train_args(infos, ref, total))
+    killed_at = _kill_mid_run(_train_args(infos, cut, total), cut, at_least=60)  # checkpoints every 25
+    saved_at = torch.load(ck.WorkDir(cut).latest(), weights_only=True)["iteration"]
+    assert saved_at <= killed_at < total  # iterations past the last checkpoint are lost and are redone
+    run(_train_args(infos, cut, total, ["--resume"]))
+    a, b = final_weights(ref), final_weights(cut)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    def curve(wd):
+        return [(r["iter"], r["loss"]) for r in read_jsonl(os.path.join(wd, "log.jsonl"), "train")]
+
+    assert curve(cut) == curve(ref)  # the resumed log reads like the uninterrupted one
+    assert len(read_jsonl(os.path.join(cut, "log.jsonl"), "resume")) == 1
+
+
+def test_two_processes_match_one_process(infos, tmp_path):
+    # train_valid: every waypoint valid, so a per-rank mean of the L1 loss equals the global mean
+    def args(wd):
+        return ["train", EGO_MLP, "--work-dir", wd, "--set", f"data.infos_dir={infos}",
+                "--set", "data.train_split=train_valid", "--set", "data.batch_size=4",
+                "--set", "train.iterations=12", "--set", "train.log_interval=1",
+                "--set", "train.warmup_iters=2", "--set", "model.hidden=32", "--device", "cpu"]
+    one, two = str(tmp_path / "one"), str(tmp_path / "two")
+    run(ddeval_cmd(*args(one)))
+    run(ddeval_cmd(*args(two), nproc=2), timeout=240)
+    c1 = [r["loss"] for r in read_jsonl(os.path.join(one, "log.jsonl"), "train")]
+    c2 = [r["loss"] for r in read_jsonl(os.path.join(two, "log.jsonl"), "train")]
+    assert len(c1) == len(c2) == 12
+    assert c2 == pytest.approx(c1, rel=1e-5, abs=1e-6)
+    a, b = final_weights(one), final_weights(two)
+    assert all(torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-6) for k in a)
+    assert torch.load(os.path.join(two, "iter_0000012.pt"), weights_only=True)["world_size"] == 2
