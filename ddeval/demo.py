@@ -1,31 +1,42 @@
-"""`ddeval demo` / `make demo`: the main job on the synthetic dataset (for now: generate, summarise, preview)."""
+"""`ddeval demo` / `make demo`: the whole evaluation path on the synthetic dataset, as a user would run it.
+
+Steps (each is a `ddeval` command, printed before it runs; finished steps are skipped on a second run):
+synthetic data (if absent) -> summary + previews -> create-data -> kmeans -> three sensor-free baselines
+(constant velocity, GT oracle, the ego-status MLP trained with `ddeval train`) -> score under every protocol ->
+compare table under two protocols.
+"""
 from __future__ import annotations
 
 import argparse
 import json
 import logging
 import os
+import shlex
+from typing import List
 
 from ddeval.argtypes import integer, positive_int
 from ddeval.data.summary import dataset_summary, format_summary
 
 log = logging.getLogger(__name__)
+BASELINES = ("constant_velocity", "gt_oracle", "ego_mlp")
+COMPARE_PROTOCOLS = ("sparsedrive", "vad")
 
 
-def run_demo(data: str, preset: str, out: str, seed: int, workers: int, progress: bool = True) -> int:
-    """Generate the synthetic dataset into `data` if it is not there, print its summary, write preview pictures."""
+def _ddeval(argv: List[str], quiet: bool) -> None:
+    """Run one ddeval command in this process; stop the demo with its error if it fails."""
+    from ddeval.cli import main
+
+    print(f"\n$ ddeval {' '.join(shlex.quote(a) for a in argv)}", flush=True)
+    status = main((["--quiet"] if quiet else []) + argv)
+    if status != 0:
+        raise SystemExit(status)
+
+
+def _previews(data: str, out: str) -> None:
     from nuscenes.nuscenes import NuScenes
 
     from ddeval.viz.preview import bev_preview, camera_mosaic
 
-    if not os.path.isdir(os.path.join(data, "v1.0-mini")):
-        from ddeval.data.synthetic.generate import make_synthetic
-
-        log.info("no dataset at %s: generating the synthetic '%s' preset (seed %d)", data, preset, seed)
-        make_synthetic(data, preset, seed, workers=workers, progress=progress)
-    summary = dataset_summary(data, "v1.0-mini")
-    print(format_summary(summary))
-    os.makedirs(out, exist_ok=True)
     nusc = NuScenes(version="v1.0-mini", dataroot=data, verbose=False)
     scene = nusc.scene[0]
     keyframe = min(10, scene["nbr_samples"] - 1)
@@ -34,20 +45,77 @@ def run_demo(data: str, preset: str, out: str, seed: int, workers: int, progress
         sample = nusc.get("sample", sample)["next"]
     cams = camera_mosaic(nusc, sample, os.path.join(out, "cameras.png"))
     bev = bev_preview(nusc, scene["token"], os.path.join(out, "bev.png"), sample_index=keyframe)
+    print(f"preview           {cams}\n                  {bev}")
+
+
+def run_demo(data: str, preset: str, out: str, seed: int, workers: int, progress: bool = True,
+             configs: str = "configs/baselines", anchors: bool = True) -> int:
+    """Run the pipeline; outputs go under `out` (infos/, anchors/, baselines/, tables.md).
+
+    anchors=False skips the k-means step (the tiny preset has too few turning samples for 6 anchors per command).
+    """
+    quiet = not progress
+    if not os.path.isdir(os.path.join(data, "v1.0-mini")):
+        _ddeval(["make-synthetic", "--out", data, "--preset", preset, "--seed", str(seed),
+                 "--workers", str(workers)], quiet)
+    os.makedirs(out, exist_ok=True)
+    summary = dataset_summary(data, "v1.0-mini")
+    print("\n" + format_summary(summary))
     with open(os.path.join(out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
-    print(f"preview           {cams}\n                  {bev}")
+    _previews(data, out)
+    infos = os.path.join(out, "infos")
+    if not os.path.isfile(os.path.join(infos, "gt_cache", "index.json")):
+        _ddeval(["create-data", "--dataroot", data, "--version", "v1.0-mini", "--out", infos,
+                 "--workers", str(workers)], quiet)
+    anchor_dir = os.path.join(out, "anchors")
+    if anchors and not os.path.isfile(os.path.join(anchor_dir, "kmeans_plan_6.npz")):
+        _ddeval(["kmeans", "--infos", os.path.join(infos, "train.pkl"), "--kind", "plan", "--out", anchor_dir],
+                quiet)
+    metrics = [_baseline(name, configs, infos, out, quiet) for name in BASELINES]
+    tables = []
+    for protocol in COMPARE_PROTOCOLS:
+        from ddeval.eval.compare import compare, load_metrics_runs
+
+        tables.append(f"### protocol `{protocol}`\n\n" + compare(load_metrics_runs(metrics, protocol)))
+    text = "\n".join(tables)
+    with open(os.path.join(out, "tables.md"), "w") as f:
+        f.write(text)
+    print("\n" + text)
+    print(f"wrote {os.path.join(out, 'tables.md')}")
     return 0
+
+
+def _baseline(name: str, configs: str, infos: str, out: str, quiet: bool) -> str:
+    """Predictions and metrics of one baseline (training it first when it has something to learn)."""
+    config = os.path.join(configs, f"{name}.py")
+    folder = os.path.join(out, "baselines", name)
+    pred = os.path.join(folder, "predictions.json")
+    metrics = os.path.join(folder, "score", "metrics.json")
+    if os.path.isfile(metrics):
+        return metrics
+    test = ["test", config, "--data", infos, "--out", pred, "--overwrite"]
+    if name == "ego_mlp":
+        work = os.path.join(folder, "train")
+        _ddeval(["train", config, "--work-dir", work, "--overwrite", "--threads", "1",
+                 "--set", f"data.infos_dir={infos}"], quiet)
+        test += ["--checkpoint", work]
+    _ddeval(test, quiet)
+    _ddeval(["score", "--pred", pred, "--gt", infos, "--protocol", "all", "--out", os.path.dirname(metrics),
+             "--overwrite"], quiet)
+    return metrics
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of `ddeval demo`."""
     p.add_argument("--data", default="data/synthetic-mini", help="dataset folder; generated there if absent")
     p.add_argument("--preset", choices=["mini", "tiny"], default="mini", help="preset used when generating")
-    p.add_argument("--out", default="work/demo", help="folder for the demo's pictures and reports")
+    p.add_argument("--out", default="work/demo", help="folder for the demo's outputs (infos, anchors, tables)")
     p.add_argument("--seed", type=integer, default=0, help="world seed when generating")
-    p.add_argument("--workers", type=positive_int, default=2, help="processes when generating")
+    p.add_argument("--workers", type=positive_int, default=2, help="processes when generating / converting")
+    p.add_argument("--configs", default="configs/baselines", help="folder with the baseline config files")
 
 
 def run(args: argparse.Namespace) -> int:
-    return run_demo(args.data, args.preset, args.out, args.seed, args.workers, progress=not args.quiet)
+    return run_demo(args.data, args.preset, args.out, args.seed, args.workers, progress=not args.quiet,
+                    configs=args.configs)

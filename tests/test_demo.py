@@ -1,0 +1,37 @@
+"""`ddeval demo` end to end on the tiny synthetic dataset: infos, anchors, three baselines, scores, tables."""
+from __future__ import annotations
+
+import os
+import shutil
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_demo_runs_the_whole_evaluation_path(tiny_root, tmp_path, capsys):
+    from ddeval.demo import run_demo
+
+    configs = tmp_path / "configs"
+    configs.mkdir()
+    for name in ("constant_velocity", "gt_oracle"):
+        shutil.copy(os.path.join(ROOT, "configs", "baselines", f"{name}.py"), configs)
+    (configs / "ego_mlp.py").write_text(
+        "import dataclasses, runpy\n"
+        f"base = runpy.run_path({os.path.join(ROOT, 'configs', 'baselines', 'ego_mlp.py')!r})['config']\n"
+        "config = dataclasses.replace(base, train=dataclasses.replace(base.train, iterations=20,\n"
+        "                             checkpoint_interval=10, warmup_iters=2))\n")
+    out = tmp_path / "demo"
+    # (tiny has too few turning samples for 6 plan anchors per command: the k-means step is tested elsewhere)
+    assert run_demo(tiny_root, "tiny", str(out), 0, 1, progress=False, configs=str(configs), anchors=False) == 0
+    tables = (out / "tables.md").read_text()
+    for name in ("constant_velocity", "gt_oracle", "ego_mlp", "protocol `sparsedrive`", "protocol `vad`"):
+        assert name in tables
+    oracle = next(line for line in tables.splitlines() if line.startswith("| gt_oracle"))
+    assert oracle.split("|")[2].strip() == "0.00"  # the oracle's L2 at 1 s
+    for name in ("constant_velocity", "gt_oracle", "ego_mlp"):
+        assert (out / "baselines" / name / "score" / "metrics.json").is_file()
+    assert (out / "bev.png").is_file()
+    printed = capsys.readouterr().out
+    assert "$ ddeval create-data" in printed and "$ ddeval train" in printed
+    # a second run reuses every finished step
+    assert run_demo(tiny_root, "tiny", str(out), 0, 1, progress=False, configs=str(configs), anchors=False) == 0
+    assert "$ ddeval" not in capsys.readouterr().out
