@@ -4,11 +4,11 @@ import json
 import numpy as np
 import pytest
 
+from ddeval.fileio import atomic_write
 from ddeval.anchors.io import (
     FORMAT_VERSION,
     REQUIRED_META,
     anchor_stem,
-    atomic_write,
     expected_shape,
     load_anchors,
     save_anchors,

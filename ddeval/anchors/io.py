@@ -14,15 +14,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from ddeval.errors import InputError, OutputExistsError
+from ddeval.fileio import atomic_write
+from ddeval.errors import InputError
 
 #: Version of the .npz layout; bump when keys or meanings change.
 FORMAT_VERSION = 1
@@ -134,35 +133,6 @@ def load_anchors(
     return AnchorFile(anchors, meta, str(path))
 
 
-def atomic_write(path: PathLike, write: Callable[[Any], None], overwrite: bool = False) -> Path:
-    """Call ``write(binary_file)`` on a temp file next to ``path``, fsync, then rename it to ``path``.
-
-    Raises:
-        OutputExistsError: ``path`` exists and ``overwrite`` is False.
-    """
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise OutputExistsError(str(path))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-def write_text(path: PathLike, text: str, overwrite: bool = False) -> Path:
-    """Atomically write a UTF-8 text file."""
-    return atomic_write(path, lambda f: f.write(text.encode("utf-8")), overwrite)
-
-
 # ----------------------------------------------------------------------------------------------------------------
 
 
@@ -221,6 +191,6 @@ def _check_kind(kind: str) -> str:
 
 
 __all__ = [
-    "AnchorFile", "DEFAULT_K", "FORMAT_VERSION", "KINDS", "REQUIRED_META", "anchor_stem", "atomic_write",
-    "expected_shape", "load_anchors", "save_anchors", "save_npy", "sha256_file", "write_text",
+    "AnchorFile", "DEFAULT_K", "FORMAT_VERSION", "KINDS", "REQUIRED_META", "anchor_stem",
+    "expected_shape", "load_anchors", "save_anchors", "save_npy", "sha256_file",
 ]

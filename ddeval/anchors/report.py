@@ -21,7 +21,7 @@ from typing import Any, Dict, Union
 import numpy as np
 
 from ddeval.anchors.build import AnchorSet
-from ddeval.anchors.io import atomic_write, write_text
+from ddeval.fileio import atomic_write, atomic_write_text
 from ddeval.anchors.kmeans import assign
 
 #: A future whose last waypoint is less than this far (m) from its start is "stationary".
@@ -61,7 +61,7 @@ def format_coverage(report: Dict[str, Any]) -> str:
 
 def write_coverage(path: Union[str, Path], report: Dict[str, Any], overwrite: bool = False) -> Path:
     """Write the coverage dict as indented JSON, atomically."""
-    return write_text(path, json.dumps(report, indent=2, sort_keys=True) + "\n", overwrite)
+    return atomic_write_text(path, json.dumps(report, indent=2, sort_keys=True) + "\n", overwrite)
 
 
 def plot_anchors(path: Union[str, Path], anchor_set: AnchorSet, overwrite: bool = False) -> Path:

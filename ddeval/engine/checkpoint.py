@@ -26,11 +26,12 @@ import json
 import os
 import pickle
 import random
-import tempfile
 from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
 import torch
+
+from ddeval.fileio import atomic_write, atomic_write_text as write_text
 from torch import nn
 
 from ddeval.errors import DdevalError, InputError
@@ -65,37 +66,13 @@ def _clip(items: List[str]) -> str:
 
 # ------------------------------------------------------------------------------------------------ writing / reading
 def atomic_torch_save(obj: Any, path: str) -> None:
-    """``torch.save`` to a temporary file in ``path``'s folder, fsync, then ``os.replace`` onto ``path``."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_" + os.path.basename(path) + ".", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """``torch.save`` to ``path`` atomically (temporary file + fsync + ``os.replace``)."""
+    atomic_write(path, lambda f: torch.save(obj, f))
 
 
 def atomic_write_text(text: str, path: str) -> None:
-    """Write ``text`` (UTF-8) to ``path`` atomically (temporary file + fsync + ``os.replace``)."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_" + os.path.basename(path) + ".", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    write_text(path, text)
 
 
 def load_checkpoint(path: str, map_location: str | torch.device = "cpu") -> Dict[str, Any]:

@@ -41,13 +41,13 @@ import json
 import logging
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ddeval.errors import InputError, OutputExistsError
+from ddeval.errors import InputError
+from ddeval.fileio import atomic_write_json, OutputExistsError
 
 __all__ = ["SCHEMA", "SCHEMA_VERSION", "MAP_CLASSES", "COMMANDS", "COMMAND_SOURCES", "DETECTION_KEYS",
            "SamplePrediction", "Predictions", "validate_meta", "validate_result", "load_predictions",
@@ -475,18 +475,6 @@ def write_predictions(path: str, meta: Mapping[str, Any], results: Mapping[str, 
     data = {"meta": meta, "results": _to_jsonable(dict(results))}
     preds = _validate(data, str(path), None, False)
     payload = {"meta": preds.meta, "results": {tok: r.to_json() for tok, r in preds.results.items()}}
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_" + os.path.basename(path) + ".", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(payload, f, allow_nan=False, separators=(",", ":"))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_json(path, payload, allow_nan=False, separators=(",", ":"))
     preds.path = str(path)
     return preds
