@@ -105,3 +105,61 @@ def test_refuses_to_mix_protocols_in_a_column():
     with pytest.raises(InputError, match="fmt"):
         compare([sd], fmt="html")
     assert not math.isnan(float(_csv(compare([("x", sd)], fmt="csv"))[0]["L2_1s[sparsedrive]"]))
+
+
+def _hand_run(name, l2, col, fps=None):
+    """A run dict with hand-set tables (L2 m, collision fractions) under the registry's sparsedrive card."""
+    card = _run("sparsedrive")["protocol"]
+    out = {"name": name, "protocol": card, "table": {"L2": list(l2), "obj_box_col": list(col)}}
+    return dict(out, fps=fps) if fps is not None else out
+
+
+def test_best_bold_second_underlined_and_fps():
+    runs = [_hand_run("a", (0.1, 0.2, 0.3, 0.2), (0.001, 0.002, 0.003, 0.002), fps=5.0),
+            _hand_run("b", (0.2, 0.2, 0.4, 0.3), (0.000, 0.004, 0.003, 0.0023), fps=9.0),
+            _hand_run("c", (0.3, 0.5, 0.5, 0.4), (0.002, 0.001, 0.009, 0.005))]
+    md = compare(runs, fmt="markdown")
+    rows = {line.split(" | ")[0].strip("| "): line.strip("|").split(" | ")[1:] for line in md.splitlines()
+            if line.startswith("| ") and not line.startswith("| method")}
+    assert md.splitlines()[0].endswith("| FPS |")
+    # L2 1s: a best, b second; L2 2s: a and b tie for best, c second; Col 1s (%): 0.00 b, 0.10 a, 0.20 c
+    assert [rows[k][0] for k in "abc"] == ["**0.10**", "<u>0.20</u>", "0.30"]
+    assert [rows[k][1] for k in "abc"] == ["**0.20**", "**0.20**", "<u>0.50</u>"]
+    assert [rows[k][4] for k in "abc"] == ["<u>0.10</u>", "**0.00**", "0.20"]
+    assert [rows[k][-1].strip(" |") for k in "abc"] == ["<u>5.0</u>", "**9.0**", "–"]  # higher FPS is better
+    tex = compare(runs, fmt="latex")
+    assert r"\textbf{0.10} & \underline{0.20}" not in tex  # marks are per column, not per row
+    assert r"a & \textbf{0.10} & \textbf{0.20}" in tex and r"\underline{5.0} \\" in tex and "|c}" in tex
+    plain = _csv(compare(runs, fmt="csv"))
+    assert plain[0]["L2_1s[sparsedrive]"] == "0.10" and plain[1]["fps"] == "9.0" and plain[2]["fps"] == ""
+
+
+def test_published_fps_and_other_protocols_listed_separately():
+    run = _hand_run("ours", (0.2, 0.4, 0.7, 0.43), (0.0, 0.001, 0.002, 0.001))
+    md = compare([run], published_rows(("DiffusionDrive", "SparseDrive", "VAD")), protocol="sparsedrive")
+    main, other = md.split("Published rows under other protocols than 'sparsedrive'")
+    assert "DiffusionDrive [1]" in main and "| FPS |" in main.splitlines()[0]
+    assert "[vad]" not in main and "[sparsedrive_prerelease]" not in main  # main table: one protocol only
+    assert "VAD [" in other and "SparseDrive [" in other and "[vad]" in other
+    assert "[sparsedrive_prerelease]" in other  # SparseDrive's collision numbers keep their own protocol
+    assert "VAD [" not in main and "| SparseDrive [" not in main
+    rows = _csv(compare([run], published_rows(("DiffusionDrive", "VAD")), fmt="csv", protocol="sparsedrive"))
+    assert {r["method"]: r["kind"] for r in rows} == {"DiffusionDrive": "published", "ours": "run",
+                                                      "VAD": "published (other protocol)"}
+    assert rows[0]["fps"] == "8.2"
+    with pytest.raises(InputError, match="compare: protocol"):
+        compare([run], protocol="nope")
+    with pytest.raises(InputError, match="cannot share a column"):  # the refusal still holds with --protocol
+        compare([dict(run, protocol=dict(run["protocol"], ego_length=4.5))], "all", protocol="sparsedrive")
+
+
+def test_cli_compare_reads_fps_from_meta(tmp_path, capsys):
+    from ddeval.cli import main
+
+    run = _hand_run("m", (0.2, 0.4, 0.7, 0.43), (0.0, 0.001, 0.002, 0.001))
+    doc = {"schema": "ddeval.metrics", "model": "m", "meta": {"fps": 12.5}, "planning": {"sparsedrive": run}}
+    path = tmp_path / "metrics.json"
+    path.write_text(__import__("json").dumps(doc))
+    assert main(["compare", str(path), "--published", "--protocol", "sparsedrive"]) == 0
+    out = capsys.readouterr().out
+    assert "| m | " in out and "**12.5**" in out and "Published rows under other protocols" in out

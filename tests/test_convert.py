@@ -261,6 +261,58 @@ def test_future_boxes_in_gt_cache(converted, tables):
                 nxt = tables["sample"][nxt]["next"]
 
 
+def _wrap(angle):
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+def test_agent_motion_fields_in_gt_cache(converted, tables):
+    """Global centres, radar points, ego position and future yaw (the annotation chain's heading, lidar frame)."""
+    out, _ = converted
+    checked = 0
+    for split in ("train", "val"):
+        cache = load_gt_cache(out, split)
+        for i in range(len(cache)):
+            s = cache[i]
+            sd = tables["lidar_key"][s.token]
+            np.testing.assert_allclose(s.ego_global_xy, tables["ego_pose"][sd["ego_pose_token"]]["translation"][:2])
+            g2l = np.linalg.inv(_lidar2global(tables, s.token))
+            anns = [a for a in tables["sample_annotation"].values() if a["sample_token"] == s.token]
+            assert len(anns) == len(s.agent_boxes)
+            for ann in anns:
+                j = int(np.argmin(np.linalg.norm(s.agent_global_xy - ann["translation"][:2], axis=1)))
+                np.testing.assert_allclose(s.agent_global_xy[j], ann["translation"][:2], atol=1e-9)
+                assert s.agent_num_radar_pts[j] == ann["num_radar_pts"]
+                yaws, nxt = [], ann["next"]
+                while nxt and len(yaws) < int(s.agent_fut_mask[j].sum()):
+                    a = tables["sample_annotation"][nxt]
+                    rot = g2l[:3, :3] @ Quaternion(a["rotation"]).rotation_matrix
+                    yaws.append(np.arctan2(rot[1, 0], rot[0, 0]))
+                    nxt = a["next"]
+                k = len(yaws)
+                want = np.array(yaws + [yaws[-1] if k else s.agent_boxes[j, 6]] * (12 - k))
+                np.testing.assert_allclose(_wrap(s.agent_fut_yaw[j] - want), 0.0, atol=1e-3)
+                checked += k > 0
+    assert checked > 50
+
+
+def test_motion_gt_from_cache_equals_devkit_route(converted, tiny_nusc):
+    """The cache's motion GT = the reference's ``load_gt`` route through PredictHelper (motion_gt_from_nusc)."""
+    from ddeval.metrics.motion import motion_gt_from_cache, motion_gt_from_nusc
+
+    out, _ = converted
+    cache = load_gt_cache(out, "val")
+    want = motion_gt_from_nusc(tiny_nusc, cache.tokens)
+    got = motion_gt_from_cache(cache, range(len(cache)))
+    assert len(got.sample) == len(want.sample) > 0
+    # both are in per-sample annotation order
+    np.testing.assert_array_equal(got.sample, want.sample)
+    assert list(got.name) == list(want.name)
+    np.testing.assert_allclose(got.xy, want.xy, atol=1e-9)
+    np.testing.assert_array_equal(got.num_pts, want.num_pts)
+    np.testing.assert_array_equal(got.valid, want.valid)
+    np.testing.assert_allclose(got.traj, want.traj, atol=1e-4)
+
+
 # ------------------------------------------------------------------------------------------------------------ map
 def _map_geometry(tiny_root, location):
     """Global-frame shapely outlines straight from the expansion JSON: divider lines, crossing and road outlines."""
@@ -339,9 +391,12 @@ def test_gt_cache_matches_infos(converted, infos):
             np.testing.assert_array_equal(s.agent_num_lidar_pts, info["num_lidar_pts"])
             fut = np.cumsum(info["gt_agent_fut_trajs"].astype(np.float64), 1) + info["gt_boxes"][:, None, :2]
             np.testing.assert_allclose(s.agent_fut, fut, atol=1e-4)
-            assert len(s.boundaries) == len(info["map_annos"][2]) and len(s.dividers) == len(info["map_annos"][1])
-            for a, b in zip(s.boundaries + s.dividers, info["map_annos"][2] + info["map_annos"][1]):
-                np.testing.assert_array_equal(a, b)
+            annos = s.map_annos()
+            for label in (0, 1, 2):
+                assert len(annos[label]) == len(info["map_annos"][label])
+                for a, b in zip(annos[label], info["map_annos"][label]):
+                    np.testing.assert_array_equal(a, b)
+            np.testing.assert_array_equal(s.agent_num_radar_pts, info["num_radar_pts"])
             assert s.scene_token == info["scene_token"] and s.timestamp == info["timestamp"]
 
 

@@ -18,8 +18,11 @@ def _record(i: int, n_agents: int, steps: int) -> dict:
         "ego_fut": rng.normal(size=(6, 2)), "ego_fut_mask": np.arange(6) < steps, "command": i % 3,
         "fut_boxes": fut_boxes, "fut_box_names": [np.array(["car"] * len(b)) for b in fut_boxes],
         "agent_boxes": rng.normal(size=(n_agents, 7)), "agent_names": np.array(["pedestrian"] * n_agents),
-        "agent_num_lidar_pts": np.arange(n_agents), "agent_fut": rng.normal(size=(n_agents, 12, 2)),
-        "agent_fut_mask": rng.random((n_agents, 12)) > 0.5,
+        "agent_num_lidar_pts": np.arange(n_agents), "agent_num_radar_pts": np.arange(n_agents) * 2,
+        "agent_global_xy": rng.normal(size=(n_agents, 2)) + 400, "agent_fut": rng.normal(size=(n_agents, 12, 2)),
+        "agent_fut_mask": rng.random((n_agents, 12)) > 0.5, "agent_fut_yaw": rng.normal(size=(n_agents, 12)),
+        "ego_global_xy": rng.normal(size=2) + 400,
+        "ped_crossings": [rng.normal(size=(5, 2))] * (i % 2),
         "boundaries": [rng.normal(size=(k + 2, 2)) for k in range(i % 3)], "dividers": [rng.normal(size=(4, 2))],
     }
 
@@ -44,13 +47,20 @@ def test_round_trip(tmp_path):
             s = cache[rec["token"]]
             assert (s.token, s.scene_token, s.scene_name, s.timestamp, s.command) == (
                 rec["token"], "sc", "scene-0001", rec["timestamp"], rec["command"])
-            for key in ("ego_fut", "ego_fut_mask", "agent_boxes", "agent_names", "agent_num_lidar_pts", "agent_fut",
-                        "agent_fut_mask"):
+            for key in ("ego_fut", "ego_fut_mask", "ego_global_xy", "agent_boxes", "agent_names",
+                        "agent_num_lidar_pts", "agent_num_radar_pts", "agent_global_xy", "agent_fut",
+                        "agent_fut_mask", "agent_fut_yaw"):
                 np.testing.assert_array_equal(getattr(s, key), np.asarray(rec[key]).reshape(getattr(s, key).shape))
             assert len(s.fut_boxes) == len(rec["fut_boxes"])
-            for a, b in zip(s.fut_boxes + s.boundaries + s.dividers,
-                            rec["fut_boxes"] + rec["boundaries"] + rec["dividers"]):
+            assert [len(s.ped_crossings), len(s.dividers), len(s.boundaries)] == [
+                len(rec["ped_crossings"]), len(rec["dividers"]), len(rec["boundaries"])]
+            for a, b in zip(s.fut_boxes + s.ped_crossings + s.boundaries + s.dividers,
+                            rec["fut_boxes"] + rec["ped_crossings"] + rec["boundaries"] + rec["dividers"]):
                 np.testing.assert_array_equal(a, b)
+            annos = cache.map_annos(cache.index_of(rec["token"]))
+            assert [len(annos[k]) for k in (0, 1, 2)] == [len(rec[k]) for k in ("ped_crossings", "dividers",
+                                                                                  "boundaries")]
+            assert all(np.array_equal(x, y) for k in (0, 1, 2) for x, y in zip(annos[k], s.map_annos()[k]))
             assert [list(n) for n in s.fut_box_names] == [list(n) for n in rec["fut_box_names"]]
     assert cache.arrays["ego_fut"].shape == (3, 6, 2)
 
@@ -71,8 +81,19 @@ def test_version_mismatch(tmp_path):
     index = json.loads((folder / "index.json").read_text())
     index["format_version"] = 99
     (folder / "index.json").write_text(json.dumps(index))
-    with pytest.raises(InputError, match="format_version 1.*found 99"):
+    with pytest.raises(InputError, match="format_version 2.*found 99"):
         gtc.load_gt_cache(tmp_path)
+
+
+def test_older_npz_refused_by_version(tmp_path):
+    """A version-1 npz (no ped crossings, motion GT or future yaw) names the version, not the missing arrays."""
+    arrays = gtc.pack_records([_record(0, 1, 1)])
+    arrays["format_version"] = np.array(1, dtype=np.int64)
+    for key in ("agent_fut_yaw", "ped_crossing_points"):
+        arrays.pop(key)
+    gtc.write_npz(tmp_path / "val.npz", arrays)
+    with pytest.raises(InputError, match="format_version 2.*found 1"):
+        gtc.load_gt_cache(tmp_path / "val.npz")
 
 
 def test_not_a_gt_cache(tmp_path):

@@ -26,7 +26,7 @@ def test_demo_runs_the_whole_evaluation_path(tiny_root, tmp_path, capsys):
     for name in ("constant_velocity", "gt_oracle", "ego_mlp", "protocol `sparsedrive`", "protocol `vad`"):
         assert name in tables
     oracle = next(line for line in tables.splitlines() if line.startswith("| gt_oracle"))
-    assert oracle.split("|")[2].strip() == "0.00"  # the oracle's L2 at 1 s
+    assert oracle.split("|")[2].strip() == "**0.00**"  # the oracle's L2 at 1 s (the best: bold)
     for name in ("constant_velocity", "gt_oracle", "ego_mlp"):
         assert (out / "baselines" / name / "score" / "metrics.json").is_file()
     assert (out / "bev.png").is_file()

@@ -2,7 +2,7 @@
 
 Layout (written by ``ddeval create-data``)::
 
-    DIR/gt_cache/index.json     {"format": "ddeval-gt-cache", "format_version": 1, "frame": ..., "splits":
+    DIR/gt_cache/index.json     {"format": "ddeval-gt-cache", "format_version": 2, "frame": ..., "splits":
                                  {"train": {"file": "train.npz", "samples": 323, "sha256": ...}, "val": {...}}, ...}
     DIR/gt_cache/<split>.npz    flat arrays (below); loads with ``np.load(allow_pickle=False)``
 
@@ -24,6 +24,7 @@ ego_fut                  float64 (N, S, 2)   absolute lidar-origin waypoints at 
                                              last one is repeated)
 ego_fut_mask             bool (N, S)         waypoint exists
 command                  int64 (N,)          0 right, 1 left, 2 straight (derived from the GT future, spec §1.7)
+ego_global_xy            float64 (N, 2)      global x, y of the LIDAR_TOP keyframe's ego pose (motion range filter)
 fut_boxes                float64 (B, 7)      boxes of the next keyframes with >= 1 lidar point (any class, no range
                                              filter), moved into this sample's lidar frame
 fut_box_names            str (B,)            their (mapped) class names
@@ -33,11 +34,16 @@ fut_steps                int64 (N,)          number of future steps with boxes (
 agent_boxes              float64 (A, 7)      current boxes (all annotations, ``gt_boxes``)
 agent_names              str (A,)            mapped names (unmapped categories keep their raw name)
 agent_num_lidar_pts      int64 (A,)
+agent_num_radar_pts      int64 (A,)
+agent_global_xy          float64 (A, 2)      global annotation centre x, y (motion matching is in the global frame)
 agent_fut                float64 (A, T, 2)   absolute future centres (PredictHelper route, spec §1.5); steps past the
                                              last valid one repeat it
-agent_fut_mask           bool (A, T)
+agent_fut_mask           bool (A, T)          leading valid steps (valid count = row sum)
+agent_fut_yaw            float64 (A, T)      yaw of the future annotations rotated into this lidar frame (VAD's
+                                             obstacles); past the last valid step it repeats the last valid one
 agent_offsets            int64 (N + 1,)      agents of sample i are rows ``agent_offsets[i] : agent_offsets[i+1]``
-<kind>_points            float64 (P, 2)      kind in {boundary, divider}: polyline vertices (map_annos labels 2 / 1)
+<kind>_points            float64 (P, 2)      kind in {ped_crossing, divider, boundary}: raw polyline vertices
+                                             (``map_annos`` labels 0 / 1 / 2, not simplified)
 <kind>_point_offsets     int64 (L + 1,)      polyline j = points[point_offsets[j] : point_offsets[j+1]]
 <kind>_line_offsets      int64 (N + 1,)      polylines of sample i = lines line_offsets[i] : line_offsets[i+1]
 =======================  ==================  =========================================================================
@@ -61,10 +67,11 @@ from ddeval.errors import InputError
 
 FORMAT = "ddeval-gt-cache"
 #: Bump when the arrays or their meaning change; readers refuse other versions.
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 EGO_STEPS = 6
 AGENT_STEPS = 12
-MAP_KINDS = ("boundary", "divider")
+#: Map classes in SparseDrive's label order (``map_annos`` key = index): 0 ped_crossing, 1 divider, 2 boundary.
+MAP_KINDS = ("ped_crossing", "divider", "boundary")
 FRAME = ("current keyframe LIDAR_TOP frame: x right, y forward, z up, metres; yaw radians; boxes [x, y, z, l, w, "
          "h, yaw] geometric centre")
 INDEX_NAME = "index.json"
@@ -79,8 +86,11 @@ class GTSample:
         token, scene_token, scene_name: identity; timestamp: µs.
         ego_fut: (6, 2) absolute waypoints; ego_fut_mask: (6,) bool; command: 0 right, 1 left, 2 straight.
         fut_boxes: list over steps t = 0.. (+0.5 s ..) of (M_t, 7) boxes; fut_box_names: matching name arrays.
-        agent_boxes (A, 7), agent_names (A,), agent_num_lidar_pts (A,), agent_fut (A, 12, 2), agent_fut_mask (A, 12).
-        boundaries, dividers: lists of (n, 2) polylines.
+        ego_global_xy: (2,) global x, y of the ego pose, m.
+        agent_boxes (A, 7), agent_names (A,), agent_num_lidar_pts (A,), agent_num_radar_pts (A,),
+        agent_global_xy (A, 2) global centres, agent_fut (A, 12, 2), agent_fut_mask (A, 12),
+        agent_fut_yaw (A, 12) lidar-frame yaw of the future boxes.
+        ped_crossings, dividers, boundaries: lists of raw (n, 2) polylines (``map_annos`` 0 / 1 / 2).
     """
 
     token: str
@@ -90,15 +100,24 @@ class GTSample:
     ego_fut: np.ndarray
     ego_fut_mask: np.ndarray
     command: int
+    ego_global_xy: np.ndarray
     fut_boxes: List[np.ndarray]
     fut_box_names: List[np.ndarray]
     agent_boxes: np.ndarray
     agent_names: np.ndarray
     agent_num_lidar_pts: np.ndarray
+    agent_num_radar_pts: np.ndarray
+    agent_global_xy: np.ndarray
     agent_fut: np.ndarray
     agent_fut_mask: np.ndarray
+    agent_fut_yaw: np.ndarray
+    ped_crossings: List[np.ndarray]
     boundaries: List[np.ndarray]
     dividers: List[np.ndarray]
+
+    def map_annos(self) -> Dict[int, List[np.ndarray]]:
+        """``{0: ped crossings, 1: dividers, 2: boundaries}``: the info record's ``map_annos`` (lidar frame, m)."""
+        return {0: self.ped_crossings, 1: self.dividers, 2: self.boundaries}
 
 
 class GTCache:
@@ -135,16 +154,26 @@ class GTCache:
         return GTSample(
             token=self.tokens[i], scene_token=str(a["scene_token"][i]), scene_name=str(a["scene_name"][i]),
             timestamp=int(a["timestamp"][i]), ego_fut=a["ego_fut"][i], ego_fut_mask=a["ego_fut_mask"][i],
-            command=int(a["command"][i]),
+            command=int(a["command"][i]), ego_global_xy=a["ego_global_xy"][i],
             fut_boxes=[a["fut_boxes"][s:e] for s, e in fut], fut_box_names=[a["fut_box_names"][s:e] for s, e in fut],
             agent_boxes=a["agent_boxes"][lo:hi], agent_names=a["agent_names"][lo:hi],
-            agent_num_lidar_pts=a["agent_num_lidar_pts"][lo:hi], agent_fut=a["agent_fut"][lo:hi],
-            agent_fut_mask=a["agent_fut_mask"][lo:hi],
-            boundaries=_lines(a, "boundary", i), dividers=_lines(a, "divider", i),
+            agent_num_lidar_pts=a["agent_num_lidar_pts"][lo:hi], agent_num_radar_pts=a["agent_num_radar_pts"][lo:hi],
+            agent_global_xy=a["agent_global_xy"][lo:hi], agent_fut=a["agent_fut"][lo:hi],
+            agent_fut_mask=a["agent_fut_mask"][lo:hi], agent_fut_yaw=a["agent_fut_yaw"][lo:hi],
+            ped_crossings=_lines(a, "ped_crossing", i), boundaries=_lines(a, "boundary", i),
+            dividers=_lines(a, "divider", i),
         )
+
+    def map_annos(self, i: int) -> Dict[int, List[np.ndarray]]:
+        """``{0: ped crossings, 1: dividers, 2: boundaries}`` of sample i (raw polylines, lidar frame, m)."""
+        return {k: _lines(self.arrays, kind, int(i)) for k, kind in enumerate(MAP_KINDS)}
 
 
 # ------------------------------------------------------------------------------------------------------- writing
+#: Record key of each of :data:`MAP_KINDS`.
+RECORD_MAP_KEYS = ("ped_crossings", "dividers", "boundaries")
+
+
 def pack_records(records: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
     """Per-sample GT records (from :func:`ddeval.data.infos.build_scene`, sorted by timestamp) -> npz arrays."""
     n = len(records)
@@ -155,6 +184,7 @@ def pack_records(records: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
     out["ego_fut"] = _stack([r["ego_fut"] for r in records], (EGO_STEPS, 2), np.float64)
     out["ego_fut_mask"] = _stack([r["ego_fut_mask"] for r in records], (EGO_STEPS,), bool)
     out["command"] = np.array([r["command"] for r in records], dtype=np.int64).reshape(n)
+    out["ego_global_xy"] = _stack([np.asarray(r["ego_global_xy"])[:2] for r in records], (2,), np.float64)
 
     step_boxes: List[np.ndarray] = []
     step_names: List[np.ndarray] = []
@@ -173,13 +203,19 @@ def pack_records(records: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
     out["agent_names"] = _str_array([s for r in records for s in np.asarray(r["agent_names"]).tolist()])
     out["agent_num_lidar_pts"] = _concat([np.asarray(r["agent_num_lidar_pts"]).reshape(-1) for r in records], (),
                                          np.int64)
+    out["agent_num_radar_pts"] = _concat([np.asarray(r["agent_num_radar_pts"]).reshape(-1) for r in records], (),
+                                         np.int64)
+    out["agent_global_xy"] = _concat([np.asarray(r["agent_global_xy"]).reshape(-1, 2) for r in records], (2,),
+                                     np.float64)
+    out["agent_fut_yaw"] = _concat([np.asarray(r["agent_fut_yaw"]).reshape(-1, AGENT_STEPS) for r in records],
+                                   (AGENT_STEPS,), np.float64)
     out["agent_fut"] = _concat([np.asarray(r["agent_fut"]).reshape(-1, AGENT_STEPS, 2) for r in records],
                                (AGENT_STEPS, 2), np.float64)
     out["agent_fut_mask"] = _concat([np.asarray(r["agent_fut_mask"]).reshape(-1, AGENT_STEPS) for r in records],
                                     (AGENT_STEPS,), bool)
     out["agent_offsets"] = _offsets([len(np.asarray(r["agent_boxes"]).reshape(-1, 7)) for r in records])
 
-    for kind, key in (("boundary", "boundaries"), ("divider", "dividers")):
+    for kind, key in zip(MAP_KINDS, RECORD_MAP_KEYS):
         lines = [np.asarray(line, dtype=np.float64).reshape(-1, 2) for r in records for line in r[key]]
         out[f"{kind}_points"] = _concat(lines, (2,), np.float64)
         out[f"{kind}_point_offsets"] = _offsets([len(line) for line in lines])
@@ -261,8 +297,9 @@ def load_gt_cache(path_or_dir: Union[str, Path], split: str = "val", verify: boo
 
 
 REQUIRED_KEYS = ("format_version", "token", "scene_token", "scene_name", "timestamp", "ego_fut", "ego_fut_mask",
-                 "command", "fut_boxes", "fut_box_names", "fut_box_offsets", "fut_steps", "agent_boxes",
-                 "agent_names", "agent_num_lidar_pts", "agent_fut", "agent_fut_mask", "agent_offsets") + tuple(
+                 "command", "ego_global_xy", "fut_boxes", "fut_box_names", "fut_box_offsets", "fut_steps",
+                 "agent_boxes", "agent_names", "agent_num_lidar_pts", "agent_num_radar_pts", "agent_global_xy",
+                 "agent_fut", "agent_fut_mask", "agent_fut_yaw", "agent_offsets") + tuple(
     f"{k}_{s}" for k in MAP_KINDS for s in ("points", "point_offsets", "line_offsets"))
 
 
@@ -273,10 +310,11 @@ def _read_npz(path: Path) -> Dict[str, np.ndarray]:
     except Exception as exc:
         raise InputError(f"GT cache file {path}", "an npz written by `ddeval create-data`",
                          f"unreadable ({type(exc).__name__}: {exc})", _FIX) from None
+    if "format_version" in arrays:  # an older cache is refused by version first (clearer than missing arrays)
+        _check_version({"format": FORMAT, "format_version": int(arrays["format_version"])}, path)
     missing = [k for k in REQUIRED_KEYS if k not in arrays]
     if missing:
         raise InputError(f"GT cache file {path}", f"arrays {list(REQUIRED_KEYS)}", f"missing {missing}", _FIX)
-    _check_version({"format": FORMAT, "format_version": int(arrays["format_version"])}, path)
     return arrays
 
 

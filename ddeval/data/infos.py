@@ -310,10 +310,10 @@ def build_scene(nusc, scene_token: str, map_for: Callable[[str], Any], canbus,
     location_map = map_for(location)
 
     for k, (sample, frame) in enumerate(zip(samples, frames)):
-        info, fut_abs = sample_info(nusc, sample, frame, location, location_map, table, velocity_global,
-                                    fut_rows, fut_valid, l2g, k, ego_status[k], check_files)
+        info, agent_gt = sample_info(nusc, sample, frame, location, location_map, table, velocity_global,
+                                     fut_rows, fut_valid, l2g, k, ego_status[k], check_files)
         result.infos.append((nusc.getind("sample", sample["token"]), info))
-        result.gt.append(gt_record(info, fut_abs, scene["name"], l2g, k))
+        result.gt.append(gt_record(info, agent_gt, scene["name"], l2g, k))
     boxes = [i["gt_boxes"] for _, i in result.infos]
     lidar_pts = [i["num_lidar_pts"] for _, i in result.infos]
     names = [i["gt_names"] for _, i in result.infos]
@@ -325,9 +325,11 @@ def build_scene(nusc, scene_token: str, map_for: Callable[[str], Any], canbus,
 
 def sample_info(nusc, sample: dict, frame: LidarFrame, location: str, location_map: Any, table: AnnotationTable,
                 velocity_global: np.ndarray, fut_rows: np.ndarray, fut_valid: np.ndarray, lidar2global: np.ndarray,
-                k: int, ego_status: np.ndarray, check_files: bool = True) -> Tuple[Dict[str, Any], np.ndarray]:
-    """The info record of keyframe k of a scene (SparseDrive's key order) and its agents' absolute futures
-    (N, 12, 2) float64 (lidar frame). ``lidar2global`` (K, 4, 4) holds the scene's keyframe poses."""
+                k: int, ego_status: np.ndarray, check_files: bool = True
+                ) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
+    """The info record of keyframe k of a scene (SparseDrive's key order) and the agents' extra GT-cache fields
+    (``agent_fut`` (N, 12, 2), ``agent_fut_yaw`` (N, 12), ``agent_global_xy`` (N, 2), see :func:`_agents`).
+    ``lidar2global`` (K, 4, 4) holds the scene's keyframe poses."""
     info = _base_info(nusc, sample, frame, location, check_files)
     info["map_annos"] = location_map.annos(*lidar_map_pose(
         frame.calibrated_sensor["translation"], frame.calibrated_sensor["rotation"],
@@ -343,21 +345,25 @@ def sample_info(nusc, sample: dict, frame: LidarFrame, location: str, location_m
     info["gt_ego_fut_masks"] = mask[1:].astype(np.float32)
     info["gt_ego_fut_cmd"] = np.eye(3, dtype=np.float32)[cmd]
     info["ego_status"] = np.asarray(ego_status, dtype=np.float32).copy()
-    return info, agents["fut_abs"]
+    return info, agents["gt"]
 
 
-def gt_record(info: Dict[str, Any], agent_fut_abs: np.ndarray, scene_name: str, lidar2global: np.ndarray,
+def gt_record(info: Dict[str, Any], agent_gt: Dict[str, np.ndarray], scene_name: str, lidar2global: np.ndarray,
               k: int) -> Dict[str, Any]:
     """The GT-cache record of keyframe k (see :mod:`ddeval.data.gt_cache`), without ``fut_boxes`` (added once
-    the whole scene is built). Ego waypoints are absolute, float64, lidar frame."""
+    the whole scene is built). Ego waypoints are absolute, float64, lidar frame. ``agent_gt``: the extra agent
+    fields of :func:`_agents` (lidar-frame futures and future yaw, global centres)."""
     pos, mask = ego_future(lidar2global, k)
     return {
         "token": info["token"], "scene_token": info["scene_token"], "scene_name": scene_name,
         "timestamp": int(info["timestamp"]), "ego_fut": pos[1:, :2].copy(), "ego_fut_mask": mask[1:] > 0,
         "command": int(np.argmax(info["gt_ego_fut_cmd"])), "agent_boxes": info["gt_boxes"],
-        "agent_names": info["gt_names"], "agent_num_lidar_pts": info["num_lidar_pts"], "agent_fut": agent_fut_abs,
-        "agent_fut_mask": info["gt_agent_fut_masks"] > 0,
-        "boundaries": info["map_annos"][2], "dividers": info["map_annos"][1],
+        "agent_names": info["gt_names"], "agent_num_lidar_pts": info["num_lidar_pts"],
+        "agent_num_radar_pts": info["num_radar_pts"], "agent_fut": agent_gt["agent_fut"],
+        "agent_fut_mask": info["gt_agent_fut_masks"] > 0, "agent_fut_yaw": agent_gt["agent_fut_yaw"],
+        "agent_global_xy": agent_gt["agent_global_xy"],
+        "ego_global_xy": np.asarray(info["ego2global_translation"][:2], dtype=np.float64),
+        "ped_crossings": info["map_annos"][0], "boundaries": info["map_annos"][2], "dividers": info["map_annos"][1],
     }
 
 
@@ -402,8 +408,11 @@ def _agents(nusc, table: AnnotationTable, rows: np.ndarray, frame: LidarFrame, v
             fut_rows: np.ndarray, fut_valid: np.ndarray) -> Dict[str, Any]:
     """Box, name, flag and future fields of the sample's annotations ``rows`` (N,), in ``sample['anns']`` order.
 
-    Returns {"info": fields for the info record, "fut_abs": (N, 12, 2) float64 absolute future positions in the
-    lidar frame (steps past the last valid one repeat it, as cumsum of the stored offsets does)}.
+    Returns {"info": fields for the info record, "gt": GT-cache fields: ``agent_fut`` (N, 12, 2) float64 absolute
+    future positions in the lidar frame (steps past the last valid one repeat it, as cumsum of the stored offsets
+    does), ``agent_fut_yaw`` (N, 12) float64 yaw (rad, pyquaternion convention as ``gt_boxes``) of the future
+    annotations rotated into this keyframe's lidar frame (past the last valid step: the last valid yaw, the current
+    one without any) and ``agent_global_xy`` (N, 2) the annotations' global centres, m}.
     """
     n = len(rows)
     cs, pose = frame.calibrated_sensor, frame.ego_pose
@@ -426,6 +435,8 @@ def _agents(nusc, table: AnnotationTable, rows: np.ndarray, frame: LidarFrame, v
     prev = np.concatenate([center[:, None, :2], fut[:, :-1]], axis=1)
     offsets = np.where(valid[..., None], fut - prev, 0.0)
     fut_abs = np.cumsum(offsets, axis=1) + center[:, None, :2]
+    fut_yaw = _future_yaw(table.rotation[np.maximum(fut_rows[rows], 0)].reshape(n, AGENT_STEPS, 4), valid,
+                          boxes[:, 6], cs["rotation"], pose["rotation"])
     info = {
         "gt_boxes": boxes,
         "gt_names": names if n else np.array([], dtype="<U1"),
@@ -437,4 +448,30 @@ def _agents(nusc, table: AnnotationTable, rows: np.ndarray, frame: LidarFrame, v
         "gt_agent_fut_trajs": offsets.astype(np.float32).reshape(n, AGENT_STEPS, 2),
         "gt_agent_fut_masks": valid.astype(np.float32).reshape(n, AGENT_STEPS),
     }
-    return {"info": info, "fut_abs": fut_abs.reshape(n, AGENT_STEPS, 2)}
+    gt = {"agent_fut": fut_abs.reshape(n, AGENT_STEPS, 2), "agent_fut_yaw": fut_yaw,
+          "agent_global_xy": table.translation[rows, :2].reshape(n, 2).copy()}
+    return {"info": info, "gt": gt}
+
+
+def _future_yaw(q_fut_global: np.ndarray, valid: np.ndarray, yaw_now: np.ndarray, lidar2ego_rotation: Sequence[float],
+                ego2global_rotation: Sequence[float]) -> np.ndarray:
+    """Yaw of future annotations in the current lidar frame (what VAD's ``gt_agent_fut_yaw`` cumsum + current yaw
+    gives, up to multiples of 2 pi).
+
+    Args:
+        q_fut_global: (N, T, 4) global orientations [w, x, y, z] of the future annotations (garbage where invalid).
+        valid: (N, T) bool, leading valid steps.
+        yaw_now: (N,) current lidar-frame yaw (used before the first valid step, i.e. for agents without future).
+        lidar2ego_rotation / ego2global_rotation: the current keyframe's quaternions.
+
+    Returns:
+        (N, T) float64 radians; invalid steps repeat the last valid yaw.
+    """
+    n, t = valid.shape
+    to_lidar = quat_multiply(quat_conjugate(normalize_quat(lidar2ego_rotation)),
+                             quat_conjugate(normalize_quat(ego2global_rotation)))
+    q = normalize_quat(q_fut_global.reshape(-1, 4))
+    yaw = pyquaternion_yaw(quat_multiply(np.broadcast_to(to_lidar, q.shape), q)).reshape(n, t)
+    last = np.maximum.accumulate(np.where(valid, np.arange(t)[None, :], -1), axis=1)  # last valid step <= t
+    with_now = np.concatenate([np.asarray(yaw_now, dtype=np.float64).reshape(n, 1), yaw], axis=1)
+    return np.take_along_axis(with_now, last + 1, axis=1)

@@ -8,6 +8,12 @@ it. Published rows carry protocol names (``ddeval.eval.published``); L2 and coll
 protocols in one row (SparseDrive's pre-release collision code).
 
 Units: L2 in m; collision rates in % (ddeval results carry fractions and are multiplied by 100 here).
+
+Markdown and LaTeX mark the best value of each column in bold and the second underlined (lower is better for L2 and
+collision, higher for FPS; values are ranked as displayed, so equal shown values tie). An FPS column appears when a
+run's predictions meta (``meta.fps``) or a published row has one. With ``protocol=NAME`` the main table holds the runs
+of that protocol and the published rows whose L2 and collision protocols are both NAME; the other published rows
+follow in a separate table under their own protocol columns.
 """
 from __future__ import annotations
 
@@ -38,6 +44,7 @@ class _Row:
     source: str
     values: Dict[Tuple[str, str], Tuple[float, ...]]  # (quantity, protocol) -> 4 values
     note: str = ""
+    fps: Optional[float] = None
 
 
 def _card_json(card: Mapping[str, Any]) -> str:
@@ -91,7 +98,7 @@ def table_rows(results: Sequence[Any] = (), published: Union[None, str, Sequence
             if not known_protocol(proto):
                 raise InputError(f"compare: published row {r.method!r}", "a known protocol name", repr(proto))
         rows.append(_Row(r.method, "published", r.source, {("L2", r.l2_protocol): r.l2, ("Col", r.col_protocol): r.col},
-                         "" if r.verified else "protocol reported, not verified"))
+                         "" if r.verified else "protocol reported, not verified", r.fps))
     seen: Dict[str, str] = {}
     runs: Dict[str, _Row] = {}
     for name, res in _result_items(results):
@@ -100,6 +107,8 @@ def table_rows(results: Sequence[Any] = (), published: Union[None, str, Sequence
         table = res["table"]
         col_key = card.get("reported_col_key", "obj_box_col")
         row = runs.setdefault(name, _Row(name, "run", "this run", {}))
+        if res.get("fps") is not None:
+            row.fps = float(res["fps"])
         for qty, key, scale in (("L2", "L2", 1.0), ("Col", col_key, 100.0)):
             if key not in table:
                 continue
@@ -144,8 +153,96 @@ def _latex_escape(text: str) -> str:
     return text.replace("\x00", r"\textbackslash{}")
 
 
+def _ranks(columns: Sequence[Sequence[Optional[float]]], higher_better: Sequence[bool], digits: int
+           ) -> List[List[Optional[str]]]:
+    """Per column, "best" / "second" / None for each row (ranked by the value as displayed; ties share a rank).
+
+    Args:
+        columns: C columns of R values (None = no value); higher_better: (C,) direction per column.
+
+    Returns:
+        R lists of C marks; a column with fewer than two distinct shown values gets no marks.
+    """
+    n_rows = len(columns[0]) if columns else 0
+    marks: List[List[Optional[str]]] = [[None] * len(columns) for _ in range(n_rows)]
+    for j, (col, high) in enumerate(zip(columns, higher_better)):
+        shown = [None if v is None or math.isnan(v) else round(v, digits) for v in col]
+        distinct = sorted({v for v in shown if v is not None}, reverse=high)
+        if len(distinct) < 2:
+            continue
+        for i, v in enumerate(shown):
+            if v == distinct[0]:
+                marks[i][j] = "best"
+            elif v == distinct[1]:
+                marks[i][j] = "second"
+    return marks
+
+
+_MARK = {"markdown": {"best": "**{}**", "second": "<u>{}</u>"},
+         "latex": {"best": r"\textbf{{{}}}", "second": r"\underline{{{}}}"}}
+
+
+def _cells(rows: Sequence[_Row], groups: Sequence[Tuple[str, str]], digits: int, fmt: str,
+           with_fps: bool) -> List[List[str]]:
+    """Formatted cells (group values, then FPS), with best / second marks for Markdown and LaTeX."""
+    values = [[v for g in groups for v in (r.values.get(g) or (None,) * 4)] + ([r.fps] if with_fps else [])
+              for r in rows]
+    cells = [[_fmt(v, digits if j < 4 * len(groups) else 1) for j, v in enumerate(vals)] for vals in values]
+    if fmt in _MARK and rows:
+        higher = [False] * (4 * len(groups)) + ([True] if with_fps else [])
+        digit_per_col = [digits] * (4 * len(groups)) + ([1] if with_fps else [])
+        columns = [[vals[j] for vals in values] for j in range(len(higher))]
+        for j, col in enumerate(columns):
+            marks = _ranks([col], [higher[j]], digit_per_col[j])
+            for i in range(len(rows)):
+                if marks[i][0]:
+                    cells[i][j] = _MARK[fmt][marks[i][0]].format(cells[i][j])
+    return cells
+
+
+def _split_published(rows: Sequence[_Row], protocol: str) -> Tuple[List[_Row], List[_Row]]:
+    """(rows of ``protocol``: runs restricted to it + published rows entirely under it, the other published rows)."""
+    main, other = [], []
+    for r in rows:
+        if r.kind == "published" and any(p != protocol for _, p in r.values):
+            other.append(r)
+        else:
+            kept = {k: v for k, v in r.values.items() if k[1] == protocol}
+            if kept or r.kind == "published":
+                main.append(_Row(r.name, r.kind, r.source, kept, r.note, r.fps))
+    return main, other
+
+
+def _render(rows: Sequence[_Row], fmt: str, digits: int) -> str:
+    """One Markdown / LaTeX table (column groups per protocol, FPS when known, protocol notes, sources)."""
+    groups = _groups(rows)
+    with_fps = any(r.fps is not None for r in rows)
+    cells = _cells(rows, groups, digits, fmt, with_fps)
+    sources = list(dict.fromkeys(r.source for r in rows if r.kind == "published"))
+    labels = [r.name + (f" [{sources.index(r.source) + 1}]" if r.kind == "published" else "")
+              + (" (unverified protocol)" if r.note else "") for r in rows]
+    notes = _protocol_notes(groups)
+    if fmt == "markdown":
+        head = ["method"] + [f"{q} {s} ({UNITS[q]}) [{p}]" for q, p in groups for s in STEPS] + (
+            ["FPS"] if with_fps else [])
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        lines += ["| " + " | ".join([lab] + [c or "–" for c in cs]) + " |" for lab, cs in zip(labels, cells)]
+        lines += ["", "Column groups are protocols:"] + [f"- {n}" for n in notes]
+        lines += ["", "Sources:"] + [f"[{i + 1}] {s}" for i, s in enumerate(sources)] if sources else []
+        return "\n".join(lines) + "\n"
+    spec = "l" + "".join("|cccc" for _ in groups) + ("|c" if with_fps else "")
+    top = " & ".join([""] + [rf"\multicolumn{{4}}{{c}}{{{q} ({_latex_escape(UNITS[q])}), "
+                             rf"\texttt{{{_latex_escape(p)}}}}}" for q, p in groups] + (["FPS"] if with_fps else []))
+    sub = " & ".join(["Method"] + list(STEPS) * len(groups) + ([""] if with_fps else []))
+    body = [" & ".join([_latex_escape(lab)] + [c or "--" for c in cs]) + r" \\" for lab, cs in zip(labels, cells)]
+    lines = [rf"\begin{{tabular}}{{{spec}}}", r"\hline", top + r" \\", sub + r" \\", r"\hline", *body, r"\hline",
+             r"\end{tabular}", "", "% Column groups are protocols:"]
+    lines += [f"% {n}" for n in notes] + [f"% [{i + 1}] {s}" for i, s in enumerate(sources)]
+    return "\n".join(lines) + "\n"
+
+
 def compare(results: Sequence[Any] = (), published: Union[None, str, Sequence[Any]] = None, fmt: str = "markdown",
-            digits: int = 2) -> str:
+            digits: int = 2, protocol: Optional[str] = None) -> str:
     """A comparison table of runs and published rows.
 
     Args:
@@ -155,6 +252,9 @@ def compare(results: Sequence[Any] = (), published: Union[None, str, Sequence[An
             or None.
         fmt: ``"markdown"``, ``"latex"`` or ``"csv"``.
         digits: decimals shown.
+        protocol: restrict the main table to this protocol (the runs' columns of it and the published rows wholly
+            under it); published rows of other protocols are listed separately (Markdown / LaTeX: a second table
+            under their own protocol columns; CSV: ``kind`` = ``published (other protocol)``).
 
     Returns:
         The table as text; Markdown and LaTeX end with the protocol of every column group and the row sources.
@@ -166,35 +266,28 @@ def compare(results: Sequence[Any] = (), published: Union[None, str, Sequence[An
     if fmt not in FORMATS:
         raise InputError("compare: fmt", f"one of {FORMATS}", repr(fmt))
     rows = table_rows(results, published)
-    groups = _groups(rows)
-    cells = [[_fmt(v, digits) for g in groups for v in (r.values.get(g) or (None,) * 4)] for r in rows]
+    other: List[_Row] = []
+    if protocol is not None:
+        if not known_protocol(protocol):
+            raise InputError("compare: protocol", "a known protocol name", repr(protocol))
+        rows, other = _split_published(rows, protocol)
     if fmt == "csv":
+        every = rows + [_Row(r.name, "published (other protocol)", r.source, r.values, r.note, r.fps) for r in other]
+        groups = _groups(every)
+        with_fps = any(r.fps is not None for r in every)
+        cells = _cells(every, groups, digits, fmt, with_fps)
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
-        w.writerow(["method", "kind", "source"] + [f"{q}_{s}[{p}]" for q, p in groups for s in STEPS])
-        for r, c in zip(rows, cells):
+        w.writerow(["method", "kind", "source"] + [f"{q}_{s}[{p}]" for q, p in groups for s in STEPS]
+                   + (["fps"] if with_fps else []))
+        for r, c in zip(every, cells):
             w.writerow([r.name, r.kind, r.source] + c)
         return buf.getvalue()
-    sources = list(dict.fromkeys(r.source for r in rows if r.kind == "published"))
-    labels = [r.name + (f" [{sources.index(r.source) + 1}]" if r.kind == "published" else "")
-              + (" (unverified protocol)" if r.note else "") for r in rows]
-    notes = _protocol_notes(groups)
-    if fmt == "markdown":
-        head = ["method"] + [f"{q} {s} ({UNITS[q]}) [{p}]" for q, p in groups for s in STEPS]
-        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        lines += ["| " + " | ".join([lab] + [c or "–" for c in cs]) + " |" for lab, cs in zip(labels, cells)]
-        lines += ["", "Column groups are protocols:"] + [f"- {n}" for n in notes]
-        lines += ["", "Sources:"] + [f"[{i + 1}] {s}" for i, s in enumerate(sources)] if sources else []
-        return "\n".join(lines) + "\n"
-    spec = "l" + "".join("|cccc" for _ in groups)
-    top = " & ".join([""] + [rf"\multicolumn{{4}}{{c}}{{{q} ({_latex_escape(UNITS[q])}), "
-                             rf"\texttt{{{_latex_escape(p)}}}}}" for q, p in groups])
-    sub = " & ".join(["Method"] + list(STEPS) * len(groups))
-    body = [" & ".join([_latex_escape(lab)] + [c or "--" for c in cs]) + r" \\" for lab, cs in zip(labels, cells)]
-    lines = [rf"\begin{{tabular}}{{{spec}}}", r"\hline", top + r" \\", sub + r" \\", r"\hline", *body, r"\hline",
-             r"\end{tabular}", "", "% Column groups are protocols:"]
-    lines += [f"% {n}" for n in notes] + [f"% [{i + 1}] {s}" for i, s in enumerate(sources)]
-    return "\n".join(lines) + "\n"
+    text = _render(rows, fmt, digits)
+    if other:
+        title = f"Published rows under other protocols than {protocol!r} (their own columns):"
+        text += ("\n" + title + "\n\n" if fmt == "markdown" else "\n% " + title + "\n") + _render(other, fmt, digits)
+    return text
 
 
 def load_metrics_runs(paths: Sequence[str], protocol: Optional[str] = None) -> List[Tuple[str, Mapping[str, Any]]]:
@@ -209,9 +302,10 @@ def load_metrics_runs(paths: Sequence[str], protocol: Optional[str] = None) -> L
         if not isinstance(doc, dict) or doc.get("schema") != "ddeval.metrics":
             raise InputError(path, "schema 'ddeval.metrics' (a `ddeval score` output)",
                              repr(doc.get("schema") if isinstance(doc, dict) else type(doc).__name__))
+        fps = (doc.get("meta") or {}).get("fps")
         for name, result in doc.get("planning", {}).items():
             if protocol is None or name == protocol:
-                runs.append((str(doc.get("model") or path), result))
+                runs.append((str(doc.get("model") or path), dict(result, fps=fps) if fps is not None else result))
     if protocol is not None and not runs:
         raise InputError("--protocol", f"a protocol scored in {list(paths)}", repr(protocol),
                          "run `ddeval score --protocol all` or choose one of those scored")
@@ -232,5 +326,5 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("ddeval compare", "metrics.json files and/or --published", "neither")
     runs = load_metrics_runs(args.metrics, args.protocol)
     fmt = {"md": "markdown"}.get(args.fmt, args.fmt)
-    print(compare(runs, "all" if args.published else None, fmt, args.digits), end="")
+    print(compare(runs, "all" if args.published else None, fmt, args.digits, args.protocol), end="")
     return 0

@@ -1,12 +1,16 @@
-"""`ddeval score`: a predictions file + the GT cache -> L2 / collision tables under every protocol (+ detection).
+"""`ddeval score`: a predictions file + the GT cache -> L2 / collision tables under every protocol, their breakdown
+per command and moving / stationary, and detection / map / motion metrics where the predictions carry them.
 
 Scoring never builds the training pipeline and never runs a model: it reads the predictions file and the GT cache
-that `ddeval create-data` wrote. Every number is computed under a named protocol card, recorded in metrics.json.
+that `ddeval create-data` wrote. Map AP (SparseDrive's Chamfer AP) and the motion metrics (SparseDrive's minADE /
+minFDE / MR / EPA) read their GT from the cache; detection (mAP / NDS) runs the devkit's ``DetectionEval`` and so
+needs the nuScenes tables: the dataroot / version recorded in the cache index (``source``), or ``--dataroot``.
+Each part is scored over the samples that carry it. Every number is computed under a named protocol card, recorded
+in metrics.json.
 """
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from typing import Any, Dict, List, Optional, Sequence
 
@@ -14,7 +18,10 @@ import numpy as np
 
 from ddeval.data.gt_cache import EGO_STEPS, GTCache, load_gt_cache
 from ddeval.errors import InputError, OutputExistsError
+from ddeval.fileio import atomic_write_json, atomic_write_text
 from ddeval.eval.predictions import Predictions, load_predictions
+from ddeval.metrics.map_ap import evaluate_map, map_predictions_from
+from ddeval.metrics.motion import evaluate_motion, motion_gt_from_cache, motion_predictions_from
 from ddeval.metrics.planning import PROTOCOLS, PlanningResult, evaluate_planning
 from ddeval.metrics.protocols import get_protocol, select_obstacles
 
@@ -38,18 +45,13 @@ def _step_boxes(cache: GTCache, i: int) -> List[tuple]:
 def _agents_moved(cache: GTCache, i: int, keep: np.ndarray) -> List[np.ndarray]:
     """VAD's obstacles: the current agents `keep` moved along their GT futures (step t where the mask is 1).
 
-    Heading at step t follows the displacement to that step (the agent's own yaw while it stands still).
+    Returns 6 (M_t, 7) arrays (lidar frame): centre and yaw at step t are the GT future centre and the GT future
+    yaw (``agent_fut_yaw``, the future annotation's heading in this lidar frame), size and z the current box's.
     """
     a = cache.arrays
     lo, hi = int(a["agent_offsets"][i]), int(a["agent_offsets"][i + 1])
     boxes, fut, mask = a["agent_boxes"][lo:hi][keep], a["agent_fut"][lo:hi][keep], a["agent_fut_mask"][lo:hi][keep]
-    if "agent_fut_yaw" in a:
-        yaw = a["agent_fut_yaw"][lo:hi][keep]
-    else:
-        prev = np.concatenate([boxes[:, None, :2], fut[:, :-1]], axis=1)
-        step = fut - prev
-        moving = np.linalg.norm(step, axis=-1) > 0.05
-        yaw = np.where(moving, np.arctan2(step[..., 1], step[..., 0]), boxes[:, None, 6])
+    yaw = a["agent_fut_yaw"][lo:hi][keep]
     out = []
     for t in range(EGO_STEPS):
         on = mask[:, t] > 0
@@ -94,6 +96,58 @@ def score_planning(preds: Predictions, cache: GTCache, protocols: Sequence[str])
     return results
 
 
+def _part_tokens(preds: Predictions, cache: GTCache, has: str) -> List[str]:
+    """Cache tokens (cache order) whose prediction carries the optional part ``has`` (a SamplePrediction field)."""
+    return [t for t in cache.tokens if t in preds.results and getattr(preds.results[t], has) is not None]
+
+
+def score_map(preds: Predictions, cache: GTCache) -> Optional[Dict[str, Any]]:
+    """SparseDrive's map AP over the samples with a ``map`` prediction; GT = the cache's raw map polylines."""
+    tokens = _part_tokens(preds, cache, "map_labels")
+    if not tokens:
+        return None
+    gt = {t: cache.map_annos(cache.index_of(t)) for t in tokens}
+    return evaluate_map(map_predictions_from(preds), gt, sample_tokens=tokens)
+
+
+def score_motion(preds: Predictions, cache: GTCache) -> Optional[Dict[str, Any]]:
+    """SparseDrive's motion metrics over the samples with a ``motion`` prediction; GT and ego positions from the
+    cache (global frame for matching and range, lidar frame for the trajectories)."""
+    tokens = _part_tokens(preds, cache, "motion_trajectories")
+    if not tokens:
+        return None
+    rows = [cache.index_of(t) for t in tokens]
+    gt = motion_gt_from_cache(cache, rows)
+    return evaluate_motion(gt, motion_predictions_from(preds, tokens), cache.arrays["ego_global_xy"][rows])
+
+
+def _devkit(cache: GTCache, dataroot: Optional[str]) -> Any:
+    """The devkit ``NuScenes`` of the cache's source dataset (or of ``dataroot``), for detection scoring."""
+    source = cache.meta.get("source", {})
+    root = dataroot or source.get("dataroot")
+    version = source.get("version", "v1.0-mini" if dataroot is None else None)
+    if version is None:
+        version = "v1.0-trainval" if os.path.isdir(os.path.join(dataroot, "v1.0-trainval")) else "v1.0-mini"
+    if not root or not os.path.isdir(os.path.join(root, version)):
+        raise InputError("detection scoring", f"the nuScenes dataroot with {version}/ (the devkit's DetectionEval "
+                         "reads its tables)", f"nothing at {os.path.join(root or '?', version)}",
+                         "pass --dataroot DIR (the dataset `ddeval create-data` converted)")
+    from nuscenes.nuscenes import NuScenes
+
+    return NuScenes(version=version, dataroot=root, verbose=False)
+
+
+def score_detection(preds: Predictions, cache: GTCache, dataroot: Optional[str] = None) -> Optional[Dict[str, Any]]:
+    """nuScenes mAP / NDS (devkit ``DetectionEval``) over the samples with a ``detection`` prediction."""
+    tokens = _part_tokens(preds, cache, "detection")
+    if not tokens:
+        return None
+    from ddeval.metrics.detection import evaluate_detection  # imports the devkit's DetectionEval
+
+    nusc = _devkit(cache, dataroot)
+    return evaluate_detection(nusc, {t: preds.results[t].detection for t in tokens}, sample_tokens=tokens)
+
+
 def half_second_columns(result: PlanningResult, key: str) -> List[float]:
     """The protocol's own convention at 0.5 s ... 3.0 s; the 1/2/3 s values are the reference-exact ones."""
     native = result.table()[key]
@@ -128,6 +182,46 @@ def format_table(result: PlanningResult) -> str:
     return header + "\n" + "\n".join(rows)
 
 
+def _fmt(value: float, scale: float = 1.0) -> str:
+    return "n/a" if value is None or not np.isfinite(value) else f"{scale * value:.3f}"
+
+
+def format_breakdown(result: PlanningResult) -> str:
+    """Markdown table of the protocol's native 1 / 2 / 3 s / avg values per command and moving / stationary."""
+    col_key = result.protocol.reported_col_key
+    rows = [f"breakdown ({result.protocol.name}): L2 (m) and Col. (%) [{col_key}] at 1 / 2 / 3 s and avg",
+            "| group | samples | L2 1s | L2 2s | L2 3s | L2 avg | Col 1s | Col 2s | Col 3s | Col avg |",
+            "|---" * 10 + "|"]
+    for name, entry in result.breakdown.items():
+        table = entry["table"]
+        cells = [_fmt(v) for v in table["L2"]] + [_fmt(v, 100.0) for v in table.get(col_key, [None] * 4)]
+        rows.append(f"| {name} | {entry['num_samples']} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def format_perception(doc: Dict[str, Any]) -> List[str]:
+    """One line per scored perception part (detection, map, motion), naming its protocol and sample count."""
+    lines = []
+    det = doc.get("detection")
+    if det:
+        aps = ", ".join(f"{k} {v:.3f}" for k, v in det.get("mean_dist_aps", {}).items())
+        lines.append(f"detection ({det['protocol']['name']} {det['protocol']['config']}, "
+                     f"{det['protocol']['num_samples']} samples): mAP {det['mAP']:.4f} NDS {det['NDS']:.4f}"
+                     + (f" ({aps})" if aps else ""))
+    mp = doc.get("map")
+    if mp:
+        lines.append(f"map ({mp['protocol']['name']}, {mp['protocol']['num_samples']} samples): mAP {mp['mAP']:.4f} "
+                     + " ".join(f"{c} {mp[c]:.4f}" for c in mp["protocol"]["classes"]))
+    mo = doc.get("motion")
+    if mo:
+        for cls in mo["protocol"]["classes"]:
+            r = mo[cls]
+            lines.append(f"motion ({mo['protocol']['name']}, {mo['protocol']['num_samples']} samples) {cls}: "
+                         f"minADE {_fmt(r['min_ade_err'])} minFDE {_fmt(r['min_fde_err'])} "
+                         f"MR {_fmt(r['miss_rate_err'])} EPA {_fmt(r['EPA'])} ({r['num_gts']} GT)")
+    return lines
+
+
 def metrics_document(pred_path: str, preds: Predictions, cache: GTCache, gt_dir: str,
                      planning: Dict[str, PlanningResult], extra: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
     doc = {"schema": METRICS_SCHEMA, "schema_version": METRICS_VERSION, "predictions": os.path.abspath(pred_path),
@@ -139,22 +233,17 @@ def metrics_document(pred_path: str, preds: Predictions, cache: GTCache, gt_dir:
     return doc
 
 
-def _write_json(path: str, doc: Dict[str, Any]) -> None:
-    tmp = f"{path}.partial"
-    with open(tmp, "w") as f:
-        json.dump(doc, f, indent=2, default=float)
-    os.replace(tmp, path)
-
-
 def _write_csv(path: str, result: PlanningResult) -> None:
-    tmp = f"{path}.partial"
-    result.per_sample.to_csv(tmp, index=False)
-    os.replace(tmp, path)
+    atomic_write_text(path, result.per_sample.to_csv(index=False))
 
 
 def score(pred_path: str, gt_dir: str, protocols: Sequence[str] = ("all",), out_dir: Optional[str] = None,
-          split: str = "val", allow_missing: bool = False, overwrite: bool = False) -> Dict[str, Any]:
-    """Score a predictions file; print nothing, return the metrics document (and write it to `out_dir`)."""
+          split: str = "val", allow_missing: bool = False, overwrite: bool = False,
+          dataroot: Optional[str] = None) -> Dict[str, Any]:
+    """Score a predictions file; print nothing, return the metrics document (and write it to `out_dir`).
+
+    ``dataroot`` overrides the nuScenes folder the cache index records (only detection scoring reads it).
+    """
     names = list(PROTOCOLS) if "all" in protocols else list(protocols)
     for name in names:
         get_protocol(name)
@@ -166,13 +255,18 @@ def score(pred_path: str, gt_dir: str, protocols: Sequence[str] = ("all",), out_
         raise InputError(pred_path, f"predictions for the {split} samples of {gt_dir}", "none of them",
                          "score the split the predictions were made for (--split)")
     planning = score_planning(preds, cache, names)
-    doc = metrics_document(pred_path, preds, cache, gt_dir, planning)
+    parts = {"detection": score_detection(preds, cache, dataroot), "map": score_map(preds, cache),
+             "motion": score_motion(preds, cache)}
+    doc = metrics_document(pred_path, preds, cache, gt_dir, planning, {k: v for k, v in parts.items() if v})
+    doc["gt"]["scored_parts"] = {k: (v["protocol"]["num_samples"] if v else 0) for k, v in parts.items()}
+    doc["gt"]["missing"] = len(preds.missing)
     doc["tables"] = {name: format_table(r) for name, r in planning.items()}
+    doc["breakdown_tables"] = {name: format_breakdown(r) for name, r in planning.items()}
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
         for name, r in planning.items():
             _write_csv(os.path.join(out_dir, f"per_sample_{name}.csv"), r)
-        _write_json(os.path.join(out_dir, "metrics.json"), doc)
+        atomic_write_json(os.path.join(out_dir, "metrics.json"), doc, indent=2, default=float)
     return doc
 
 
@@ -185,13 +279,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="folder for metrics.json and per-sample CSVs")
     p.add_argument("--allow-missing", action="store_true", help="score the samples present, report the missing")
     p.add_argument("--overwrite", action="store_true", help="replace an existing metrics.json in --out")
+    p.add_argument("--dataroot", default=None,
+                   help="nuScenes folder for detection scoring (default: the one the GT cache index records)")
 
 
 def run(args: argparse.Namespace) -> int:
-    doc = score(args.pred, args.gt, [args.protocol], args.out, args.split, args.allow_missing, args.overwrite)
+    doc = score(args.pred, args.gt, [args.protocol], args.out, args.split, args.allow_missing, args.overwrite,
+                args.dataroot)
     print(f"model {doc['model']}: {doc['gt']['scored']} of {doc['gt']['samples']} {doc['gt']['split']} samples")
-    for table in doc["tables"].values():
+    for name, table in doc["tables"].items():
         print("\n" + table)
+        print("\n" + doc["breakdown_tables"][name])
+    lines = format_perception(doc)
+    if lines:
+        print("\n" + "\n".join(lines))
     if args.out:
         print(f"\nwrote {os.path.join(args.out, 'metrics.json')}")
     return 0

@@ -38,7 +38,8 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 __all__ = ["MOTION_NAME_MAPPING", "MOTION_CLASSES", "CLASS_RANGE", "MotionGT", "MotionPredictions",
-           "evaluate_motion", "motion_gt_from_nusc", "motion_predictions_from", "ego_positions", "pair_errors"]
+           "evaluate_motion", "motion_gt_from_nusc", "motion_gt_from_cache", "motion_predictions_from",
+           "ego_positions", "pair_errors"]
 
 MOTION_NAME_MAPPING: Dict[str, str] = {
     "car": "car", "truck": "car", "construction_vehicle": "car", "bus": "car", "trailer": "car",
@@ -322,6 +323,33 @@ def motion_gt_from_nusc(nusc: Any, sample_tokens: Sequence[str], seconds: float 
                     name=np.array([r[1] for r in rows], dtype=object),
                     xy=np.array([r[2] for r in rows], dtype=np.float64).reshape(g, 2),
                     num_pts=np.array([r[3] for r in rows], dtype=np.int64), traj=traj, valid=valid)
+
+
+def motion_gt_from_cache(cache: Any, sample_indices: Sequence[int]) -> MotionGT:
+    """The same GT as :func:`motion_gt_from_nusc`, read from a GT cache (no devkit needed).
+
+    Args:
+        cache: a :class:`ddeval.data.gt_cache.GTCache` (format 2: agent global centres, radar points).
+        sample_indices: cache rows of the scored samples; ``MotionGT.sample`` indexes this list.
+
+    Returns:
+        :class:`MotionGT` over the agents whose name maps to a motion class, in per-sample annotation order:
+        global (x, y), lidar + radar points, lidar-frame futures (zeros past ``valid`` = leading mask count).
+    """
+    a = cache.arrays
+    off = a["agent_offsets"]
+    rows = [np.arange(off[i], off[i + 1]) for i in sample_indices]
+    sample = np.repeat(np.arange(len(rows), dtype=np.int64), [len(r) for r in rows])
+    rows = np.concatenate(rows).astype(np.int64) if rows else np.zeros(0, dtype=np.int64)
+    merged = np.array([MOTION_NAME_MAPPING.get(str(n)) for n in a["agent_names"][rows]], dtype=object)
+    keep = np.array([m is not None for m in merged], dtype=bool)
+    rows, sample, merged = rows[keep], sample[keep], merged[keep]
+    mask = a["agent_fut_mask"][rows][:, :HORIZON]
+    valid = mask.sum(axis=1).astype(np.int64)
+    traj = np.where(mask[..., None], a["agent_fut"][rows][:, :HORIZON], 0.0)
+    return MotionGT(sample=sample, name=merged, xy=a["agent_global_xy"][rows].astype(np.float64),
+                    num_pts=(a["agent_num_lidar_pts"][rows] + a["agent_num_radar_pts"][rows]).astype(np.int64),
+                    traj=traj.astype(np.float64), valid=valid)
 
 
 def motion_predictions_from(predictions: Any, sample_tokens: Sequence[str],

@@ -5,9 +5,11 @@ from .decode import decode_detections, decode_map, to_nuscenes_boxes
 from .decoder_layers import DECODER_OPS, DecoderLayers, sparse4d_operation_order, validate_operation_order
 from .deformable import DeformableFeatureAggregation, aggregate, project_points
 from .depth import DenseDepthNet
+from .head import Sparse4DHead, build_det_head, build_map_head
 from .instance_bank import InstanceBank, project_box_anchors, project_point_anchors
 from .keypoints import BoxKeyPointsGenerator, PointKeyPointsGenerator
 from .layer_builders import det_layer_builders, map_layer_builders
+from .model import SparsePerception
 from .losses import detection_loss, gaussian_focal_loss, map_loss, sigmoid_focal_loss
 from .neck import FPN, GridMask
 from .resnet import ResNet, load_torchvision_weights
@@ -33,7 +35,11 @@ __all__ = [
     "PolylineTarget",
     "ResNet",
     "Scale",
+    "Sparse4DHead",
+    "SparsePerception",
     "aggregate",
+    "build_det_head",
+    "build_map_head",
     "decode_detections",
     "decode_map",
     "det_layer_builders",

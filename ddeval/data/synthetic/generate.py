@@ -41,7 +41,7 @@ MINI_SCENES = (
     ("scene-0916", "singapore-queenstown", 41), ("scene-1077", "singapore-hollandvillage", 41),
     ("scene-1094", "singapore-hollandvillage", 40), ("scene-1100", "singapore-hollandvillage", 40),
 )
-TURN_PLANS = (("left", "right"), ("right", "left"), ("left", "straight", "right"), ("right", "straight", "left"))
+TURN_PLANS = (("left", "right"), ("right", "left"))
 
 
 @dataclass(frozen=True)

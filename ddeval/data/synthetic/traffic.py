@@ -359,7 +359,7 @@ def simulate(agents: List[Agent], duration: float, signals: Signals) -> Trajecto
             gap[m], lead_v[m] = _red_light(agents[i].route.stops, s[i], v[i], shape["length"][i], t, signals,
                                            gap[m], lead_v[m])
         cap = _speed_caps(drivers, bank, s, v0)
-        a[drivers] = [_idm(v[i], cap[m], gap[m], lead_v[m]) for m, i in enumerate(drivers)]
+        a[drivers] = _idm(v[drivers], cap, gap, lead_v)
         for i in walkers:
             waiting = any(s[i] <= sw < s[i] + 0.3 and not signals.is_green(t, node, axis, "through")
                           for sw, node, axis in agents[i].waits_at)
@@ -419,11 +419,9 @@ def _red_light(stops, s_i: float, v_i: float, length_i: float, t: float, signals
     return gap, lead_v
 
 
-def _idm(v: float, v0: float, gap: float, lead_v: float) -> float:
-    """Intelligent Driver Model acceleration (m/s^2), clipped to [-6, IDM_ACCEL]."""
-    free = 1.0 - (v / max(v0, 0.1)) ** 4
-    if not np.isfinite(gap):
-        return float(np.clip(IDM_ACCEL * free, -6.0, IDM_ACCEL))
+def _idm(v: np.ndarray, v0: np.ndarray, gap: np.ndarray, lead_v: np.ndarray) -> np.ndarray:
+    """Intelligent Driver Model accelerations (m/s^2), clipped to [-6, IDM_ACCEL]; arrays of one shape."""
+    free = 1.0 - (v / np.maximum(v0, 0.1)) ** 4
     desired = IDM_MIN_GAP + v * IDM_HEADWAY + v * (v - lead_v) / (2 * np.sqrt(IDM_ACCEL * IDM_BRAKE))
-    a = IDM_ACCEL * (free - (max(desired, 0.0) / max(gap, 0.1)) ** 2)
-    return float(np.clip(a, -6.0, IDM_ACCEL))
+    interaction = np.where(np.isfinite(gap), (np.maximum(desired, 0.0) / np.maximum(gap, 0.1)) ** 2, 0.0)
+    return np.clip(IDM_ACCEL * (free - interaction), -6.0, IDM_ACCEL)

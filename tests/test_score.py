@@ -1,0 +1,165 @@
+"""`ddeval score` end to end on the tiny synthetic dataset: GT as prediction for detection / map / motion, a
+constant-velocity planner through the CLI (L2 checked against a direct computation), bad inputs exit 2."""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from ddeval.cli import main
+from ddeval.data.convert import create_data
+from ddeval.data.gt_cache import load_gt_cache
+from ddeval.eval.predictions import make_meta, write_predictions
+from ddeval.eval.score import score
+from ddeval.metrics.detection import evaluate_detection, ground_truth_submission
+from ddeval.metrics.map_ap import MAP_CLASSES
+from ddeval.metrics.motion import CLASS_RANGE, MOTION_NAME_MAPPING
+
+
+@pytest.fixture(scope="module")
+def infos_dir(tiny_root, tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("score") / "infos")
+    create_data(tiny_root, "v1.0-mini", out, workers=1, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def cache(infos_dir):
+    return load_gt_cache(infos_dir, "val")
+
+
+def _cv_plan(ego_fut: np.ndarray) -> np.ndarray:
+    """Constant velocity from the first GT step: waypoint t = (t + 1) * ego_fut[0]; (6, 2)."""
+    return np.arange(1, 7, dtype=np.float64)[:, None] * ego_fut[0][None, :]
+
+
+def _gt_results(cache, nusc):
+    """GT as prediction: detection = the annotations, map = the raw polylines, motion = the GT futures (6 modes)."""
+    from nuscenes.eval.detection.constants import DETECTION_NAMES
+
+    det = ground_truth_submission(nusc, cache.tokens)
+    results = {}
+    for i, tok in enumerate(cache.tokens):
+        s = cache[i]
+        # ground_truth_submission keeps annotations (sample order) with a detection name and >= 1 point
+        kept = np.array([n in DETECTION_NAMES for n in s.agent_names], dtype=bool) & (
+            s.agent_num_lidar_pts + s.agent_num_radar_pts >= 1)
+        assert kept.sum() == len(det[tok])
+        fut = s.agent_fut[kept]
+        annos = s.map_annos()
+        results[tok] = {
+            "plan": s.ego_fut.tolist(), "detection": det[tok],
+            "map": [{"label": MAP_CLASSES[k], "points": line.tolist(), "score": 1.0}
+                    for k in (0, 1, 2) for line in annos[k] if len(line) >= 2],
+            "motion": {"trajectories": np.repeat(fut[:, None], 6, axis=1).tolist(),
+                       "probabilities": np.full((len(fut), 6), 1 / 6).tolist()},
+        }
+    return results, det
+
+
+def _epa_of_perfect(cache, cls):
+    """Fraction of the in-range GT agents of ``cls`` (with points) that have at least one future step."""
+    have, total = 0, 0
+    for i in range(len(cache)):
+        s = cache[i]
+        merged = np.array([MOTION_NAME_MAPPING.get(str(n)) for n in s.agent_names], dtype=object)
+        near = np.linalg.norm(s.agent_global_xy - s.ego_global_xy, axis=1) < CLASS_RANGE[cls]
+        sel = (merged == cls) & near & (s.agent_num_lidar_pts + s.agent_num_radar_pts != 0)
+        total += int(sel.sum())
+        have += int((s.agent_fut_mask[sel].sum(1) > 0).sum())
+    return have / total
+
+
+def test_gt_as_prediction_scores_perfectly(infos_dir, cache, tiny_nusc, tmp_path):
+    results, det = _gt_results(cache, tiny_nusc)
+    pred = str(tmp_path / "pred.json")
+    write_predictions(pred, make_meta("gt-oracle", camera=False), results)
+    doc = score(pred, infos_dir, ["sparsedrive"], str(tmp_path / "out"))
+
+    assert doc["gt"]["scored_parts"] == {"detection": len(cache), "map": len(cache), "motion": len(cache)}
+    # map: every class present in the GT has AP 1 (the GT is simplified by 0.2 m, well inside 0.5 m)
+    present = [c for c in MAP_CLASSES if doc["map"]["per_class"][c]["num_gts"] > 0]
+    assert present == list(MAP_CLASSES)
+    assert doc["map"]["mAP"] == pytest.approx(1.0)
+    # motion: zero errors, EPA = the share of GT agents with a future
+    for cls in ("car", "pedestrian"):
+        r = doc["motion"][cls]
+        assert r["num_gts"] > 0
+        assert (r["min_ade_err"], r["min_fde_err"], r["miss_rate_err"]) == pytest.approx((0, 0, 0), abs=1e-9)
+        assert r["EPA"] == pytest.approx(_epa_of_perfect(cache, cls))
+    # detection: what the devkit gives the GT itself (AP 1 for present classes, 0 for absent ones)
+    want = evaluate_detection(tiny_nusc, det, sample_tokens=cache.tokens)
+    assert doc["detection"]["mAP"] == pytest.approx(want["mAP"]) and doc["detection"]["NDS"] == pytest.approx(
+        want["NDS"])
+    present = [c for c, ap in want["mean_dist_aps"].items() if ap > 0]
+    assert present and all(doc["detection"]["mean_dist_aps"][c] == pytest.approx(1.0) for c in present)
+    # planning with the GT plan: L2 0
+    assert doc["planning"]["sparsedrive"]["table"]["L2"] == pytest.approx([0, 0, 0, 0], abs=1e-6)
+
+    saved = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert {"detection", "map", "motion", "planning", "meta", "inputs"} <= set(saved)
+    assert saved["map"]["protocol"]["name"] == "sparsedrive_map"
+    assert saved["motion"]["protocol"]["name"] == "sparsedrive_motion"
+    assert saved["detection"]["protocol"]["name"] == "nuscenes_detection"
+
+
+def _write_cv(cache, path, tokens=None):
+    tokens = cache.tokens if tokens is None else tokens
+    results = {t: {"plan": _cv_plan(cache[t].ego_fut).tolist()} for t in tokens}
+    write_predictions(path, make_meta("constant-velocity", camera=False, command=False, command_source="none"),
+                      results)
+
+
+def test_cli_constant_velocity_end_to_end(infos_dir, cache, tmp_path, capsys):
+    pred, out = str(tmp_path / "cv.json"), str(tmp_path / "out")
+    _write_cv(cache, pred)
+    assert main(["score", "--pred", pred, "--gt", infos_dir, "--protocol", "sparsedrive", "--out", out]) == 0
+    text = capsys.readouterr().out
+    assert "protocol sparsedrive" in text
+    for group in ("command=right", "command=left", "command=straight", "motion=moving", "motion=stationary"):
+        assert f"| {group} |" in text
+    assert "detection (" not in text and "map (" not in text  # nothing to score there
+
+    doc = json.loads(open(os.path.join(out, "metrics.json")).read())
+    # SparseDrive's L2: over samples with all 6 GT steps, mean of the per-sample mean error over the first 2k steps
+    full = cache.arrays["ego_fut_mask"].all(1)
+    gt = cache.arrays["ego_fut"][full]
+    plans = np.stack([_cv_plan(g) for g in gt])
+    err = np.linalg.norm(plans - gt, axis=-1)
+    want = [err[:, : 2 * k].mean() for k in (1, 2, 3)]
+    assert doc["planning"]["sparsedrive"]["table"]["L2"][:3] == pytest.approx(want, rel=1e-5)
+    assert doc["planning"]["sparsedrive"]["num_samples"] == int(full.sum())
+    breakdown = doc["planning"]["sparsedrive"]["breakdown"]
+    assert sum(breakdown[f"command={c}"]["num_samples"] for c in ("right", "left", "straight")) == int(full.sum())
+    assert os.path.isfile(os.path.join(out, "per_sample_sparsedrive.csv"))
+    assert doc["gt"]["scored_parts"] == {"detection": 0, "map": 0, "motion": 0}
+    assert doc["inputs"]["command"] is False
+
+
+def test_cli_bad_inputs_exit_2_with_one_line(infos_dir, tmp_path, capsys):
+    train = load_gt_cache(infos_dir, "train")
+    wrong_split = str(tmp_path / "train_tokens.json")
+    _write_cv(train, wrong_split)
+    assert main(["score", "--pred", wrong_split, "--gt", infos_dir]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "ddeval score: error:" in err
+
+    bad_schema = tmp_path / "schema.json"
+    data = json.loads(open(wrong_split).read())
+    data["meta"]["schema"] = "something.else"
+    bad_schema.write_text(json.dumps(data))
+    assert main(["score", "--pred", str(bad_schema), "--gt", infos_dir]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "meta.schema" in err
+
+
+def test_detection_without_dataroot_is_one_clear_error(infos_dir, cache, tiny_nusc, tmp_path, capsys):
+    results = {t: {"plan": cache[t].ego_fut.tolist(), "detection": []} for t in cache.tokens}
+    pred = str(tmp_path / "det.json")
+    write_predictions(pred, make_meta("empty-det", camera=False), results)
+    assert main(["score", "--pred", pred, "--gt", infos_dir, "--protocol", "sparsedrive",
+                 "--dataroot", str(tmp_path / "nowhere")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--dataroot" in err
