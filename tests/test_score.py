@@ -163,3 +163,17 @@ def test_detection_without_dataroot_is_one_clear_error(infos_dir, cache, tiny_nu
                  "--dataroot", str(tmp_path / "nowhere")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--dataroot" in err
+
+
+def test_stp3_drops_samples_without_two_earlier_keyframes(infos_dir, cache, tmp_path):
+    """ST-P3 needs 3 past/present + 6 future keyframes: the first 2 and last 6 of each scene are not scored."""
+    from ddeval.eval.score import past_frames
+
+    path = str(tmp_path / "cv.json")
+    _write_cv(cache, path)
+    doc = score(path, infos_dir, ["stp3", "sparsedrive"])
+    past = past_frames(cache)
+    full = cache.arrays["ego_fut_mask"].all(axis=1)
+    assert past.tolist()[:3] == [0, 1, 2]
+    assert doc["planning"]["sparsedrive"]["num_samples"] == int(full.sum())
+    assert doc["planning"]["stp3"]["num_samples"] == int((full & (past >= 2)).sum()) < int(full.sum())

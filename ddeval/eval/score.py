@@ -78,21 +78,36 @@ def obstacles(cache: GTCache, protocol: str) -> List[List[np.ndarray]]:
 
 
 # ------------------------------------------------------------------------------------------------------ scoring
+def past_frames(cache: GTCache) -> np.ndarray:
+    """(N,) number of earlier keyframes of the same scene before each cache sample (cache order is time order)."""
+    scenes = cache.arrays["scene_token"]
+    out = np.zeros(len(scenes), dtype=np.int64)
+    for i in range(1, len(scenes)):
+        out[i] = out[i - 1] + 1 if scenes[i] == scenes[i - 1] else 0
+    return out
+
+
 def score_planning(preds: Predictions, cache: GTCache, protocols: Sequence[str]) -> Dict[str, PlanningResult]:
-    """Evaluate the predicted plans of the cache's samples (in cache order) under each protocol."""
-    tokens = [t for t in cache.tokens if t in preds.results]
+    """Evaluate the predicted plans of the cache's samples (in cache order) under each protocol.
+
+    A protocol's `min_past_frames` (ST-P3: 2) drops the samples with fewer earlier keyframes in their scene
+    before evaluation, as the reference's dataset does.
+    """
+    tokens = np.array([t for t in cache.tokens if t in preds.results], dtype=object)
     index = np.array([cache.index_of(t) for t in tokens], dtype=np.int64)
-    plans = preds.plans(tokens).astype(np.float32).reshape(-1, EGO_STEPS, 2)
-    gt = cache.arrays["ego_fut"][index].astype(np.float32)
-    mask = cache.arrays["ego_fut_mask"][index].astype(np.float32)
-    commands = cache.arrays["command"][index]
+    plans = preds.plans(list(tokens)).astype(np.float32).reshape(-1, EGO_STEPS, 2)
+    past = past_frames(cache)[index]
     results = {}
     for name in protocols:
+        card = get_protocol(name)
+        keep = past >= card.min_past_frames
+        rows = index[keep]
         boxes = obstacles(cache, name)
-        boxes = [boxes[i] for i in index]
-        boundaries = [cache[int(i)].boundaries for i in index] if get_protocol(name).name == "bevplanner" else None
-        results[name] = evaluate_planning(plans, gt, mask, boxes, protocol=name, tokens=tokens,
-                                          commands=commands, boundaries=boundaries)
+        results[name] = evaluate_planning(
+            plans[keep], cache.arrays["ego_fut"][rows].astype(np.float32),
+            cache.arrays["ego_fut_mask"][rows].astype(np.float32), [boxes[i] for i in rows], protocol=name,
+            tokens=list(tokens[keep]), commands=cache.arrays["command"][rows],
+            boundaries=[cache[int(i)].boundaries for i in rows] if card.name == "bevplanner" else None)
     return results
 
 

@@ -88,6 +88,7 @@ class PlanningProtocol:
     masked_step_occupancy: str = "none"
     lidar_to_grid_frame: str = "identity"
     reported_col_key: str = "obj_box_col"
+    min_past_frames: int = 0  # keyframes of the same scene a sample needs before it (applied by ddeval score)
     notes: str = ""
 
     @property
@@ -120,9 +121,10 @@ PROTOCOLS: Dict[str, PlanningProtocol] = {
         name="stp3", version="1.0",
         reference="OpenDriveLab/ST-P3@6b11e13: stp3/metrics.py (PlanningMetric), evaluate.py; "
                   "= E2E-AD/AD-MLP@4b93ba0 deps/stp3/stp3/planning_metrics.py, evaluate_for_mlp.py",
-        grid_axes="row=+y,col=-x", obstacles="vehicle+human",
-        notes="AD-MLP gives identical numbers; the 3-past-frames sample rule (4819 on val) must be applied "
-              "by the caller (the inputs carry no history)",
+        grid_axes="row=+y,col=-x", obstacles="vehicle+human", min_past_frames=2,
+        notes="AD-MLP gives identical numbers; the 3-past/present-frames rule (4819 of 6019 val samples) is "
+              "min_past_frames=2: ddeval score applies it from the GT cache; evaluate_planning callers pass "
+              "only those samples",
     ),
     "vad": PlanningProtocol(
         name="vad", version="1.0",
