@@ -173,5 +173,5 @@ def _write(gathered: List[Dict[str, Dict[str, Any]]], source: Source, experiment
     ordered = {t: merged[t] for t in source.tokens}
     meta = make_test_meta(experiment, info["model"], info, config_path, split, len(ordered), ctx)
     write_predictions(out, meta, ordered, overwrite=overwrite)
-    log.info("wrote %d predictions of %s (%s split) to %s", len(ordered), experiment.name, split, out)
+    log.debug("wrote %d predictions of %s (%s split) to %s", len(ordered), experiment.name, split, out)
     return {"path": out, "samples": len(ordered), "split": split, "model": experiment.name}
