@@ -218,7 +218,7 @@ def _add_cyclists(city: City, agents: List[Agent], rng: np.random.Generator, dur
         agents.append(Agent(-1, "vehicle.bicycle", wlh, "cyclist", route, s0=float(rng.uniform(0, 60)), v0=v0))
 
 
-def _block_sides(city: City, i: int, j: int) -> Dict[str, Tuple[float, float, float, float]]:
+def _block_sides(city: City, i: int, j: int) -> Tuple[float, float, float, float]:
     """Curb rectangle (x0, y0, x1, y1) of block (i, j)."""
     x0 = city.xs[i] + city.lanes_ns[i] * LANE_WIDTH
     x1 = city.xs[i + 1] - city.lanes_ns[i + 1] * LANE_WIDTH
