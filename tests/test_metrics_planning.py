@@ -330,3 +330,47 @@ def test_min_over_k_and_diversity():
     assert mode_diversity(same)[0] == pytest.approx(0.0, abs=1e-12)
     apart = np.stack([gt[0], gt[0] + [20.0, 0.0]])[None]
     assert 0.45 < mode_diversity(apart)[0] < 0.5  # two disjoint-but-for-the-origin modes -> just under 1/2
+
+
+# ------------------------------------------------------------------ label code and frames (hand-built cases)
+def test_label_vertex_rules_pinned_per_protocol():
+    """One box, cells computed by hand from each reference's label code (see docs/conventions.md)."""
+    from ddeval.metrics.planning import rasterise_obstacles
+
+    b = [[box(3.2, 10.1, l=2.0, w=1.0, yaw=math.pi / 2)] + [np.zeros((0, 7))] * (T - 1)]  # x in [2.7, 3.7]
+    # ST-P3: row = round((y + 50)/0.5) over y in [9.1, 11.1]; col = round((-x + 50)/0.5) over -x in [-3.7, -2.7]
+    occ = rasterise_obstacles(b, "stp3")[0, 0]
+    rows, cols = np.nonzero(occ)
+    assert (rows.min(), rows.max(), cols.min(), cols.max()) == (118, 122, 93, 95)
+    # UniAD: row = round((y + 50)/0.5), col = round((x + 50)/0.5)
+    rows, cols = np.nonzero(rasterise_obstacles(b, "uniad")[0, 0])
+    assert (rows.min(), rows.max(), cols.min(), cols.max()) == (118, 122, 105, 107)
+    # VAD cv frame: row = round((50 - y)/0.5), col = round((x + 50)/0.5)
+    rows, cols = np.nonzero(rasterise_obstacles(b, "vad")[0, 0])
+    assert (rows.min(), rows.max(), cols.min(), cols.max()) == (78, 82, 105, 107)
+
+
+def test_bevplanner_boxes_are_drawn_on_the_rear_axle_grid():
+    """BEV-Planner's boxes are in the ego (rear-axle) frame: lidar y maps to x_e = y + 0.985793 m."""
+    from ddeval.metrics.planning import rasterise_boundaries, rasterise_obstacles
+
+    card = PROTOCOLS["bevplanner"]
+    assert card.version == "1.1" and card.obstacle_forward_shift == 0.985793
+    b = [[box(0.0, 10.0, l=2.0, w=1.0, yaw=math.pi / 2)] + [np.zeros((0, 7))] * (T - 1)]
+    rows, cols = np.nonzero(rasterise_obstacles(b, "bevplanner")[0, 0])
+    # col = int((x_e + 49.95)/0.1) over x_e in [9.985793, 11.985793]; row = int((y_e + 49.95)/0.1), y_e in [-.5, .5]
+    assert (rows.min(), rows.max(), cols.min(), cols.max()) == (494, 504, 599, 619)
+    bnd = rasterise_boundaries([[np.array([[0.0, 10.0], [0.0, 12.0]])]], "bevplanner")[0]
+    rows, cols = np.nonzero(bnd)
+    assert set(rows.tolist()) == {499} and (cols.min(), cols.max()) == (609, 629)  # x_e in [10.99, 12.99]
+
+
+@pytest.mark.parametrize("rear, hit", [(2.8, 0), (2.3, 1)])
+def test_bevplanner_footprint_front_is_2542_m_ahead_of_the_lidar(rear, hit):
+    """Footprint front = 3.528 m ahead of the rear axle = 2.542 m ahead of the lidar (ST-P3's lidar + 0.5 m)."""
+    pred = np.zeros((1, T, 2))  # standing still: heading 0, footprint straight ahead
+    far = pred.copy()
+    far[0, :, 0] += 30
+    fb = [[box(0.0, rear + 1.0, l=2.0, w=1.0, yaw=math.pi / 2) for _ in range(T)]]
+    r = evaluate_planning(pred, far, np.ones((1, T)), fb, protocol="bevplanner")
+    assert r.per_step["obj_box_col"].tolist() == [hit] * T

@@ -178,7 +178,11 @@ def _box_collisions(traj: torch.Tensor, boxes: np.ndarray, owner: np.ndarray, ca
 
 # --------------------------------------------------------------------------------------- grid protocols
 def _lidar_to_grid_xy(xy: torch.Tensor, card: PlanningProtocol) -> torch.Tensor:
-    """Apply the card's lidar -> protocol-frame map (BEV-Planner works in the ego axes: x forward, y left)."""
+    """Apply the card's lidar -> protocol-frame map to trajectories (BEV-Planner: ego axes, x forward, y left).
+
+    A pure rotation: BEV-Planner's trajectories are LIDAR_TOP displacements from the current lidar position, so
+    they keep the lidar origin; obstacles get ``card.obstacle_forward_shift`` in ``_box_vertices`` instead.
+    """
     if card.lidar_to_grid_frame.startswith("ego_axes"):
         return torch.stack([xy[..., 1], -xy[..., 0]], dim=-1)
     return xy
@@ -260,7 +264,7 @@ def _point_indices(traj: torch.Tensor, card: PlanningProtocol) -> Tuple[np.ndarr
 def _box_vertices(boxes: np.ndarray, card: PlanningProtocol) -> np.ndarray:
     """Integer OpenCV vertices (x = col, y = row) of the obstacle boxes under the card's label code. -> (B, 4, 2)."""
     corners = box_corners_bev(boxes.astype(np.float64))  # lidar frame
-    x, y = corners[..., 0], corners[..., 1]
+    x, y = corners[..., 0], corners[..., 1] + card.obstacle_forward_shift  # shift: lidar -> grid origin (forward)
     bx = -card.grid_bound + card.grid_res / 2
     res = card.grid_res
     if card.label_rounding == "trunc":  # BEV-Planner: int((v - bx) / dx) with float32 constants, ego axes
@@ -315,7 +319,7 @@ def rasterise_boundaries(boundaries: Sequence[Sequence[Any]], protocol: "str | P
     for i, lines in enumerate(boundaries):
         for line in lines:
             pts = np.asarray(line, dtype=np.float64).reshape(-1, 2)
-            ego = np.stack([pts[:, 1], -pts[:, 0]], axis=-1)
+            ego = np.stack([pts[:, 1] + card.obstacle_forward_shift, -pts[:, 0]], axis=-1)
             cells = np.clip((ego - bx32) / dx32, 0, size - 1).astype(np.int64)
             p0s.append(cells[:-1])
             p1s.append(cells[1:])

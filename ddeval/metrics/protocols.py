@@ -59,6 +59,9 @@ class PlanningProtocol:
         obstacles: the obstacle selection rule, see :func:`select_obstacles`.
         masked_step_occupancy: "ignore_frame" makes a step with GT mask 0 fully occupied (UniAD's 255 frames).
         lidar_to_grid_frame: extra frame map applied to trajectories and boxes before the grid step.
+        obstacle_forward_shift: metres added along the protocol frame's forward axis to obstacle boxes and road
+            boundaries only (not to trajectories): the lidar's position in a reference grid whose origin is the ego
+            (rear axle) while its trajectories are lidar displacements (BEV-Planner: 0.985793 m).
         reported_col_key: which counter the published "Col." column is.
     """
 
@@ -87,6 +90,7 @@ class PlanningProtocol:
     obstacles: str = "vehicle+human"
     masked_step_occupancy: str = "none"
     lidar_to_grid_frame: str = "identity"
+    obstacle_forward_shift: float = 0.0
     reported_col_key: str = "obj_box_col"
     min_past_frames: int = 0  # keyframes of the same scene a sample needs before it (applied by ddeval score)
     notes: str = ""
@@ -142,13 +146,19 @@ PROTOCOLS: Dict[str, PlanningProtocol] = {
         obstacles="vehicle", masked_step_occupancy="ignore_frame",
     ),
     "bevplanner": PlanningProtocol(
-        name="bevplanner", version="1.0",
+        name="bevplanner", version="1.1",
         reference="NVlabs/BEV-Planner@01c28d6: mmdet3d/models/fbbev/planner_head/metric_stp3.py, "
                   "planner_head/naive_planner.py, datasets/pipelines/loading.py (LoadFutBoxInfo)",
         col_convention="any_up_to_t", forward_offset=0.5 + 0.985793, yaw_rule="bevplanner_segment",
         grid_res=0.1, grid_axes="row=-x,col=+y", label_rounding="trunc", point_lookup="bevplanner",
-        obstacles="vehicle", lidar_to_grid_frame="ego_axes: (x_e, y_e) = (y_lidar, -x_lidar)",
-        notes="road-boundary intersection = obj_box_col_plus (max over horizon, GT-overlap steps excluded)",
+        obstacles="vehicle",
+        lidar_to_grid_frame="ego_axes: trajectories (x_e, y_e) = (y_lidar, -x_lidar); boxes and boundaries "
+                            "(x_e, y_e) = (y_lidar + 0.985793, -x_lidar)",
+        obstacle_forward_shift=0.985793,
+        notes="road-boundary intersection = obj_box_col_plus (max over horizon, GT-overlap steps excluded); "
+              "1.1: boxes and boundaries are placed on BEV-Planner's rear-axle-centred grid (lidar 0.985793 m "
+              "ahead of the grid origin) while trajectories stay lidar displacements, as in the reference "
+              "(1.0 drew the boxes lidar-centred, 0.985793 m too far back relative to the footprint)",
     ),
 }
 
