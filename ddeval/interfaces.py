@@ -1,15 +1,20 @@
 """The contract between the task side (ddeval) and the method side (plugins): what a model needs and returns.
 
 A model is built from its config (`config.model.build()`, defined by the plugin), so ddeval never imports plugins.
-It declares the batch fields it reads (`InputSpec`), returns a `PlanOutput` from `forward(batch)` at test time
-and, when it can be trained, a dict of scalar losses from `loss(batch)`.
+It declares the batch fields it reads (`InputSpec`) and the parts it predicts (`tasks`, recorded as the predictions
+file's `meta.tasks`), returns a `PlanOutput` from `forward(batch)` at test time when it plans, per-sample perception
+results from `predictions(batch)` when it predicts detection / map, and, when it can be trained, a dict of scalar
+losses from `loss(batch)`.
+
+`ddeval test` calls `forward` when "planning" is in `tasks` and `predictions` when any other task is; a
+perception-only model (stage 1) sets e.g. `tasks = ("detection", "map")` and its file has no `plan`.
 
 Frames and units (DESIGN.md): current LIDAR_TOP frame, x right, y forward, metres; 0.5 s steps.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 import torch
 from torch import nn
@@ -62,14 +67,31 @@ class PlanOutput:
 
 
 class Planner(nn.Module):
-    """Base class of every planner. Subclasses set `inputs` and implement `forward` (and `loss` if trainable)."""
+    """Base class of every model ddeval trains / tests. Subclasses set `inputs` (and `tasks` when they do more or
+    other than planning) and implement `forward` (planning), `predictions` (other tasks), `loss` (if trainable)."""
 
     inputs: InputSpec = InputSpec()
+    #: what the model predicts, a subset of ddeval.eval.predictions.TASKS ("planning", "detection", "map")
+    tasks: Tuple[str, ...] = ("planning",)
     horizon: int = 6
     dt: float = 0.5
 
     def forward(self, batch: Dict[str, object]) -> PlanOutput:  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def predictions(self, batch: Dict[str, object]) -> List[Dict[str, Any]]:
+        """Per-sample perception results, one dict per batch sample (batch order), keys among the model's non-planning
+        `tasks`, all in the sample's current LIDAR_TOP frame:
+
+        * "detection": {"boxes": (n, 9) [x, y, z, l, w, h, yaw, vx, vy] (geometric centre; index 3 = the extent
+          along the heading = nuScenes l, index 4 = nuScenes w; velocity m/s), "scores": (n,), "names": n nuScenes
+          detection names}; `ddeval test` converts them to submission boxes in the global frame with the sample's
+          poses (`ddeval.metrics.detection.lidar_boxes_to_submission`);
+        * "map": list of {"label": "ped_crossing" | "divider" | "boundary", "points": (N, 2), "score": float}.
+
+        Tensors or numpy arrays are both accepted.
+        """
+        raise TypeError(f"{type(self).__name__} predicts only {list(self.tasks)} (it has no `predictions`)")
 
     def loss(self, batch: Dict[str, object]) -> Dict[str, torch.Tensor]:
         raise TypeError(f"{type(self).__name__} has nothing to train (it has no loss)")

@@ -150,3 +150,60 @@ def test_not_json_and_nan(tmp_path):
         write_predictions(str(tmp_path / "q.json"), make_meta("m"), bad)
     with pytest.raises(InputError, match="no such file"):
         load_predictions(str(tmp_path / "absent.json"))
+
+
+# ------------------------------------------------------------------------------------------ meta.tasks
+def _perception_results():
+    """A stage-1 (detection + map, no planner) result per token."""
+    div = {"label": "divider", "points": [[0, 0], [0, 10]], "score": 0.4}
+    return {"tokA": {"detection": [_box()], "map": [div]}, "tokB": {"detection": [], "map": []}}
+
+
+def test_perception_only_file_validates_and_round_trips(tmp_path):
+    path = str(tmp_path / "p.json")
+    meta = make_meta("stage1", command=False, command_source="none", tasks=["detection", "map"])
+    write_predictions(path, meta, _perception_results())
+    preds = load_predictions(path, expected_tokens=TOKENS)
+    assert preds.tasks == ["detection", "map"] and preds.meta["tasks"] == ["detection", "map"]
+    a = preds.results["tokA"]
+    assert a.plan is None and a.detection[0]["detection_name"] == "car" and a.map_labels == ["divider"]
+    assert preds.results["tokB"].detection == [] and "plan" not in json.loads(open(path).read())["results"]["tokA"]
+    assert list(preds.detection_submission()["results"]) == TOKENS
+    with pytest.raises(InputError, match="plans"):
+        preds.plans()
+
+
+def test_file_without_tasks_means_planning_plus_what_it_carries(tmp_path):
+    path = str(tmp_path / "p.json")
+    write_predictions(path, make_meta("toy"), _results())  # an old-style file: no meta.tasks
+    preds = load_predictions(path)
+    assert "tasks" not in preds.meta and preds.tasks == ["planning", "detection", "map", "motion"]
+    assert load_predictions(_write_raw(tmp_path / "q.json", _raw())).tasks == ["planning"]
+    explicit = write_predictions(str(tmp_path / "r.json"), make_meta("toy", tasks=["planning", "map"]),
+                                 {"tokA": {"plan": np.zeros((6, 2)), "map": []}})
+    assert load_predictions(explicit.path).tasks == ["planning", "map"]
+
+
+@pytest.mark.parametrize("tasks, results, pattern", [
+    (["planning", "detection"], {"tokA": {"detection": []}},
+     r"results\['tokA'\]\.plan: expected \(6, 2\) absolute waypoints \(meta\.tasks includes 'planning'\), "
+     r"found <missing>"),
+    (None, {"tokA": {"detection": []}}, r"results\['tokA'\]\.plan: expected .* found <missing>"),
+    (["detection"], {"tokA": {"detection": [], "plan": [[0, 0]] * 6}},
+     r"results\['tokA'\]: expected only the fields of meta\.tasks \['detection'\], found field\(s\) \['plan'\]"),
+    (["detection"], {"tokA": {"detection": [], "map": []}}, r"found field\(s\) \['map'\] of unlisted"),
+    (["map"], {"tokA": {"map": [], "command": 2}}, r"found field\(s\) \['command'\] of unlisted"),
+    ([], {}, r"meta\.tasks: expected a non-empty list"),
+    ("detection", {}, r"meta\.tasks: expected a non-empty list"),
+    (["detection", "lanes"], {}, r"meta\.tasks: expected task names .* found unknown \['lanes'\]"),
+    (["map", "map"], {}, r"meta\.tasks: expected distinct task names"),
+    (["map", "motion"], {}, r"meta\.tasks: expected 'detection' with 'motion'"),
+])
+def test_task_rejections_are_one_line(tmp_path, tasks, results, pattern):
+    meta = make_meta("m", command=False, command_source="none")
+    if tasks is not None:
+        meta["tasks"] = tasks
+    path = _write_raw(tmp_path / "p.json", {"meta": meta, "results": results})
+    with pytest.raises(InputError, match=pattern) as info:
+        load_predictions(path)
+    assert "\n" not in str(info.value) and str(path) in str(info.value)

@@ -72,13 +72,15 @@ class KeyedInfoBatches(Dataset):
 
 @dataclass
 class Source:
-    """A dataset, its collate function, scene ids and sequence groups (per dataset index, time order)."""
+    """A dataset, its collate function, scene ids and sequence groups (per dataset index, time order), its sample
+    tokens and info records (same order; ``ddeval test`` reads the poses there)."""
 
     dataset: Dataset
     collate: Callable[[List[Any]], Dict[str, Any]]
     scene_id: np.ndarray
     groups: np.ndarray
     tokens: List[str]
+    infos: Sequence[Mapping[str, Any]] = ()
 
 
 def build_source(data_cfg: Any, split: str, train: bool, seed: int = 0) -> Source:
@@ -90,7 +92,8 @@ def build_source(data_cfg: Any, split: str, train: bool, seed: int = 0) -> Sourc
         if not infos:
             raise InputError(f"info file {path}", "at least one info record", "none")
         ds = KeyedInfoBatches(infos, split_num)
-        return Source(ds, ds.collate, ds.scene_id, ds.groups, [i["token"] for i in ds.base.infos])
+        return Source(ds, ds.collate, ds.scene_id, ds.groups, [i["token"] for i in ds.base.infos],
+                      ds.base.infos)
     if data_cfg.loader == "images":
         return _image_source(data_cfg, path, train, seed, split_num)
     raise InputError("data.loader", "'infos' or 'images'", repr(data_cfg.loader))
@@ -105,7 +108,7 @@ def _image_source(data_cfg: Any, path: str, train: bool, seed: int, split_num: i
     cfg = getattr(data_cfg, "dataset", None) or DatasetConfig(input_wh=tuple(data_cfg.input_size))
     cfg = replace(cfg, sequences_split_num=split_num)
     ds = NuScenesE2EDataset(path, cfg, train=train, seed=seed)
-    return Source(ds, collate, ds.scene_id, ds.groups, [i["token"] for i in ds.infos])
+    return Source(ds, collate, ds.scene_id, ds.groups, [i["token"] for i in ds.infos], ds.infos)
 
 
 def make_train_sampler(source: Source, local_batch: int, rank: int, world_size: int,

@@ -7,10 +7,18 @@ oracle) run without one. Under torchrun every rank takes a contiguous block of w
 results and writes the file; batches never cross a scene boundary, so the file is the same for any number of
 processes.
 
+What runs depends on ``model.tasks`` (default ``("planning",)``): with "planning", ``model(batch)`` -> PlanOutput ->
+``plan`` (+ candidates, scores, command); with any other task, ``model.predictions(batch)`` (the
+:class:`ddeval.interfaces.Planner` contract, lidar frame) -> ``detection`` (converted to nuScenes submission boxes,
+global frame, with the info record's lidar2ego / ego2global poses by
+:func:`ddeval.metrics.detection.lidar_boxes_to_submission`, SparseDrive's class-range filter and attribute rule,
+at most 500 boxes by score) and ``map``. ``meta.tasks`` records the model's tasks, so a perception-only model
+(stage 1) writes a file without plans.
+
 ``meta`` (beyond the required fields): ``config`` = the config file's path, ``config_resolved`` = the resolved
 config (``config_to_dict``), ``checkpoint`` (absolute path) and ``checkpoint_sha256``, ``checkpoint_iteration``,
 ``inputs`` = ``model.inputs.to_dict()`` (``command_source`` "gt_future" / "navigation" / "none"), ``model_class``,
-``split``, ``num_samples``, ``world_size``, ``ddeval_version``.
+``split``, ``num_samples``, ``world_size``, ``ddeval_version``, ``tasks``.
 """
 from __future__ import annotations
 
@@ -18,7 +26,7 @@ import dataclasses
 import json
 import logging
 import os
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
 import torch
@@ -89,19 +97,81 @@ def sample_results(out: Any, batch: Dict[str, Any], uses_command: bool) -> Dict[
     return results
 
 
+def model_tasks(model: Any) -> Tuple[str, ...]:
+    """``model.tasks`` checked against the predictions file's task names (default: planning only)."""
+    from ddeval.eval.predictions import TASKS
+
+    tasks = tuple(getattr(model, "tasks", ("planning",)))
+    if not tasks or any(t not in TASKS for t in tasks):
+        raise InputError(f"{type(model).__name__}.tasks", f"a non-empty subset of {list(TASKS)}", repr(tasks))
+    return tasks
+
+
+def _numpy(value: Any) -> np.ndarray:
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu().numpy()
+    return np.asarray(value, dtype=np.float64)
+
+
+def perception_results(outs: List[Dict[str, Any]], tokens: List[str], infos: Mapping[str, Mapping[str, Any]],
+                       class_range: Optional[Mapping[str, float]] = None) -> Dict[str, Dict[str, Any]]:
+    """``model.predictions(batch)`` (lidar frame) -> per-token result fields ``detection`` (submission boxes,
+    global frame, by the info's poses) and ``map`` (lidar frame, numpy points)."""
+    from ddeval.eval.predictions import MAX_BOXES
+    from ddeval.metrics.detection import lidar_boxes_to_submission
+
+    if len(outs) != len(tokens):
+        raise InputError("model.predictions(batch)", f"one result per sample ({len(tokens)})", f"{len(outs)}")
+    results: Dict[str, Dict[str, Any]] = {}
+    for token, out in zip(tokens, outs):
+        r: Dict[str, Any] = {}
+        det = out.get("detection")
+        if det is not None:
+            info = infos[token]
+            boxes, scores = _numpy(det["boxes"]).reshape(-1, 9), _numpy(det["scores"]).reshape(-1)
+            sub = lidar_boxes_to_submission(boxes, scores, list(det["names"]), info["lidar2ego_translation"],
+                                            info["lidar2ego_rotation"], info["ego2global_translation"],
+                                            info["ego2global_rotation"], class_range=class_range)
+            r["detection"] = sorted(sub, key=lambda b: -b["detection_score"])[:MAX_BOXES]
+        if out.get("map") is not None:
+            r["map"] = [{"label": str(e["label"]), "points": _numpy(e["points"]), "score": float(e["score"])}
+                        for e in out["map"]]
+        results[str(token)] = r
+    return results
+
+
+def _detection_class_range() -> Dict[str, float]:
+    """The devkit config's class ranges (SparseDrive filters its boxes with them before writing)."""
+    from nuscenes.eval.common.config import config_factory
+
+    return dict(config_factory("detection_cvpr_2019").class_range)
+
+
 def predict(model: Any, source: Source, batches: List[List[int]], ctx: D.DistContext, workers: int = 0,
             progress: bool = True) -> Dict[str, Dict[str, Any]]:
-    """Run ``model`` over this rank's batches; token -> result."""
+    """Run ``model`` over this rank's batches; token -> result (the fields of ``model.tasks``)."""
     results: Dict[str, Dict[str, Any]] = {}
     loader = infer_loader(source, batches, workers)
     if loader is None:
         return results
+    tasks = model_tasks(model)
+    perception = any(t != "planning" for t in tasks)
+    infos = {str(i["token"]): i for i in source.infos} if perception else {}
+    class_range = _detection_class_range() if "detection" in tasks else None
     uses_command = bool(getattr(model.inputs, "command", False))
     bar = tqdm(loader, total=len(batches), desc="test", unit="batch", disable=not (progress and ctx.is_main))
     with torch.inference_mode():
         for batch in bar:
-            out = model(to_device(batch, ctx.device))
-            results.update(sample_results(out, batch, uses_command))
+            dev = to_device(batch, ctx.device)
+            tokens = [str(t) for t in batch["token"]]
+            part: Dict[str, Dict[str, Any]] = {t: {} for t in tokens}
+            if "planning" in tasks:
+                for t, r in sample_results(model(dev), batch, uses_command).items():
+                    part[t].update(r)
+            if perception:
+                for t, r in perception_results(model.predictions(dev), tokens, infos, class_range).items():
+                    part[t].update(r)
+            results.update(part)
     return results
 
 
@@ -117,7 +187,7 @@ def make_test_meta(experiment: Any, model: Any, info: Dict[str, Any], config_pat
     meta = make_meta(str(experiment.name), checkpoint=info["checkpoint"],
                      config=os.path.abspath(config_path) if config_path else None,
                      camera=bool(inputs.get("camera")), ego_status=bool(inputs.get("ego_status")),
-                     command=bool(inputs.get("command")), command_source=source)
+                     command=bool(inputs.get("command")), command_source=source, tasks=list(model_tasks(model)))
     meta["inputs"] = {**inputs, "command_source": source}
     meta.update(checkpoint_sha256=info["sha256"], checkpoint_iteration=info["iteration"],
                 config_resolved=config_to_dict(experiment), model_class=f"{type(model).__module__}:"

@@ -16,9 +16,17 @@ A predictions file is JSON (never pickle)::
   ``command_source`` is ``"gt_future"`` (derived from the GT future, SparseDrive / DiffusionDrive), ``"navigation"``
   (a route, not derived from the GT) or ``"none"`` (must be ``"none"`` exactly when ``command`` is false).
 
+``meta.tasks`` (optional): the parts the file carries, a non-empty list of distinct names from ``TASKS`` =
+``["planning", "detection", "map", "motion"]`` ("motion" needs "detection"), e.g. ``["detection", "map"]`` for a
+perception-only (stage-1) model. ``plan`` is required in every result exactly when "planning" is listed; a result
+field of an unlisted task (plan / candidates / scores / command belong to "planning") is rejected. A file without
+``tasks`` (every file written before it existed) means ``["planning", ...the parts its results carry]``;
+:attr:`Predictions.tasks` gives the effective list either way.
+
 Each result (one per sample token):
 
-* ``plan`` (required): (T, 2) absolute waypoints, T = ``meta.horizon``;
+* ``plan`` (required when "planning" is in the tasks, i.e. always for a file without ``tasks``): (T, 2) absolute
+  waypoints, T = ``meta.horizon``;
 * ``candidates`` (optional): (M, T, 2) absolute candidate trajectories, with ``scores`` (M,) when given;
 * ``command`` (optional): the driving command the planner used, an int index 0 = right, 1 = left, 2 = straight, or
   the one-hot list [right, left, straight]; it is stored as the index;
@@ -49,7 +57,7 @@ import numpy as np
 from ddeval.errors import InputError
 from ddeval.fileio import atomic_write_json, OutputExistsError
 
-__all__ = ["SCHEMA", "SCHEMA_VERSION", "MAP_CLASSES", "COMMANDS", "COMMAND_SOURCES", "DETECTION_KEYS",
+__all__ = ["SCHEMA", "SCHEMA_VERSION", "TASKS", "MAP_CLASSES", "COMMANDS", "COMMAND_SOURCES", "DETECTION_KEYS",
            "SamplePrediction", "Predictions", "validate_meta", "validate_result", "load_predictions",
            "write_predictions", "make_meta"]
 
@@ -68,6 +76,10 @@ COMMAND_SOURCES: Tuple[str, ...] = ("gt_future", "navigation", "none")
 DETECTION_KEYS: Tuple[str, ...] = ("translation", "size", "rotation", "velocity", "detection_name",
                                    "detection_score", "attribute_name")
 RESULT_KEYS: Tuple[str, ...] = ("plan", "candidates", "scores", "command", "detection", "map", "motion")
+TASKS: Tuple[str, ...] = ("planning", "detection", "map", "motion")
+#: result fields of each task (a field of a task the file's ``meta.tasks`` does not list is rejected)
+TASK_FIELDS: Dict[str, Tuple[str, ...]] = {"planning": ("plan", "candidates", "scores", "command"),
+                                           "detection": ("detection",), "map": ("map",), "motion": ("motion",)}
 
 
 def _detection_vocab() -> Tuple[Tuple[str, ...], Tuple[str, ...]]:
@@ -83,7 +95,7 @@ class SamplePrediction:
     """One validated result, as numpy arrays (float64).
 
     Attributes:
-        plan: (T, 2) absolute waypoints, lidar frame, m.
+        plan: (T, 2) absolute waypoints, lidar frame, m; None in a file without the "planning" task.
         candidates: (M, T, 2) or None.
         scores: (M,) or None.
         command: 0 = right, 1 = left, 2 = straight, or None.
@@ -93,7 +105,7 @@ class SamplePrediction:
         motion_trajectories: (D, K, 12, 2) or None; motion_probabilities: (D, K) or None.
     """
 
-    plan: np.ndarray
+    plan: Optional[np.ndarray] = None
     candidates: Optional[np.ndarray] = None
     scores: Optional[np.ndarray] = None
     command: Optional[int] = None
@@ -106,7 +118,7 @@ class SamplePrediction:
 
     def to_json(self) -> Dict[str, Any]:
         """The JSON form written to the file (lists of floats)."""
-        out: Dict[str, Any] = {"plan": self.plan.tolist()}
+        out: Dict[str, Any] = {} if self.plan is None else {"plan": self.plan.tolist()}
         if self.candidates is not None:
             out["candidates"] = self.candidates.tolist()
         if self.scores is not None:
@@ -141,6 +153,13 @@ class Predictions:
     path: Optional[str] = None
 
     @property
+    def tasks(self) -> List[str]:
+        """The file's tasks: ``meta.tasks``, or for a file without it "planning" + the parts its results carry."""
+        if "tasks" in self.meta:
+            return list(self.meta["tasks"])
+        return _carried_tasks(self.results.values())
+
+    @property
     def tokens(self) -> List[str]:
         """Sample tokens in file order."""
         return list(self.results)
@@ -148,6 +167,9 @@ class Predictions:
     def plans(self, tokens: Optional[Sequence[str]] = None) -> np.ndarray:
         """(N, T, 2) planned waypoints for ``tokens`` (default: all, file order)."""
         tokens = self.tokens if tokens is None else tokens
+        if any(self.results[t].plan is None for t in tokens):
+            raise InputError(str(self.path or "predictions"), "plans (meta.tasks with 'planning')",
+                             f"tasks {self.tasks}")
         return np.stack([self.results[t].plan for t in tokens]) if tokens else np.zeros((0, self.meta["horizon"], 2))
 
     def commands(self, tokens: Optional[Sequence[str]] = None) -> Optional[np.ndarray]:
@@ -209,16 +231,41 @@ def _number(value: Any, where: str) -> float:
     return float(value)
 
 
+def _carried_tasks(records: Iterable[SamplePrediction]) -> List[str]:
+    """The tasks of a file without ``meta.tasks``: planning, then the perception parts any result carries."""
+    records = list(records)
+    has = {"detection": any(r.detection is not None for r in records),
+           "map": any(r.map_labels is not None for r in records),
+           "motion": any(r.motion_trajectories is not None for r in records)}
+    return ["planning"] + [t for t in TASKS[1:] if has[t]]
+
+
 def make_meta(model: str, checkpoint: Optional[str] = None, config: Optional[str] = None, camera: bool = True,
               ego_status: bool = False, command: bool = True, command_source: str = "gt_future",
-              **extra: Any) -> Dict[str, Any]:
-    """A complete ``meta`` block with the fixed fields filled in (frame, dt, horizons, schema)."""
+              tasks: Optional[Sequence[str]] = None, **extra: Any) -> Dict[str, Any]:
+    """A complete ``meta`` block with the fixed fields filled in (frame, dt, horizons, schema); ``tasks`` (e.g.
+    ``["detection", "map"]``) is written only when given (without it the file means planning + what it carries)."""
     meta = {"schema": SCHEMA, "schema_version": SCHEMA_VERSION, "frame": FRAME, "dt": DT, "horizon": HORIZON,
             "motion_horizon": MOTION_HORIZON, "model": model, "checkpoint": checkpoint, "config": config,
             "inputs": {"camera": camera, "ego_status": ego_status, "command": command,
                        "command_source": command_source}}
+    if tasks is not None:
+        meta["tasks"] = list(tasks)
     meta.update(extra)
     return meta
+
+
+def _tasks(value: Any, where: str) -> List[str]:
+    if not isinstance(value, list) or not value or not all(isinstance(t, str) for t in value):
+        _fail(where, f"a non-empty list of task names from {list(TASKS)}", repr(value))
+    unknown = [t for t in value if t not in TASKS]
+    if unknown:
+        _fail(where, f"task names from {list(TASKS)}", f"unknown {unknown}")
+    if len(set(value)) != len(value):
+        _fail(where, "distinct task names", repr(value))
+    if "motion" in value and "detection" not in value:
+        _fail(where, "'detection' with 'motion' (motion row i forecasts detection box i)", repr(value))
+    return list(value)
 
 
 def validate_meta(meta: Any, source: str = "predictions") -> Dict[str, Any]:
@@ -261,6 +308,8 @@ def validate_meta(meta: Any, source: str = "predictions") -> Dict[str, Any]:
         _fail(f"{source}: meta.inputs.command_source", "'none' exactly when inputs.command is false",
               f"command={inputs['command']}, command_source={src!r}")
     m["inputs"] = dict(inputs)
+    if "tasks" in m:
+        m["tasks"] = _tasks(m["tasks"], f"{source}: meta.tasks")
     return m
 
 
@@ -329,17 +378,28 @@ def _map(value: Any, where: str) -> Tuple[List[str], List[np.ndarray], np.ndarra
 
 def validate_result(token: str, result: Any, meta: Mapping[str, Any], source: str = "predictions"
                     ) -> SamplePrediction:
-    """Check one result against ``meta``; returns it as a :class:`SamplePrediction`."""
+    """Check one result against ``meta`` (and its ``tasks``); returns it as a :class:`SamplePrediction`."""
     where = f"{source}: results[{token!r}]"
+    tasks = meta.get("tasks")
+    planning = tasks is None or "planning" in tasks
     if not isinstance(result, Mapping):
-        _fail(where, "an object with at least 'plan'", f"<{type(result).__name__}>")
+        _fail(where, "an object with at least 'plan'" if planning else "an object", f"<{type(result).__name__}>")
     extra = sorted(set(result) - set(RESULT_KEYS))
     if extra:
         _fail(where, "only the fields " + ", ".join(RESULT_KEYS), f"unknown field(s) {extra}")
-    if "plan" not in result:
-        _fail(f"{where}.plan", f"({meta['horizon']}, 2) absolute waypoints", "<missing>")
+    if tasks is not None:
+        unlisted = [k for task in TASKS if task not in tasks for k in TASK_FIELDS[task] if k in result]
+        if unlisted:
+            _fail(where, f"only the fields of meta.tasks {tasks}", f"field(s) {unlisted} of unlisted task(s)",
+                  "add the task to meta.tasks or drop the field")
     t = meta["horizon"]
-    rec = SamplePrediction(plan=_array(result["plan"], f"{where}.plan", (t, 2), "waypoints"))
+    rec = SamplePrediction()
+    if planning:
+        if "plan" not in result:
+            claim = "meta.tasks includes 'planning'" if tasks is not None else "a file without meta.tasks plans"
+            _fail(f"{where}.plan", f"({t}, 2) absolute waypoints ({claim})", "<missing>",
+                  "a perception-only file sets meta.tasks, e.g. ['detection', 'map']")
+        rec.plan = _array(result["plan"], f"{where}.plan", (t, 2), "waypoints")
     if result.get("candidates") is not None:
         rec.candidates = _array(result["candidates"], f"{where}.candidates", (None, t, 2), "candidates")
     if result.get("scores") is not None:

@@ -5,8 +5,9 @@ Scoring never builds the training pipeline and never runs a model: it reads the 
 that `ddeval create-data` wrote. Map AP (SparseDrive's Chamfer AP) and the motion metrics (SparseDrive's minADE /
 minFDE / MR / EPA) read their GT from the cache; detection (mAP / NDS) runs the devkit's ``DetectionEval`` and so
 needs the nuScenes tables: the dataroot / version recorded in the cache index (``source``), or ``--dataroot``.
-Each part is scored over the samples that carry it. Every number is computed under a named protocol card, recorded
-in metrics.json.
+Each part is scored over the samples that carry it; planning only when the file's tasks include it (a
+perception-only file, ``meta.tasks`` = ["detection", "map"], gets no planning tables). Every number is computed
+under a named protocol card, recorded in metrics.json.
 """
 from __future__ import annotations
 
@@ -240,7 +241,8 @@ def format_perception(doc: Dict[str, Any]) -> List[str]:
 def metrics_document(pred_path: str, preds: Predictions, cache: GTCache, gt_dir: str,
                      planning: Dict[str, PlanningResult], extra: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
     doc = {"schema": METRICS_SCHEMA, "schema_version": METRICS_VERSION, "predictions": os.path.abspath(pred_path),
-           "model": preds.meta.get("model"), "inputs": preds.meta.get("inputs"), "meta": preds.meta,
+           "model": preds.meta.get("model"), "inputs": preds.meta.get("inputs"), "tasks": preds.tasks,
+           "meta": preds.meta,
            "gt": {"dir": os.path.abspath(gt_dir), "split": cache.split, "samples": len(cache),
                   "scored": len([t for t in cache.tokens if t in preds.results])},
            "planning": {name: r.to_dict() for name, r in planning.items()}}
@@ -269,7 +271,7 @@ def score(pred_path: str, gt_dir: str, protocols: Sequence[str] = ("all",), out_
     if not any(t in preds.results for t in cache.tokens):
         raise InputError(pred_path, f"predictions for the {split} samples of {gt_dir}", "none of them",
                          "score the split the predictions were made for (--split)")
-    planning = score_planning(preds, cache, names)
+    planning = score_planning(preds, cache, names) if "planning" in preds.tasks else {}
     parts = {"detection": score_detection(preds, cache, dataroot), "map": score_map(preds, cache),
              "motion": score_motion(preds, cache)}
     doc = metrics_document(pred_path, preds, cache, gt_dir, planning, {k: v for k, v in parts.items() if v})
@@ -301,7 +303,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     doc = score(args.pred, args.gt, [args.protocol], args.out, args.split, args.allow_missing, args.overwrite,
                 args.dataroot)
-    print(f"model {doc['model']}: {doc['gt']['scored']} of {doc['gt']['samples']} {doc['gt']['split']} samples")
+    print(f"model {doc['model']}: {doc['gt']['scored']} of {doc['gt']['samples']} {doc['gt']['split']} samples"
+          + ("" if doc["planning"] else " (no planning in the file's tasks)"))
     for name, table in doc["tables"].items():
         print("\n" + table)
         print("\n" + doc["breakdown_tables"][name])

@@ -3,7 +3,12 @@
 `SparsePerception` is a `ddeval.interfaces.Planner` so that the engine can train it (`loss(batch)`) and
 checkpoint it, but it has **no planning head**: stage 1 does not plan. `forward(batch)` therefore raises a
 `TypeError` that points to `predict(batch)` (decoded detections and map polylines, lidar frame) and
-`perceive(batch)` (raw head outputs, what stage 2 consumes). A planner built on top (stage 2) overrides `forward`.
+`perceive(batch)` (raw head outputs, what stage 2 consumes). A planner built on top (stage 2) overrides `forward`
+(and `tasks`).
+
+Its `tasks` are ("detection", "map") (("detection",) without a map head), so `ddeval test` calls
+`predictions(batch)` (the `Planner` contract: lidar-frame boxes [x, y, z, l, w, h, yaw, vx, vy] + names and map
+polylines) and writes a predictions file without plans that `ddeval score` scores for detection and map.
 """
 from __future__ import annotations
 
@@ -14,6 +19,7 @@ import torch
 from ddeval.errors import InputError
 from ddeval.interfaces import InputSpec, Planner, PlanOutput
 
+from .decode import DET_CLASSES, MAP_CLASSES
 from .depth import DenseDepthNet
 from .head import Sparse4DHead
 from .neck import FPN, GridMask
@@ -52,6 +58,11 @@ class SparsePerception(Planner):
         self.det_head, self.map_head = det_head, map_head
         self.depth_net, self.grid_mask = depth_net, grid_mask
         self.anchor_metadata = anchor_metadata or {}
+
+    @property
+    def tasks(self) -> tuple:  # type: ignore[override]
+        """("detection", "map"), or ("detection",) without a map head."""
+        return ("detection", "map") if self.map_head is not None else ("detection",)
 
     def reset(self) -> None:
         """Forget the temporal state of both heads."""
@@ -123,6 +134,27 @@ class SparsePerception(Planner):
                 r.update({"vectors": m["vectors"], "map_scores": m["scores"], "map_labels": m["labels"]})
             results.append(r)
         return results
+
+    @torch.no_grad()
+    def predictions(self, batch: Mapping[str, Any]) -> List[Dict[str, Any]]:
+        """`predict` in the `Planner.predictions` form: per sample "detection" {"boxes" (n, 9), "scores", "names"}
+        and "map" [{"label", "points", "score"}], lidar frame.
+
+        The decoded box's index 3 (the anchor's W) is the extent along the heading, i.e. nuScenes l, and index 4 is
+        nuScenes w, which is exactly the [x, y, z, l, w, h, yaw, vx, vy] layout of the GT boxes and of
+        `lidar_boxes_to_submission`: the first 9 columns pass through unchanged (vz is dropped).
+        """
+        out = []
+        for r in self.predict(batch):
+            labels = r["labels_3d"].tolist()
+            res: Dict[str, Any] = {"detection": {"boxes": r["boxes_3d"][:, :9].double(), "scores": r["scores_3d"],
+                                                 "names": [DET_CLASSES[int(k)] for k in labels]}}
+            if "vectors" in r:
+                res["map"] = [{"label": MAP_CLASSES[int(k)], "points": pts, "score": float(s)}
+                              for pts, s, k in zip(r["vectors"].double(), r["map_scores"].tolist(),
+                                                   r["map_labels"].tolist())]
+            out.append(res)
+        return out
 
     def forward(self, batch: Mapping[str, Any]) -> PlanOutput:
         """Stage 1 has no planning head, so there is no plan to return: raises TypeError. Use `predict(batch)`
