@@ -1,6 +1,7 @@
 """Atomic file writes: a temporary file next to the target, fsync, then os.replace (no half-written outputs)."""
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
@@ -44,3 +45,12 @@ def atomic_write_text(path: PathLike, text: str, overwrite: bool = True) -> Path
 def atomic_write_json(path: PathLike, obj: Any, overwrite: bool = True, **dump_kwargs: Any) -> Path:
     """Write `obj` as JSON atomically (dump_kwargs go to json.dumps)."""
     return atomic_write_text(path, json.dumps(obj, **dump_kwargs), overwrite)
+
+
+def sha256_file(path: PathLike, block: int = 1 << 20) -> str:
+    """Hex SHA-256 of a file's bytes, read in blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(block), b""):
+            h.update(chunk)
+    return h.hexdigest()

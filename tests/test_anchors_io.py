@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from ddeval.fileio import atomic_write
+from ddeval.fileio import atomic_write, sha256_file
 from ddeval.anchors.io import (
     FORMAT_VERSION,
     REQUIRED_META,
@@ -13,7 +13,6 @@ from ddeval.anchors.io import (
     load_anchors,
     save_anchors,
     save_npy,
-    sha256_file,
 )
 from ddeval.errors import InputError, OutputExistsError
 

@@ -11,7 +11,7 @@ from engine_utils import CONST_VEL, EGO_MLP, GT_ORACLE, ddeval_cmd, engine_infos
 from ddeval.anchors.extract import load_infos
 from ddeval.cli import main
 from ddeval.config import load_config
-from ddeval.engine.checkpoint import sha256_file
+from ddeval.fileio import sha256_file
 from ddeval.engine.train import train
 from ddeval.eval.predictions import load_predictions
 

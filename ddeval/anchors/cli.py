@@ -11,7 +11,8 @@ from typing import List
 
 from ddeval.anchors.build import AnchorSet, build_anchors
 from ddeval.anchors.extract import RANGE_M, extract, load_infos
-from ddeval.anchors.io import DEFAULT_K, KINDS, anchor_stem, save_anchors, save_npy, sha256_file
+from ddeval.anchors.io import DEFAULT_K, KINDS, anchor_stem, save_anchors, save_npy
+from ddeval.fileio import sha256_file
 from ddeval.anchors.report import coverage, format_coverage, plot_anchors, write_coverage
 from ddeval.errors import InputError, OutputExistsError
 

@@ -12,7 +12,6 @@ folder, then ``os.replace``; an existing file is only replaced when ``overwrite=
 """
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -69,15 +68,6 @@ def expected_shape(kind: str, k: Optional[int] = None) -> Tuple[int, ...]:
 def anchor_stem(kind: str, k: int) -> str:
     """SparseDrive's file stem, e.g. ``kmeans_plan_6`` (``data/kmeans/kmeans_plan_6.npy``)."""
     return f"kmeans_{_check_kind(kind)}_{int(k)}"
-
-
-def sha256_file(path: PathLike, block: int = 1 << 20) -> str:
-    """Hex SHA-256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(block), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def save_anchors(path: PathLike, anchors: np.ndarray, meta: Dict[str, Any], overwrite: bool = False) -> Path:
@@ -192,5 +182,5 @@ def _check_kind(kind: str) -> str:
 
 __all__ = [
     "AnchorFile", "DEFAULT_K", "FORMAT_VERSION", "KINDS", "REQUIRED_META", "anchor_stem",
-    "expected_shape", "load_anchors", "save_anchors", "save_npy", "sha256_file",
+    "expected_shape", "load_anchors", "save_anchors", "save_npy",
 ]

@@ -64,6 +64,7 @@ from typing import Any, Dict, List, Mapping, Sequence, Union
 import numpy as np
 
 from ddeval.errors import InputError
+from ddeval.fileio import sha256_file
 
 FORMAT = "ddeval-gt-cache"
 #: Bump when the arrays or their meaning change; readers refuse other versions.
@@ -285,7 +286,7 @@ def load_gt_cache(path_or_dir: Union[str, Path], split: str = "val", verify: boo
     if not npz_path.is_file():
         raise InputError(f"GT cache split {split!r}", "its npz file", f"no file at {npz_path}", _FIX)
     if verify and splits[split].get("sha256"):
-        digest = hashlib.sha256(npz_path.read_bytes()).hexdigest()
+        digest = sha256_file(npz_path)
         if digest != splits[split]["sha256"]:
             raise InputError(f"GT cache file {npz_path}", f"SHA-256 {splits[split]['sha256'][:12]}… (from the index)",
                              f"{digest[:12]}… (the file changed or is damaged)", _FIX)

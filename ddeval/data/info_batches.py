@@ -11,15 +11,10 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ddeval.geometry import apply_transform, transform_matrix
+from ddeval.data.targets import lidar2global
+from ddeval.geometry import apply_transform
 
 HISTORY_STEPS = 2
-
-
-def lidar_to_global(info: dict) -> np.ndarray:
-    """(4, 4) current LIDAR_TOP -> global of an info record."""
-    return transform_matrix(info["ego2global_translation"], info["ego2global_rotation"]) @ transform_matrix(
-        info["lidar2ego_translation"], info["lidar2ego_rotation"])
 
 
 def ego_history(infos: Sequence[dict], steps: int = HISTORY_STEPS) -> Dict[str, np.ndarray]:
@@ -29,7 +24,7 @@ def ego_history(infos: Sequence[dict], steps: int = HISTORY_STEPS) -> Dict[str, 
     positions before the scene start are masked (and zero).
     """
     n = len(infos)
-    poses = [lidar_to_global(i) for i in infos]
+    poses = [lidar2global(i) for i in infos]
     hist = np.zeros((n, steps, 2))
     mask = np.zeros((n, steps))
     for k in range(n):

@@ -21,7 +21,6 @@ a run killed at any moment leaves either the previous file or the new one, never
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import pickle
@@ -122,15 +121,6 @@ def load_model_strict(model: nn.Module, state: Mapping[str, torch.Tensor], where
     if missing or unexpected or mis_shaped:
         raise CheckpointMismatchError(where, missing, unexpected, mis_shaped)
     model.load_state_dict(state, strict=True)
-
-
-def sha256_file(path: str, chunk: int = 1 << 20) -> str:
-    """Hex SHA-256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(chunk), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 # ------------------------------------------------------------------------------------------------ RNG state

@@ -33,6 +33,7 @@ import torch
 from tqdm import tqdm
 
 from ddeval import __version__
+from ddeval.fileio import sha256_file
 from ddeval.config import config_to_dict
 from ddeval.engine import checkpoint as ck
 from ddeval.engine import distributed as D
@@ -57,7 +58,7 @@ def build_model(experiment: Any, checkpoint: Optional[str], device: torch.device
         obj = ck.load_checkpoint(path)
         _warn_config_change(obj, experiment, path)
         ck.load_model_strict(model, ck.model_state_from(obj, path), f"checkpoint {path}")
-        info.update(checkpoint=path, sha256=ck.sha256_file(path), iteration=obj.get("iteration"))
+        info.update(checkpoint=path, sha256=sha256_file(path), iteration=obj.get("iteration"))
     info["model"] = model.to(device).eval()
     return info
 

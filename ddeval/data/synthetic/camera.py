@@ -324,7 +324,7 @@ def _to_fix(uv: np.ndarray) -> np.ndarray:
     return np.round(uv * _SCALE).astype(np.int32)
 
 
-def _box_corners(cuboids: Cuboids) -> np.ndarray:
+def box_corners(cuboids: Cuboids) -> np.ndarray:
     """(M, 8, 3) global corners in the devkit's order (x along the length l, y along the width w)."""
     lwh = cuboids.wlh[:, [1, 0, 2]] * 0.5
     local = _CORNER_SIGNS[None] * lwh[:, None, :]
@@ -551,7 +551,7 @@ def render_camera(
     canvas = _Canvas(K, cam2global, width, height, ground.background(width, height))
     ground_near = max(near, 0.5)  # the ground is >= ~1 m below the camera: a far near plane keeps ints small
     _draw_ground(canvas, ground, max_ground_distance, ground_near)
-    corners = _box_corners(cuboids) if len(cuboids) else np.zeros((0, 8, 3))
+    corners = box_corners(cuboids) if len(cuboids) else np.zeros((0, 8, 3))
     if shadows and len(cuboids):
         near_boxes = np.linalg.norm(cuboids.center[:, :2] - canvas.cam_pos[:2], axis=1) < max_distance
         polys = _shadow_polygons(corners[near_boxes])

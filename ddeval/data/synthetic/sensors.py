@@ -16,7 +16,7 @@ import numpy as np
 
 from ddeval.data.summary import driving_commands
 from ddeval.data.synthetic import canbus
-from ddeval.data.synthetic.camera import prepare_ground, render_camera
+from ddeval.data.synthetic.camera import box_corners, prepare_ground, render_camera
 from ddeval.data.synthetic.city import City
 from ddeval.data.synthetic.lidar import cast_lidar, count_points_in_boxes
 from ddeval.data.synthetic.primitives import Cuboids
@@ -156,7 +156,7 @@ def _projected_areas(objects: Cuboids, K: np.ndarray, global2cam: np.ndarray, si
     areas = np.zeros(len(objects))
     if not len(objects):
         return areas
-    corners = _global_corners(objects)  # (M, 8, 3)
+    corners = box_corners(objects)  # (M, 8, 3) global, the renderer's own
     cam = apply_transform(global2cam, corners)
     image = np.array([[0, 0], [size[0], 0], [size[0], size[1]], [0, size[1]]], dtype=np.float32)
     for i in np.flatnonzero((cam[:, :, 2] > 0.2).all(axis=1)):
@@ -165,16 +165,6 @@ def _projected_areas(objects: Cuboids, K: np.ndarray, global2cam: np.ndarray, si
         area, _ = cv2.intersectConvexConvex(hull, image)
         areas[i] = max(float(area), 0.0)
     return areas
-
-
-def _global_corners(objects: Cuboids) -> np.ndarray:
-    w, l, h = objects.wlh[:, 0:1], objects.wlh[:, 1:2], objects.wlh[:, 2:3]
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
-    local = signs[None] * np.concatenate([l, w, h], axis=1)[:, None, :] / 2  # x along the heading
-    c, s = np.cos(objects.yaw)[:, None], np.sin(objects.yaw)[:, None]
-    x = c * local[..., 0] - s * local[..., 1]
-    y = s * local[..., 0] + c * local[..., 1]
-    return np.stack([x, y, local[..., 2]], axis=-1) + objects.center[:, None, :]
 
 
 def _attribute(scene: Scene, agent_id: int, speed: float) -> List[str]:
