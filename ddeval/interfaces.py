@@ -96,6 +96,10 @@ class Planner(nn.Module):
     def loss(self, batch: Dict[str, object]) -> Dict[str, torch.Tensor]:
         raise TypeError(f"{type(self).__name__} has nothing to train (it has no loss)")
 
+    def reset(self) -> None:
+        """Forget temporal state carried between frames (instance banks, memories). `ddeval test` calls it at the
+        start of every scene, so results do not depend on which scenes a process ran before. No-op here."""
+
     @property
     def trainable(self) -> bool:
         return type(self).loss is not Planner.loss

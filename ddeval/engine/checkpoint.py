@@ -104,7 +104,7 @@ def model_state_from(obj: Mapping[str, Any], path: str) -> Dict[str, torch.Tenso
         return dict(obj["model"])
     if isinstance(obj.get("state_dict"), Mapping):
         return dict(obj["state_dict"])
-    if all(isinstance(v, torch.Tensor) for v in obj.values()):
+    if all(isinstance(v, torch.Tensor) or k.endswith("_extra_state") for k, v in obj.items()):
         return dict(obj)  # type: ignore[arg-type]
     raise InputError(f"checkpoint {path}", "a ddeval checkpoint, a {'state_dict': ...} dict or a bare state dict",
                      f"a dict with keys {sorted(obj)[:10]}")
@@ -117,7 +117,8 @@ def load_model_strict(model: nn.Module, state: Mapping[str, torch.Tensor], where
     missing = sorted(k for k in own if k not in state)
     unexpected = sorted(k for k in state if k not in own)
     mis_shaped = sorted((k, tuple(state[k].shape), tuple(own[k].shape)) for k in own
-                        if k in state and tuple(state[k].shape) != tuple(own[k].shape))
+                        if k in state and isinstance(own[k], torch.Tensor) and isinstance(state[k], torch.Tensor)
+                        and tuple(state[k].shape) != tuple(own[k].shape))
     if missing or unexpected or mis_shaped:
         raise CheckpointMismatchError(where, missing, unexpected, mis_shaped)
     model.load_state_dict(state, strict=True)

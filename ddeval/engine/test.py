@@ -161,8 +161,13 @@ def predict(model: Any, source: Source, batches: List[List[int]], ctx: D.DistCon
     class_range = _detection_class_range() if "detection" in tasks else None
     uses_command = bool(getattr(model.inputs, "command", False))
     bar = tqdm(loader, total=len(batches), desc="test", unit="batch", disable=not (progress and ctx.is_main))
+    scene_of = [str(i["scene_token"]) for i in source.infos]
+    current_scene = None
     with torch.inference_mode():
-        for batch in bar:
+        for indices, batch in zip(batches, bar):
+            if scene_of[indices[0]] != current_scene:  # batches never cross scenes (scene_batches)
+                current_scene = scene_of[indices[0]]
+                model.reset()
             dev = to_device(batch, ctx.device)
             tokens = [str(t) for t in batch["token"]]
             part: Dict[str, Dict[str, Any]] = {t: {} for t in tokens}

@@ -258,6 +258,7 @@ class Trainer:
     def run(self) -> TrainResult:
         """Train from ``self.iteration`` to ``train.iterations``; checkpoint on schedule and at the end."""
         total = self.cfg.iterations
+        self.model.train()  # modules' own train() rules apply (frozen stages, BatchNorm kept in eval mode)
         batches = self._batches()
         bar = Progress(total, self.iteration, self.progress and self.ctx.is_main)
         meter, since = Meter(), 0
@@ -288,8 +289,11 @@ class Trainer:
         from torch.utils.data import DataLoader
 
         workers = int(self.exp.data.num_workers)
+        # A private generator: creating a DataLoader iterator draws a seed from it, and a draw from the global
+        # torch RNG would shift the stream of dropout / GridMask after every --resume (not bit-identical).
+        generator = torch.Generator().manual_seed(int(self.cfg.seed))
         loader = DataLoader(self.source.dataset, batch_sampler=self.sampler, collate_fn=self.source.collate,
-                            num_workers=workers, persistent_workers=workers > 0)
+                            num_workers=workers, persistent_workers=workers > 0, generator=generator)
         self.sampler.load_state_dict({"step": self.iteration})
         while True:
             yield from loader

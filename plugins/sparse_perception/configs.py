@@ -65,7 +65,9 @@ def _anchors(path: Optional[str], kind: str, k: int, make: Any) -> Tuple[np.ndar
 class SparsePerceptionConfig:
     """Stage-1 model settings.
 
-    Backbone: `depth` (18 / 34 / 50), `pretrained` torchvision ImageNet file (None: random init), `with_cp`.
+    Backbone: `depth` (18 / 34 / 50), `pretrained` torchvision ImageNet file (None: random init), `with_cp`,
+    `frozen_stages` (-1: none, as SparseDrive), `norm_eval` (BatchNorm kept in eval mode while training; SparseDrive:
+    False, i.e. per-process batch statistics).
     `embed_dims` D (FPN and heads), `num_groups` of the DFA, `num_levels` (FPN outputs), `num_cams`.
     Decoders: `num_decoder` layers, `num_single_frame_decoder`, `dropout`, `attn_drop` (DFA).
     Det: `num_det_anchors` K, `det_anchors` (.npz / .npy path, kind "det", shape (K, 11); None: grid init),
@@ -79,6 +81,8 @@ class SparsePerceptionConfig:
     depth: int = 50
     pretrained: Optional[str] = None
     with_cp: bool = True
+    frozen_stages: int = -1
+    norm_eval: bool = False
     embed_dims: int = 256
     num_groups: int = 8
     num_levels: int = 4
@@ -116,7 +120,8 @@ class SparsePerceptionConfig:
                                                                   self.map_roi_size, self.anchor_seed))
         if map_anchors.shape[1] != self.map_num_sample:
             raise ValueError(f"map anchors have {map_anchors.shape[1]} points, map_num_sample is {self.map_num_sample}")
-        backbone = ResNet(self.depth, (0, 1, 2, 3), with_cp=self.with_cp)
+        backbone = ResNet(self.depth, (0, 1, 2, 3), frozen_stages=self.frozen_stages, norm_eval=self.norm_eval,
+                          with_cp=self.with_cp)
         if self.pretrained:
             load_torchvision_weights(backbone, self.pretrained)
         neck = FPN(backbone.out_channels, self.embed_dims, num_outs=self.num_levels)

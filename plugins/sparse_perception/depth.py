@@ -6,6 +6,8 @@ from typing import List, Optional, Sequence
 import torch
 from torch import nn
 
+from .losses import mean_over_processes
+
 
 class DenseDepthNet(nn.Module):
     """Per-pixel depth from the first `num_depth_layers` FPN levels (SparseDrive: 3 levels, strides 4, 8, 16).
@@ -40,6 +42,9 @@ class DenseDepthNet(nn.Module):
     def loss(self, depth_preds: Sequence[torch.Tensor], gt_depths: Sequence[torch.Tensor]) -> torch.Tensor:
         """Sum over levels of sum|clip(pred, 0, max) - gt| over gt > 0 and finite pred, / max(1, n * levels) * w.
 
+        n is the valid-pixel count of the level, averaged over processes under torch.distributed (the reference
+        divides by each GPU's own count), so W processes train like one with the whole batch.
+
         Args:
             depth_preds: from `forward`, (B * N_cam, 1, h_l, w_l).
             gt_depths: (B, N_cam, h_l, w_l) or (B * N_cam, h_l, w_l) metres, -1 (or <= 0) where no lidar point.
@@ -49,5 +54,6 @@ class DenseDepthNet(nn.Module):
             pred, gt = pred.float().reshape(-1), gt.float().reshape(-1)
             keep = (gt > 0) & ~torch.isnan(pred)
             err = (pred[keep].clamp(0.0, self.max_depth) - gt[keep]).abs().sum()
-            total = total + err / max(1.0, float(keep.sum()) * len(depth_preds)) * self.loss_weight
+            count = mean_over_processes(keep.sum())
+            total = total + err / max(1.0, count * len(depth_preds)) * self.loss_weight
         return total

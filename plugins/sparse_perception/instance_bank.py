@@ -5,7 +5,7 @@ in float64 and cast to the anchors' dtype only when applied.
 """
 from __future__ import annotations
 
-from typing import Callable, List, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -101,6 +101,25 @@ class InstanceBank(nn.Module):
         self.temp_confidence: Optional[torch.Tensor] = None  # (B, A) scores of the last cached frame
         self.instance_id: Optional[torch.Tensor] = None  # (B, A) long, -1 = none
         self.prev_id = 0
+
+    _STATE = ("cached_feature", "cached_anchor", "cached_timestamp", "cached_T_global", "mask", "confidence",
+              "temp_confidence", "instance_id")
+
+    def get_extra_state(self) -> Dict[str, Any]:
+        """The temporal cache (tensors or None) and the id counter, so that checkpoints taken between frames of a
+        training stream resume exactly (`state_dict` key `<prefix>instance_bank._extra_state`)."""
+        state: Dict[str, Any] = {k: getattr(self, k) for k in self._STATE}
+        state["prev_id"] = int(self.prev_id)
+        return state
+
+    def set_extra_state(self, state: Dict[str, Any]) -> None:
+        """Restore what `get_extra_state` returned (tensors are moved to the anchors' device)."""
+        self.reset()
+        device = self.anchor.device
+        for k in self._STATE:
+            value = state.get(k)
+            setattr(self, k, value.to(device) if isinstance(value, torch.Tensor) else None)
+        self.prev_id = int(state.get("prev_id", 0))
 
     def get(self, batch_size: int, timestamp: torch.Tensor, T_global: torch.Tensor, T_global_inv: torch.Tensor):
         """Start a frame.

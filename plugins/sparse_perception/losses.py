@@ -15,14 +15,22 @@ BARRIER = 5
 _EPS = torch.finfo(torch.float32).eps  # mmdet's avg_factor guard: sum / (avg_factor + eps)
 
 
-def num_positives(matched: torch.Tensor) -> float:
-    """max(mean over processes of the matched count, 1); `matched` is a bool mask of matched predictions."""
-    n = matched.sum().float()
+def mean_over_processes(count: torch.Tensor) -> float:
+    """The mean of a scalar count over the processes of torch.distributed (the count itself in one process).
+
+    Dividing each process's summed loss by this mean makes the averaged gradients those of one process with the
+    whole batch: sum_k(sum_k / mean) / W = sum / total.
+    """
+    n = count.detach().float().clone()
     if dist.is_available() and dist.is_initialized():
-        n = n.clone()
         dist.all_reduce(n)
         n = n / dist.get_world_size()
-    return max(float(n), 1.0)
+    return float(n)
+
+
+def num_positives(matched: torch.Tensor) -> float:
+    """max(mean over processes of the matched count, 1); `matched` is a bool mask of matched predictions."""
+    return max(mean_over_processes(matched.sum()), 1.0)
 
 
 def sigmoid_focal_loss(logits: torch.Tensor, labels: torch.Tensor, alpha: float = 0.25,

@@ -6,6 +6,8 @@ Stage outputs for an input (N, 3, H, W): layer1..4 at strides 4, 8, 16, 32 with 
 """
 from __future__ import annotations
 
+import os
+
 from typing import Dict, List, Mapping, Sequence, Tuple, Type, Union
 
 import torch
@@ -146,6 +148,10 @@ def load_torchvision_weights(model: ResNet, source: Union[str, Mapping[str, torc
     Raises:
         InputError: listing the missing keys, unexpected keys and shape mismatches.
     """
+    if isinstance(source, str) and not os.path.isfile(source):
+        raise InputError("torchvision ResNet weights (model.pretrained)", "an existing .pth file",
+                         f"no file at {source}", "download it (e.g. https://download.pytorch.org/models/"
+                         "resnet50-19c8e357.pth) to that path, or train from scratch with --set model.pretrained=None")
     state = torch.load(source, map_location="cpu", weights_only=True) if isinstance(source, str) else source
     state = {k: v for k, v in state.items() if not k.startswith("fc.")}
     own = model.state_dict()
