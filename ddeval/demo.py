@@ -3,7 +3,8 @@
 Steps (each is a `ddeval` command, printed before it runs; finished steps are skipped on a second run):
 synthetic data (if absent) -> summary + previews -> create-data -> kmeans -> three sensor-free baselines
 (constant velocity, GT oracle, the ego-status MLP trained with `ddeval train`) -> score under every protocol ->
-compare table under two protocols.
+compare table under two protocols. A GT cache of another format version is re-created (``--overwrite``), and scores
+older than the GT cache are recomputed from the existing predictions.
 """
 from __future__ import annotations
 
@@ -65,9 +66,10 @@ def run_demo(data: str, preset: str, out: str, seed: int, workers: int, progress
         json.dump(summary, f, indent=2)
     _previews(data, out)
     infos = os.path.join(out, "infos")
-    if not os.path.isfile(os.path.join(infos, "gt_cache", "index.json")):
+    index = os.path.join(infos, "gt_cache", "index.json")
+    if not _cache_is_current(index):
         _ddeval(["create-data", "--dataroot", data, "--version", "v1.0-mini", "--out", infos,
-                 "--workers", str(workers)], quiet)
+                 "--workers", str(workers)] + (["--overwrite"] if os.path.exists(index) else []), quiet)
     anchor_dir = os.path.join(out, "anchors")
     if anchors and not os.path.isfile(os.path.join(anchor_dir, "kmeans_plan_6.npz")):
         _ddeval(["kmeans", "--infos", os.path.join(infos, "train.pkl"), "--kind", "plan", "--out", anchor_dir],
@@ -86,13 +88,29 @@ def run_demo(data: str, preset: str, out: str, seed: int, workers: int, progress
     return 0
 
 
+def _cache_is_current(index: str) -> bool:
+    """Whether the GT cache index at ``index`` exists and has this ddeval's format version."""
+    from ddeval.data.gt_cache import FORMAT_VERSION
+
+    try:
+        with open(index) as f:
+            return json.load(f).get("format_version") == FORMAT_VERSION
+    except (OSError, ValueError):
+        return False
+
+
 def _baseline(name: str, configs: str, infos: str, out: str, quiet: bool) -> str:
-    """Predictions and metrics of one baseline (training it first when it has something to learn)."""
+    """Predictions and metrics of one baseline (training it first when it has something to learn). Metrics older
+    than the GT cache are recomputed from the existing predictions."""
     config = os.path.join(configs, f"{name}.py")
     folder = os.path.join(out, "baselines", name)
     pred = os.path.join(folder, "predictions.json")
     metrics = os.path.join(folder, "score", "metrics.json")
+    score = ["score", "--pred", pred, "--gt", infos, "--protocol", "all", "--out", os.path.dirname(metrics),
+             "--overwrite"]
     if os.path.isfile(metrics):
+        if os.path.getmtime(metrics) < os.path.getmtime(os.path.join(infos, "gt_cache", "index.json")):
+            _ddeval(score, quiet)
         return metrics
     test = ["test", config, "--data", infos, "--out", pred, "--overwrite"]
     if name == "ego_mlp":
@@ -101,8 +119,7 @@ def _baseline(name: str, configs: str, infos: str, out: str, quiet: bool) -> str
                  "--set", f"data.infos_dir={infos}"], quiet)
         test += ["--checkpoint", work]
     _ddeval(test, quiet)
-    _ddeval(["score", "--pred", pred, "--gt", infos, "--protocol", "all", "--out", os.path.dirname(metrics),
-             "--overwrite"], quiet)
+    _ddeval(score, quiet)
     return metrics
 
 

@@ -6,6 +6,8 @@ import json
 import numpy as np
 import pytest
 
+from pyquaternion import Quaternion
+
 from ddeval.data import gt_cache as gtc
 from ddeval.errors import InputError
 
@@ -13,6 +15,8 @@ from ddeval.errors import InputError
 def _record(i: int, n_agents: int, steps: int) -> dict:
     rng = np.random.default_rng(i)
     fut_boxes = [rng.normal(size=(k, 7)) for k in range(1, steps + 1)]
+    yaw = rng.uniform(-0.01, 0.01, 3)  # a LIDAR_TOP calibration: ~-90 deg yaw, small tilt
+    q = np.array([np.cos(-np.pi / 4), yaw[0], yaw[1], np.sin(-np.pi / 4)])
     return {
         "token": f"tok{i}", "scene_token": "sc", "scene_name": "scene-0001", "timestamp": 1000 + i,
         "ego_fut": rng.normal(size=(6, 2)), "ego_fut_mask": np.arange(6) < steps, "command": i % 3,
@@ -22,6 +26,10 @@ def _record(i: int, n_agents: int, steps: int) -> dict:
         "agent_global_xy": rng.normal(size=(n_agents, 2)) + 400, "agent_fut": rng.normal(size=(n_agents, 12, 2)),
         "agent_fut_mask": rng.random((n_agents, 12)) > 0.5, "agent_fut_yaw": rng.normal(size=(n_agents, 12)),
         "ego_global_xy": rng.normal(size=2) + 400,
+        "fut_box_heading": [rng.uniform(-3, 3, len(b)) for b in fut_boxes],
+        "lidar2ego_translation": np.array([0.94 + 0.01 * i, 0.0, 1.84]), "lidar2ego_rotation": q / np.linalg.norm(q),
+        "bevplanner_boundaries": [rng.normal(size=(20, 2)).astype(np.float32) * 30 for _ in range(i % 3 + 1)],
+        "bevplanner_map_fallback": i == 1,
         "ped_crossings": [rng.normal(size=(5, 2))] * (i % 2),
         "boundaries": [rng.normal(size=(k + 2, 2)) for k in range(i % 3)], "dividers": [rng.normal(size=(4, 2))],
     }
@@ -62,7 +70,24 @@ def test_round_trip(tmp_path):
                                                                                   "boundaries")]
             assert all(np.array_equal(x, y) for k in (0, 1, 2) for x, y in zip(annos[k], s.map_annos()[k]))
             assert [list(n) for n in s.fut_box_names] == [list(n) for n in rec["fut_box_names"]]
+            assert all(np.array_equal(a, b) for a, b in zip(s.fut_box_heading, rec["fut_box_heading"]))
+            # LIDAR_TOP calibration: stored as given, the matrix is the devkit's (pyquaternion) transform
+            np.testing.assert_array_equal(s.lidar2ego_translation, rec["lidar2ego_translation"])
+            np.testing.assert_array_equal(s.lidar2ego_rotation, rec["lidar2ego_rotation"])
+            want = np.eye(4)
+            want[:3, :3] = Quaternion(rec["lidar2ego_rotation"]).rotation_matrix
+            want[:3, 3] = rec["lidar2ego_translation"]
+            np.testing.assert_allclose(s.lidar2ego(), want, atol=1e-15)
+            np.testing.assert_array_equal(cache.lidar2ego([cache.index_of(rec["token"])])[0], s.lidar2ego())
+            # BEV-Planner's ego-frame boundaries: float32, bit for bit
+            assert len(s.bevplanner_boundaries) == len(rec["bevplanner_boundaries"])
+            for a, b in zip(s.bevplanner_boundaries, rec["bevplanner_boundaries"]):
+                assert a.dtype == np.float32 and np.array_equal(a, b)
+            assert s.bevplanner_map_fallback == rec["bevplanner_map_fallback"]
+            assert all(np.array_equal(a, b) for a, b in zip(cache.bevplanner_boundaries(cache.index_of(rec["token"])),
+                                                            rec["bevplanner_boundaries"]))
     assert cache.arrays["ego_fut"].shape == (3, 6, 2)
+    assert cache.lidar2ego().shape == (3, 4, 4) and cache.lidar2ego([]).shape == (0, 4, 4)
 
 
 def test_empty_split_round_trip(tmp_path):
@@ -81,18 +106,26 @@ def test_version_mismatch(tmp_path):
     index = json.loads((folder / "index.json").read_text())
     index["format_version"] = 99
     (folder / "index.json").write_text(json.dumps(index))
-    with pytest.raises(InputError, match="format_version 2.*found 99"):
+    with pytest.raises(InputError, match="format_version 3.*found 99"):
         gtc.load_gt_cache(tmp_path)
 
 
-def test_older_npz_refused_by_version(tmp_path):
-    """A version-1 npz (no ped crossings, motion GT or future yaw) names the version, not the missing arrays."""
+@pytest.mark.parametrize("old", [1, 2])
+def test_older_cache_refused_by_version(tmp_path, old):
+    """A version-2 cache (no LIDAR_TOP calibration or BEV-Planner boundaries) or a version-1 one names the version
+    and the fix, not the missing arrays, whether read through the index or the npz."""
+    folder = _write(tmp_path, [_record(0, 1, 1)])
+    index = json.loads((folder / "index.json").read_text())
+    index["format_version"] = old
+    (folder / "index.json").write_text(json.dumps(index))
+    with pytest.raises(InputError, match=f"format_version 3.*found {old}.*create-data --overwrite"):
+        gtc.load_gt_cache(tmp_path)
     arrays = gtc.pack_records([_record(0, 1, 1)])
-    arrays["format_version"] = np.array(1, dtype=np.int64)
-    for key in ("agent_fut_yaw", "ped_crossing_points"):
+    arrays["format_version"] = np.array(old, dtype=np.int64)
+    for key in ("lidar2ego_translation", "bevplanner_boundary_points", "fut_box_heading"):
         arrays.pop(key)
     gtc.write_npz(tmp_path / "val.npz", arrays)
-    with pytest.raises(InputError, match="format_version 2.*found 1"):
+    with pytest.raises(InputError, match=f"format_version 3.*found {old}.*create-data --overwrite"):
         gtc.load_gt_cache(tmp_path / "val.npz")
 
 

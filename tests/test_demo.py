@@ -35,3 +35,33 @@ def test_demo_runs_the_whole_evaluation_path(tiny_root, tmp_path, capsys):
     # a second run reuses every finished step
     assert run_demo(tiny_root, "tiny", str(out), 0, 1, progress=False, configs=str(configs), anchors=False) == 0
     assert "$ ddeval" not in capsys.readouterr().out
+
+
+def test_demo_recreates_a_cache_of_another_version_and_rescores(tmp_path, monkeypatch):
+    """A GT cache of another format version is not current (the demo re-creates it with --overwrite); metrics older
+    than the cache are re-scored from the existing predictions, without re-running the model."""
+    import json
+
+    from ddeval import demo
+    from ddeval.data.gt_cache import FORMAT_VERSION
+
+    index = tmp_path / "infos" / "gt_cache" / "index.json"
+    index.parent.mkdir(parents=True)
+    assert not demo._cache_is_current(str(index))
+    index.write_text(json.dumps({"format_version": FORMAT_VERSION - 1}))
+    assert not demo._cache_is_current(str(index))
+    index.write_text(json.dumps({"format_version": FORMAT_VERSION}))
+    assert demo._cache_is_current(str(index))
+
+    metrics = tmp_path / "baselines" / "gt_oracle" / "score" / "metrics.json"
+    metrics.parent.mkdir(parents=True)
+    metrics.write_text("{}")
+    os.utime(metrics, (1, 1))  # older than the cache
+    calls = []
+    monkeypatch.setattr(demo, "_ddeval", lambda argv, quiet: calls.append(argv))
+    demo._baseline("gt_oracle", "configs", str(tmp_path / "infos"), str(tmp_path), True)
+    assert [c[0] for c in calls] == ["score"]
+    calls.clear()
+    os.utime(metrics, None)  # newer: nothing to do
+    demo._baseline("gt_oracle", "configs", str(tmp_path / "infos"), str(tmp_path), True)
+    assert calls == []

@@ -1,4 +1,5 @@
 """Known-answer, invariant and cross-implementation tests of ddeval.metrics.planning."""
+import json
 import math
 
 import numpy as np
@@ -355,7 +356,7 @@ def test_bevplanner_boxes_are_drawn_on_the_rear_axle_grid():
     from ddeval.metrics.planning import rasterise_boundaries, rasterise_obstacles
 
     card = PROTOCOLS["bevplanner"]
-    assert card.version == "1.1" and card.obstacle_forward_shift == 0.985793
+    assert card.version == "1.2" and card.obstacle_forward_shift == 0.985793
     b = [[box(0.0, 10.0, l=2.0, w=1.0, yaw=math.pi / 2)] + [np.zeros((0, 7))] * (T - 1)]
     rows, cols = np.nonzero(rasterise_obstacles(b, "bevplanner")[0, 0])
     # col = int((x_e + 49.95)/0.1) over x_e in [9.985793, 11.985793]; row = int((y_e + 49.95)/0.1), y_e in [-.5, .5]
@@ -374,3 +375,150 @@ def test_bevplanner_footprint_front_is_2542_m_ahead_of_the_lidar(rear, hit):
     fb = [[box(0.0, rear + 1.0, l=2.0, w=1.0, yaw=math.pi / 2) for _ in range(T)]]
     r = evaluate_planning(pred, far, np.ones((1, T)), fb, protocol="bevplanner")
     assert r.per_step["obj_box_col"].tolist() == [hit] * T
+
+
+# ------------------------------------------------------------------ bevplanner: per-sample LIDAR_TOP calibration
+NOMINAL_L2E = np.array([[0, 1, 0, 0.985793], [-1, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+
+
+def lidar2ego(yaw_deg, t, tilt_deg=0.0):
+    """(4, 4) LIDAR_TOP -> ego: Rz(yaw) @ Rx(tilt) and translation t (nuScenes: yaw ~ -90 deg, tilt ~ 1.4 deg)."""
+    a, b = math.radians(yaw_deg), math.radians(tilt_deg)
+    rz = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+    rx = np.array([[1, 0, 0], [0, math.cos(b), -math.sin(b)], [0, math.sin(b), math.cos(b)]])
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = rz @ rx, t
+    return m
+
+
+CALIB = lidar2ego(-90.5, (0.94, 0.02, 1.8))
+
+
+def _cells_bev(x, y):
+    """BEV-Planner's vertex rule int((v - bx) / dx) with float32 bx, dx: (col, row) from ego x, y."""
+    bx, dx = float(np.float32(-49.95)), float(np.float32(0.1))
+    return np.trunc((np.asarray(x) - bx) / dx).astype(int), np.trunc((np.asarray(y) - bx) / dx).astype(int)
+
+
+def test_bevplanner_calibration_moves_box_cells_predictably():
+    """A 2 x 1 m box 20 m ahead of the lidar: with the rotation -90.5 deg and t = (0.94, 0.02, 1.8) its ego corners
+    are R p + t (box yaw + the rotation's yaw), one cell back and one or two cells to the right of the nominal."""
+    from ddeval.metrics.planning import rasterise_obstacles
+
+    b = [[box(0.0, 20.0, l=2.0, w=1.0, yaw=math.pi / 2)] + [np.zeros((0, 7))] * (T - 1)]
+    corners = np.array([[-0.5, 19.0], [0.5, 19.0], [0.5, 21.0], [-0.5, 21.0]])  # lidar frame
+    ego = corners @ CALIB[:2, :2].T + CALIB[:2, 3]  # independent: the full rigid map of the corners (z = 0)
+    cols, rows = _cells_bev(ego[:, 0], ego[:, 1])
+    r, c = np.nonzero(rasterise_obstacles(b, "bevplanner", lidar2ego=CALIB[None])[0, 0])
+    assert (r.min(), r.max(), c.min(), c.max()) == (rows.min(), rows.max(), cols.min(), cols.max()) == (
+        492, 503, 698, 718)
+    r, c = np.nonzero(rasterise_obstacles(b, "bevplanner")[0, 0])  # nominal: x_e = y + 0.985793, y_e = -x
+    assert (r.min(), r.max(), c.min(), c.max()) == (494, 504, 699, 719)
+
+
+def test_bevplanner_calibration_moves_boundary_cells_predictably():
+    """Lidar-frame boundary (0, 10) -> (0, 12): ego Rot(-90.5 deg) p + (0.94, 0.02) is row 498, cols 608..628 (the
+    nominal map gives row 499, cols 609..629)."""
+    from ddeval.metrics.planning import rasterise_boundaries
+
+    line = [[np.array([[0.0, 10.0], [0.0, 12.0]])]]
+    ego = line[0][0] @ CALIB[:2, :2].T + CALIB[:2, 3]
+    cols, rows = _cells_bev(ego[:, 0], ego[:, 1])
+    r, c = np.nonzero(rasterise_boundaries(line, "bevplanner", CALIB[None])[0])
+    assert set(r.tolist()) == set(rows.tolist()) == {498} and (c.min(), c.max()) == tuple(cols) == (608, 628)
+    r, c = np.nonzero(rasterise_boundaries(line, "bevplanner")[0])
+    assert set(r.tolist()) == {499} and (c.min(), c.max()) == (609, 629)
+
+
+def test_bevplanner_calibration_changes_a_collision():
+    """Standing still, the footprint's front column is 534 (x_e < 3.528 m). A box whose rear edge is 2.59 m ahead of
+    the lidar sits at x_e = 3.576 m (column 535: clear) with the nominal 0.985793 m, but at x_e = 3.526 m (column
+    534: collision) with the sample's own lidar position 0.94 m ahead of the rear axle."""
+    pred = np.zeros((1, T, 2))
+    far = pred.copy()
+    far[0, :, 0] += 30
+    fb = [[box(0.0, 3.59, l=2.0, w=1.0, yaw=math.pi / 2) for _ in range(T)]]
+    nominal = evaluate_planning(pred, far, np.ones((1, T)), fb, protocol="bevplanner")
+    own = evaluate_planning(pred, far, np.ones((1, T)), fb, protocol="bevplanner", lidar2ego=CALIB[None])
+    assert nominal.per_step["obj_box_col"].tolist() == [0] * T
+    assert own.per_step["obj_box_col"].tolist() == [1] * T
+
+
+def test_bevplanner_none_and_nominal_matrix_reproduce_card_1_1():
+    """lidar2ego=None is the nominal calibration: identical results; the exact nominal matrix gives them too."""
+    rng = np.random.default_rng(3)
+    n = 30
+    gt = np.cumsum(rng.normal([0, 2], [0.3, 1], (n, T, 2)), 1).astype(np.float32)
+    pred = (gt + rng.normal(0, 0.8, gt.shape)).astype(np.float32)
+    fb = [[np.concatenate([rng.uniform(-15, 15, (8, 1)), rng.uniform(-5, 30, (8, 1)), np.zeros((8, 1)),
+                           rng.uniform(1, 5, (8, 3)), rng.uniform(-3, 3, (8, 1))], 1) for _ in range(T)]
+          for _ in range(n)]
+    bnd = [[rng.uniform(-20, 20, (5, 2)) for _ in range(3)] for _ in range(n)]
+    args = (pred, gt, np.ones((n, T)), fb)
+    base = evaluate_planning(*args, protocol="bevplanner", boundaries=bnd)
+    for l2e in (None, np.repeat(NOMINAL_L2E[None], n, 0)):
+        r = evaluate_planning(*args, protocol="bevplanner", boundaries=bnd, lidar2ego=l2e)
+        assert json.dumps(r.to_dict()) == json.dumps(base.to_dict())  # (NaN-safe: empty breakdown groups)
+        assert r.per_sample.equals(base.per_sample)
+    assert base.per_step["obj_box_col"].sum() > 0 and base.per_step["obj_box_col_plus"].sum() > 0
+    # the other protocols ignore it
+    own = np.repeat(CALIB[None], n, 0)
+    for name in ("sparsedrive", "stp3", "vad", "uniad"):
+        assert json.dumps(evaluate_planning(*args, protocol=name, lidar2ego=own).to_dict()) == json.dumps(
+            evaluate_planning(*args, protocol=name).to_dict())
+
+
+def test_bevplanner_waypoints_and_headings_are_exact_with_a_tilted_lidar():
+    """A tilted LIDAR_TOP (1.4 deg) sees a horizontal ego displacement d as (R^T d)_xy; the protocol recovers d_xy
+    exactly with (R[:2, :2]^T)^-1, where R[:2, :2] itself would be ~1 cm off at 30 m. Box headings alike."""
+    from ddeval.metrics.planning import _boxes_to_ego, _lidar_to_grid_xy
+
+    m = lidar2ego(-90.3, (0.985793, 0.0, 1.84), tilt_deg=1.4)
+    d = np.stack([np.linspace(5, 30, T), np.linspace(0.5, 12, T), np.zeros(T)], -1)  # ego frame, horizontal
+    lidar = (d @ m[:3, :3])[:, :2]  # (R^T d)_xy
+    got = _lidar_to_grid_xy(torch.from_numpy(lidar[None]), PROTOCOLS["bevplanner"], m[None])[0].numpy()
+    np.testing.assert_allclose(got, d[:, :2], atol=1e-12)
+    assert np.abs(lidar @ m[:2, :2].T - d[:, :2]).max() > 5e-3
+    theta = 0.7  # ego-frame heading of an upright box
+    h = np.array([math.cos(theta), math.sin(theta), 0.0]) @ m[:3, :3]
+    centre = np.array([3.0, 12.0, -1.5])
+    b = np.array([[*centre, 4.0, 2.0, 1.5, math.atan2(h[1], h[0])]])
+    e = _boxes_to_ego(b, m[None])
+    np.testing.assert_allclose(e[0, :3], m[:3, :3] @ centre + m[:3, 3], atol=1e-12)
+    assert e[0, 6] == pytest.approx(theta, abs=1e-12)
+    # the GT as prediction has L2 0 in the ego axes too
+    gt = lidar[None].repeat(2, 0)
+    r = evaluate_planning(gt, gt, np.ones((2, T)), empty_boxes(2), protocol="bevplanner",
+                          lidar2ego=np.repeat(m[None], 2, 0))
+    assert r.table()["L2"] == [0.0, 0.0, 0.0, 0.0]
+
+
+def test_bevplanner_ego_frame_boundaries_use_float32_cells():
+    """boundaries_frame="ego": points drawn as given, with the reference's float32 arithmetic; x = 17.849998 m
+    (a float32) is column 678 in float32 but 677 in float64."""
+    from ddeval.metrics.planning import rasterise_boundaries
+
+    x = np.float32(17.849998474121094)
+    line = [[np.array([[x, 0.0], [x, 0.35]], dtype=np.float32)]]
+    r, c = np.nonzero(rasterise_boundaries(line, "bevplanner", boundaries_frame="ego")[0])
+    assert set(c.tolist()) == {678} and (r.min(), r.max()) == (499, 503)
+    assert int((float(x) + float(np.float32(49.95))) / float(np.float32(0.1))) == 677
+
+
+def test_bevplanner_bad_lidar2ego_and_frame_are_one_clear_error():
+    from ddeval.errors import InputError
+
+    gt = straight(2)
+    args = (gt, gt, np.ones((2, T)), empty_boxes(2))
+    with pytest.raises(InputError, match=r"lidar2ego: expected \(2, 4, 4\)"):
+        evaluate_planning(*args, protocol="bevplanner", lidar2ego=np.eye(4)[None])
+    skew = np.repeat(np.eye(4)[None], 2, 0)
+    skew[:, 0, 1] = 0.1
+    with pytest.raises(InputError, match="rigid transforms"):
+        evaluate_planning(*args, protocol="bevplanner", lidar2ego=skew)
+    nan = np.repeat(np.eye(4)[None], 2, 0)
+    nan[1, 0, 3] = np.nan
+    with pytest.raises(InputError, match="finite"):
+        evaluate_planning(*args, protocol="bevplanner", lidar2ego=nan)
+    with pytest.raises(InputError, match="boundaries_frame"):
+        evaluate_planning(*args, protocol="bevplanner", boundaries_frame="global")

@@ -177,3 +177,34 @@ def test_stp3_drops_samples_without_two_earlier_keyframes(infos_dir, cache, tmp_
     assert past.tolist()[:3] == [0, 1, 2]
     assert doc["planning"]["sparsedrive"]["num_samples"] == int(full.sum())
     assert doc["planning"]["stp3"]["num_samples"] == int((full & (past >= 2)).sum()) < int(full.sum())
+
+
+def test_bevplanner_uses_each_samples_calibration_and_its_own_boundaries(infos_dir, cache, tiny_nusc, tmp_path):
+    """`bevplanner` 1.2: ddeval score passes the cache's per-sample LIDAR_TOP calibration, BEV-Planner's own
+    ego-frame boundaries and the exact future-box headings to evaluate_planning."""
+    from ddeval.eval.score import obstacles
+    from ddeval.metrics.planning import evaluate_planning
+
+    path = str(tmp_path / "cv.json")
+    _write_cv(cache, path)
+    got = score(path, infos_dir, ["bevplanner"])["planning"]["bevplanner"]
+    assert got["protocol"]["version"] == "1.2"
+    a = cache.arrays
+    plans = np.stack([_cv_plan(cache[t].ego_fut) for t in cache.tokens]).astype(np.float32)
+    want = evaluate_planning(plans, a["ego_fut"].astype(np.float32), a["ego_fut_mask"].astype(np.float32),
+                             obstacles(cache, "bevplanner"), protocol="bevplanner", commands=a["command"],
+                             lidar2ego=cache.lidar2ego(), boundaries_frame="ego",
+                             boundaries=[cache.bevplanner_boundaries(i) for i in range(len(cache))])
+    assert json.dumps(got["table"]) == json.dumps(want.to_dict()["table"])
+    # the calibration is the sample's LIDAR_TOP calibrated_sensor record (not the nominal 0.985793 m)
+    sd = tiny_nusc.get("sample_data", tiny_nusc.get("sample", cache.tokens[0])["data"]["LIDAR_TOP"])
+    cs = tiny_nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    np.testing.assert_array_equal(cache[0].lidar2ego_translation, cs["translation"])
+    np.testing.assert_array_equal(cache[0].lidar2ego_rotation, cs["rotation"])
+    assert abs(cache.lidar2ego([0])[0, 0, 3] - 0.985793) > 1e-3
+    # BEV-Planner's boxes take the exact heading (fut_box_heading); the box-polygon protocol keeps SparseDrive's yaw
+    i = int(np.argmax([sum(len(b) for b in s) for s in obstacles(cache, "bevplanner")]))
+    t = int(np.argmax([len(b) for b in obstacles(cache, "bevplanner")[i]]))
+    heading = obstacles(cache, "bevplanner")[i][t][:, 6]
+    assert len(heading) and np.isin(heading, cache[i].fut_box_heading[t]).all()
+    assert not np.isin(heading, cache[i].fut_boxes[t][:, 6]).all()

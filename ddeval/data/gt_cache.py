@@ -2,12 +2,13 @@
 
 Layout (written by ``ddeval create-data``)::
 
-    DIR/gt_cache/index.json     {"format": "ddeval-gt-cache", "format_version": 2, "frame": ..., "splits":
+    DIR/gt_cache/index.json     {"format": "ddeval-gt-cache", "format_version": 3, "frame": ..., "splits":
                                  {"train": {"file": "train.npz", "samples": 323, "sha256": ...}, "val": {...}}, ...}
     DIR/gt_cache/<split>.npz    flat arrays (below); loads with ``np.load(allow_pickle=False)``
 
 Everything is in the sample's own (current keyframe) LIDAR_TOP frame: x right, y forward, z up, metres; yaw in
-radians (raw nuScenes yaw, as ``gt_boxes``); boxes [x, y, z, l, w, h, yaw] with the geometric centre. Samples are
+radians (raw nuScenes yaw, as ``gt_boxes``); boxes [x, y, z, l, w, h, yaw] with the geometric centre; except the
+``bevplanner_boundary_*`` polylines, which are in the keyframe's **ego** frame (x forward, y left). Samples are
 sorted by timestamp (as SparseDrive's dataset sorts its infos). Variable-length parts are stored CSR-style: a flat
 array plus offsets, so the file is a handful of arrays whatever the number of samples.
 
@@ -25,12 +26,17 @@ ego_fut                  float64 (N, S, 2)   absolute lidar-origin waypoints at 
 ego_fut_mask             bool (N, S)         waypoint exists
 command                  int64 (N,)          0 right, 1 left, 2 straight (derived from the GT future, spec §1.7)
 ego_global_xy            float64 (N, 2)      global x, y of the LIDAR_TOP keyframe's ego pose (motion range filter)
+lidar2ego_translation    float64 (N, 3)      the keyframe's LIDAR_TOP calibration (info ``lidar2ego_translation``), m
+lidar2ego_rotation       float64 (N, 4)      its quaternion [w, x, y, z] (info ``lidar2ego_rotation``); p_ego = R p + t
 fut_boxes                float64 (B, 7)      boxes of the next keyframes with >= 1 lidar point (any class, no range
                                              filter), moved into this sample's lidar frame
 fut_box_names            str (B,)            their (mapped) class names
 fut_box_offsets          int64 (N * S + 1,)  boxes of sample i at step t (0 = +0.5 s) are rows
                                              ``fut_box_offsets[i*S+t] : fut_box_offsets[i*S+t+1]``
 fut_steps                int64 (N,)          number of future steps with boxes (= ego_fut_mask.sum, within the scene)
+fut_box_heading          float64 (B,)        exact BEV heading of each fut_boxes row in this lidar frame: its +x
+                                             axis (full-quaternion rotation into this frame) projected, atan2(R10,
+                                             R00); fut_boxes' own yaw column is SparseDrive's 2-D route
 agent_boxes              float64 (A, 7)      current boxes (all annotations, ``gt_boxes``)
 agent_names              str (A,)            mapped names (unmapped categories keep their raw name)
 agent_num_lidar_pts      int64 (A,)
@@ -46,6 +52,12 @@ agent_offsets            int64 (N + 1,)      agents of sample i are rows ``agent
                                              (``map_annos`` labels 0 / 1 / 2, not simplified)
 <kind>_point_offsets     int64 (L + 1,)      polyline j = points[point_offsets[j] : point_offsets[j+1]]
 <kind>_line_offsets      int64 (N + 1,)      polylines of sample i = lines line_offsets[i] : line_offsets[i+1]
+bevplanner_boundary_*    see meaning         ``_points`` float32 (P, 2), ``_point_offsets`` (L + 1,), ``_line_offsets``
+                                             (N + 1,): BEV-Planner's road boundaries (:mod:`ddeval.data.bevplanner_map`)
+                                             in the keyframe's EGO frame, 102.4 m (x) x 50 m (y) ROI, 20 points per
+                                             line, float32 as the reference rasterises them; the map kinds' layout
+bevplanner_map_fallback  bool (N,)           the patch had no map element: boundaries of BEV-Planner's fixed
+                                             fallback pose (boston-seaport) instead
 =======================  ==================  =========================================================================
 
 Read with :func:`load_gt_cache`, which checks the format name and version (and the file's SHA-256 against the
@@ -65,14 +77,19 @@ import numpy as np
 
 from ddeval.errors import InputError
 from ddeval.fileio import sha256_file
+from ddeval.geometry import pose_matrix
 
 FORMAT = "ddeval-gt-cache"
 #: Bump when the arrays or their meaning change; readers refuse other versions.
-FORMAT_VERSION = 2
+#: 3: lidar2ego_translation / lidar2ego_rotation, fut_box_heading and BEV-Planner's own boundaries
+#: (bevplanner_boundary_*).
+FORMAT_VERSION = 3
 EGO_STEPS = 6
 AGENT_STEPS = 12
 #: Map classes in SparseDrive's label order (``map_annos`` key = index): 0 ped_crossing, 1 divider, 2 boundary.
 MAP_KINDS = ("ped_crossing", "divider", "boundary")
+#: The BEV-Planner boundary polylines (ego frame, float32) use the map kinds' CSR layout under this name.
+BEV_KIND = "bevplanner_boundary"
 FRAME = ("current keyframe LIDAR_TOP frame: x right, y forward, z up, metres; yaw radians; boxes [x, y, z, l, w, "
          "h, yaw] geometric centre")
 INDEX_NAME = "index.json"
@@ -86,12 +103,16 @@ class GTSample:
     Attributes:
         token, scene_token, scene_name: identity; timestamp: µs.
         ego_fut: (6, 2) absolute waypoints; ego_fut_mask: (6,) bool; command: 0 right, 1 left, 2 straight.
-        fut_boxes: list over steps t = 0.. (+0.5 s ..) of (M_t, 7) boxes; fut_box_names: matching name arrays.
+        fut_boxes: list over steps t = 0.. (+0.5 s ..) of (M_t, 7) boxes; fut_box_names: matching name arrays;
+        fut_box_heading: matching (M_t,) exact lidar-frame BEV headings (``fut_boxes`` keep SparseDrive's yaw).
         ego_global_xy: (2,) global x, y of the ego pose, m.
         agent_boxes (A, 7), agent_names (A,), agent_num_lidar_pts (A,), agent_num_radar_pts (A,),
         agent_global_xy (A, 2) global centres, agent_fut (A, 12, 2), agent_fut_mask (A, 12),
         agent_fut_yaw (A, 12) lidar-frame yaw of the future boxes.
         ped_crossings, dividers, boundaries: lists of raw (n, 2) polylines (``map_annos`` 0 / 1 / 2).
+        lidar2ego_translation (3,), lidar2ego_rotation (4,) [w, x, y, z]: the LIDAR_TOP calibration.
+        bevplanner_boundaries: list of float32 (20, 2) polylines, **ego** frame (BEV-Planner's boundary GT);
+        bevplanner_map_fallback: True when they come from BEV-Planner's empty-map fallback pose.
     """
 
     token: str
@@ -104,6 +125,7 @@ class GTSample:
     ego_global_xy: np.ndarray
     fut_boxes: List[np.ndarray]
     fut_box_names: List[np.ndarray]
+    fut_box_heading: List[np.ndarray]
     agent_boxes: np.ndarray
     agent_names: np.ndarray
     agent_num_lidar_pts: np.ndarray
@@ -115,6 +137,14 @@ class GTSample:
     ped_crossings: List[np.ndarray]
     boundaries: List[np.ndarray]
     dividers: List[np.ndarray]
+    lidar2ego_translation: np.ndarray
+    lidar2ego_rotation: np.ndarray
+    bevplanner_boundaries: List[np.ndarray]
+    bevplanner_map_fallback: bool
+
+    def lidar2ego(self) -> np.ndarray:
+        """(4, 4) float64 LIDAR_TOP -> ego transform (p_ego = R p + t)."""
+        return pose_matrix(self.lidar2ego_translation, self.lidar2ego_rotation)
 
     def map_annos(self) -> Dict[int, List[np.ndarray]]:
         """``{0: ped crossings, 1: dividers, 2: boundaries}``: the info record's ``map_annos`` (lidar frame, m)."""
@@ -157,13 +187,28 @@ class GTCache:
             timestamp=int(a["timestamp"][i]), ego_fut=a["ego_fut"][i], ego_fut_mask=a["ego_fut_mask"][i],
             command=int(a["command"][i]), ego_global_xy=a["ego_global_xy"][i],
             fut_boxes=[a["fut_boxes"][s:e] for s, e in fut], fut_box_names=[a["fut_box_names"][s:e] for s, e in fut],
+            fut_box_heading=[a["fut_box_heading"][s:e] for s, e in fut],
             agent_boxes=a["agent_boxes"][lo:hi], agent_names=a["agent_names"][lo:hi],
             agent_num_lidar_pts=a["agent_num_lidar_pts"][lo:hi], agent_num_radar_pts=a["agent_num_radar_pts"][lo:hi],
             agent_global_xy=a["agent_global_xy"][lo:hi], agent_fut=a["agent_fut"][lo:hi],
             agent_fut_mask=a["agent_fut_mask"][lo:hi], agent_fut_yaw=a["agent_fut_yaw"][lo:hi],
             ped_crossings=_lines(a, "ped_crossing", i), boundaries=_lines(a, "boundary", i),
-            dividers=_lines(a, "divider", i),
+            dividers=_lines(a, "divider", i), lidar2ego_translation=a["lidar2ego_translation"][i],
+            lidar2ego_rotation=a["lidar2ego_rotation"][i], bevplanner_boundaries=_lines(a, BEV_KIND, i),
+            bevplanner_map_fallback=bool(a["bevplanner_map_fallback"][i]),
         )
+
+    def lidar2ego(self, rows: Union[Sequence[int], np.ndarray, None] = None) -> np.ndarray:
+        """(R, 4, 4) float64 LIDAR_TOP -> ego transforms of samples ``rows`` (default all), for
+        ``evaluate_planning(lidar2ego=...)``."""
+        a = self.arrays
+        rows = np.arange(len(self)) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
+        return np.stack([pose_matrix(a["lidar2ego_translation"][i], a["lidar2ego_rotation"][i]) for i in rows]
+                        ) if len(rows) else np.zeros((0, 4, 4))
+
+    def bevplanner_boundaries(self, i: int) -> List[np.ndarray]:
+        """BEV-Planner's boundary polylines of sample i: float32 (20, 2) arrays, **ego** frame (m)."""
+        return _lines(self.arrays, BEV_KIND, int(i))
 
     def map_annos(self, i: int) -> Dict[int, List[np.ndarray]]:
         """``{0: ped crossings, 1: dividers, 2: boundaries}`` of sample i (raw polylines, lidar frame, m)."""
@@ -186,16 +231,24 @@ def pack_records(records: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
     out["ego_fut_mask"] = _stack([r["ego_fut_mask"] for r in records], (EGO_STEPS,), bool)
     out["command"] = np.array([r["command"] for r in records], dtype=np.int64).reshape(n)
     out["ego_global_xy"] = _stack([np.asarray(r["ego_global_xy"])[:2] for r in records], (2,), np.float64)
+    out["lidar2ego_translation"] = _stack([r["lidar2ego_translation"] for r in records], (3,), np.float64)
+    out["lidar2ego_rotation"] = _stack([r["lidar2ego_rotation"] for r in records], (4,), np.float64)
 
     step_boxes: List[np.ndarray] = []
     step_names: List[np.ndarray] = []
+    step_heading: List[np.ndarray] = []
     counts = np.zeros((n, EGO_STEPS), dtype=np.int64)
     for i, r in enumerate(records):
-        for t, (b, nm) in enumerate(zip(r["fut_boxes"], r["fut_box_names"])):
+        for t, (b, nm, head) in enumerate(zip(r["fut_boxes"], r["fut_box_names"], r["fut_box_heading"])):
             step_boxes.append(np.asarray(b, dtype=np.float64).reshape(-1, 7))
             step_names.append(np.asarray(nm))
+            step_heading.append(np.asarray(head, dtype=np.float64).reshape(-1))
             counts[i, t] = len(step_boxes[-1])
+            if len(step_heading[-1]) != counts[i, t]:
+                raise ValueError(f"record {i} step {t}: {len(step_heading[-1])} fut_box_heading for "
+                                 f"{counts[i, t]} boxes")
     out["fut_boxes"] = _concat(step_boxes, (7,), np.float64)
+    out["fut_box_heading"] = _concat(step_heading, (), np.float64)
     out["fut_box_names"] = _str_array([s for nm in step_names for s in nm.tolist()])
     out["fut_box_offsets"] = _offsets(counts.reshape(-1))
     out["fut_steps"] = np.array([len(r["fut_boxes"]) for r in records], dtype=np.int64).reshape(n)
@@ -221,6 +274,12 @@ def pack_records(records: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
         out[f"{kind}_points"] = _concat(lines, (2,), np.float64)
         out[f"{kind}_point_offsets"] = _offsets([len(line) for line in lines])
         out[f"{kind}_line_offsets"] = _offsets([len(r[key]) for r in records])
+    lines = [np.asarray(line, dtype=np.float32).reshape(-1, 2) for r in records for line in r["bevplanner_boundaries"]]
+    out[f"{BEV_KIND}_points"] = _concat(lines, (2,), np.float32)
+    out[f"{BEV_KIND}_point_offsets"] = _offsets([len(line) for line in lines])
+    out[f"{BEV_KIND}_line_offsets"] = _offsets([len(r["bevplanner_boundaries"]) for r in records])
+    out["bevplanner_map_fallback"] = np.array([bool(r["bevplanner_map_fallback"]) for r in records],
+                                              dtype=bool).reshape(n)
     return out
 
 
@@ -299,9 +358,11 @@ def load_gt_cache(path_or_dir: Union[str, Path], split: str = "val", verify: boo
 
 REQUIRED_KEYS = ("format_version", "token", "scene_token", "scene_name", "timestamp", "ego_fut", "ego_fut_mask",
                  "command", "ego_global_xy", "fut_boxes", "fut_box_names", "fut_box_offsets", "fut_steps",
+                 "fut_box_heading",
                  "agent_boxes", "agent_names", "agent_num_lidar_pts", "agent_num_radar_pts", "agent_global_xy",
-                 "agent_fut", "agent_fut_mask", "agent_fut_yaw", "agent_offsets") + tuple(
-    f"{k}_{s}" for k in MAP_KINDS for s in ("points", "point_offsets", "line_offsets"))
+                 "agent_fut", "agent_fut_mask", "agent_fut_yaw", "agent_offsets", "lidar2ego_translation",
+                 "lidar2ego_rotation", "bevplanner_map_fallback") + tuple(
+    f"{k}_{s}" for k in MAP_KINDS + (BEV_KIND,) for s in ("points", "point_offsets", "line_offsets"))
 
 
 def _read_npz(path: Path) -> Dict[str, np.ndarray]:

@@ -24,6 +24,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ddeval.data import bevplanner_map
 from ddeval.data.map_vectors import lidar_map_pose
 from ddeval.errors import InputError
 from ddeval.geometry import (
@@ -61,7 +62,8 @@ class SceneResult:
 
     Attributes:
         infos: (index of the sample in ``nusc.sample``, info record) per keyframe, in time order.
-        gt: per keyframe a GT-cache record (see :func:`gt_record`, plus ``fut_boxes`` / ``fut_box_names``).
+        gt: per keyframe a GT-cache record (see :func:`gt_record`, plus ``fut_boxes`` / ``fut_box_names`` and
+            ``fut_box_heading``, ``bevplanner_boundaries`` / ``bevplanner_map_fallback``).
         warnings: human-readable notes (e.g. "no CAN bus data: ego_status is zeros").
     """
 
@@ -313,13 +315,18 @@ def build_scene(nusc, scene_token: str, map_for: Callable[[str], Any], canbus,
         info, agent_gt = sample_info(nusc, sample, frame, location, location_map, table, velocity_global,
                                      fut_rows, fut_valid, l2g, k, ego_status[k], check_files)
         result.infos.append((nusc.getind("sample", sample["token"]), info))
-        result.gt.append(gt_record(info, agent_gt, scene["name"], l2g, k))
+        record = gt_record(info, agent_gt, scene["name"], l2g, k)
+        record["bevplanner_boundaries"], record["bevplanner_map_fallback"] = bevplanner_map.sample_boundaries(
+            map_for, location, frame.ego_pose["translation"], frame.ego_pose["rotation"])
+        result.gt.append(record)
     boxes = [i["gt_boxes"] for _, i in result.infos]
     lidar_pts = [i["num_lidar_pts"] for _, i in result.infos]
     names = [i["gt_names"] for _, i in result.infos]
+    quats = [normalize_quat(table.rotation[[table.row[t] for t in s["anns"]]].reshape(-1, 4)) for s in samples]
     for k, rec in enumerate(result.gt):
         rec["fut_boxes"], rec["fut_box_names"] = future_boxes(
             l2g, k, int(rec["ego_fut_mask"].sum()), boxes, lidar_pts, names)
+        rec["fut_box_heading"] = future_box_heading(quats, lidar_pts, k, len(rec["fut_boxes"]), frames[k])
     return result
 
 
@@ -351,8 +358,9 @@ def sample_info(nusc, sample: dict, frame: LidarFrame, location: str, location_m
 def gt_record(info: Dict[str, Any], agent_gt: Dict[str, np.ndarray], scene_name: str, lidar2global: np.ndarray,
               k: int) -> Dict[str, Any]:
     """The GT-cache record of keyframe k (see :mod:`ddeval.data.gt_cache`), without ``fut_boxes`` (added once
-    the whole scene is built). Ego waypoints are absolute, float64, lidar frame. ``agent_gt``: the extra agent
-    fields of :func:`_agents` (lidar-frame futures and future yaw, global centres)."""
+    the whole scene is built) and BEV-Planner's boundaries (added by :func:`build_scene`). Ego waypoints are
+    absolute, float64, lidar frame. ``agent_gt``: the extra agent fields of :func:`_agents` (lidar-frame futures
+    and future yaw, global centres)."""
     pos, mask = ego_future(lidar2global, k)
     return {
         "token": info["token"], "scene_token": info["scene_token"], "scene_name": scene_name,
@@ -363,6 +371,8 @@ def gt_record(info: Dict[str, Any], agent_gt: Dict[str, np.ndarray], scene_name:
         "agent_fut_mask": info["gt_agent_fut_masks"] > 0, "agent_fut_yaw": agent_gt["agent_fut_yaw"],
         "agent_global_xy": agent_gt["agent_global_xy"],
         "ego_global_xy": np.asarray(info["ego2global_translation"][:2], dtype=np.float64),
+        "lidar2ego_translation": np.asarray(info["lidar2ego_translation"], dtype=np.float64),
+        "lidar2ego_rotation": np.asarray(info["lidar2ego_rotation"], dtype=np.float64),
         "ped_crossings": info["map_annos"][0], "boundaries": info["map_annos"][2], "dividers": info["map_annos"][1],
     }
 
@@ -381,6 +391,35 @@ def future_boxes(lidar2global: np.ndarray, k: int, n: int, boxes: Sequence[np.nd
         out_boxes.append(transform_boxes(boxes[k + t][keep], g2l_k @ lidar2global[k + t]))
         out_names.append(names[k + t][keep])
     return out_boxes, out_names
+
+
+def future_box_heading(q_global: Sequence[np.ndarray], num_lidar_pts: Sequence[np.ndarray], k: int, n: int,
+                       frame: LidarFrame) -> List[np.ndarray]:
+    """Exact BEV heading of the ``fut_boxes`` of keyframe k in its lidar frame: the future annotation's global
+    orientation rotated into keyframe k's lidar frame with full quaternions, then the angle of its +x (length) axis
+    projected onto the lidar x-y plane, atan2(R[1, 0], R[0, 0]). (SparseDrive's ``fut_boxes`` yaw turns the
+    pyquaternion yaw of frame k + t through the 2 x 2 block of the frame-to-frame transform instead: off by up to
+    ~6e-4 rad with the tilted LIDAR_TOP.)
+
+    Args:
+        q_global: per keyframe of the scene, (M, 4) global orientations [w, x, y, z] in ``sample['anns']`` order.
+        num_lidar_pts: per keyframe (M,) lidar point counts (the >= 1 filter of :func:`future_boxes`).
+        k, n: the keyframe and its number of future steps with boxes.
+        frame: keyframe k's poses.
+
+    Returns:
+        n float64 (M_t,) arrays, radians, aligned with :func:`future_boxes`' boxes.
+    """
+    return [lidar_heading(q_global[k + t][num_lidar_pts[k + t] > 0], frame) for t in range(1, n + 1)]
+
+
+def lidar_heading(q_global: np.ndarray, frame: LidarFrame) -> np.ndarray:
+    """BEV heading (rad) in ``frame``'s lidar frame of global orientations (M, 4) [w, x, y, z]: atan2(R[1, 0],
+    R[0, 0]) of the rotation moved into the lidar frame."""
+    q = quat_multiply(quat_conjugate(normalize_quat(frame.calibrated_sensor["rotation"])),
+                      quat_multiply(quat_conjugate(normalize_quat(frame.ego_pose["rotation"])),
+                                    normalize_quat(np.asarray(q_global).reshape(-1, 4))))
+    return matrix_yaw(quat_to_matrix(q)).reshape(-1)
 
 
 def _base_info(nusc, sample: dict, frame: LidarFrame, location: str, check_files: bool) -> Dict[str, Any]:

@@ -76,6 +76,10 @@ class LocationMap:
         m = BOUNDARY_MARGIN
         self._boundary_roi = box(-half_x + m, -half_y + m, half_x - m, half_y - m)
 
+    def with_roi(self, roi_size: Tuple[float, float]) -> "LocationMap":
+        """The same layers (shared, nothing rebuilt) with another ROI (x extent, y extent) in metres."""
+        return LocationMap(self.location, self.layers, roi_size)
+
     @classmethod
     def from_expansion(cls, dataroot: str, location: str, roi_size: Tuple[float, float] = ROI_SIZE) -> "LocationMap":
         """Read the map expansion JSON of ``location`` and build its layers (global frame, metres)."""
@@ -144,12 +148,25 @@ class LocationMap:
                                + self.clipped("road_divider", patch, x, y, yaw_deg))
         crossings = merge_crossings(_polygon_parts(self.clipped("ped_crossing", patch, x, y, yaw_deg)))
         contours = [c for c in (crossing_contour(p, self._roi) for p in crossings) if c is not None]
+        boundaries = self.boundary_lines(patch, x, y, yaw_deg)
+        return {1: [_coords(g) for g in dividers], 0: [_coords(g) for g in contours],
+                2: [_coords(g) for g in boundaries]}
+
+    def boundary_lines(self, patch: Polygon, x: float, y: float, yaw_deg: float) -> List[LineString]:
+        """Road boundaries of ``patch`` (:meth:`patch` of the same pose) in the patch frame: the contour of the union
+        of the clipped ``road_segment`` and ``lane`` polygons, clipped to the ROI shrunk by ``BOUNDARY_MARGIN``
+        (see :func:`drivable_contours`)."""
         roads = ops.unary_union(self.clipped("road_segment", patch, x, y, yaw_deg))
         lanes = ops.unary_union(self.clipped("lane", patch, x, y, yaw_deg))
         drivable = _polygon_parts([ops.unary_union([roads, lanes])])
-        boundaries = drivable_contours(drivable, self._boundary_roi)
-        return {1: [_coords(g) for g in dividers], 0: [_coords(g) for g in contours],
-                2: [_coords(g) for g in boundaries]}
+        return drivable_contours(drivable, self._boundary_roi)
+
+    def has_dividers_or_crossings(self, patch: Polygon, x: float, y: float, yaw_deg: float) -> bool:
+        """Whether any ``lane_divider`` / ``road_divider`` line or ``ped_crossing`` polygon overlaps ``patch``."""
+        for layer in LINE_LAYERS:
+            if _line_parts(self.clipped(layer, patch, x, y, yaw_deg)):
+                return True
+        return bool(_polygon_parts(self.clipped("ped_crossing", patch, x, y, yaw_deg)))
 
 
 def lidar_map_pose(lidar2ego_translation: Sequence[float], lidar2ego_rotation: Sequence[float],

@@ -24,7 +24,7 @@ from ddeval.eval.predictions import Predictions, load_predictions
 from ddeval.metrics.map_ap import evaluate_map, map_predictions_from
 from ddeval.metrics.motion import evaluate_motion, motion_gt_from_cache, motion_predictions_from
 from ddeval.metrics.planning import PROTOCOLS, PlanningResult, evaluate_planning
-from ddeval.metrics.protocols import get_protocol, select_obstacles
+from ddeval.metrics.protocols import PlanningProtocol, get_protocol, select_obstacles
 
 METRICS_SCHEMA = "ddeval.metrics"
 METRICS_VERSION = 1
@@ -32,14 +32,22 @@ HALF_SECONDS = tuple(f"{0.5 * k:.1f}s" for k in range(1, EGO_STEPS + 1))
 
 
 # ------------------------------------------------------------------------------------------- obstacles per protocol
-def _step_boxes(cache: GTCache, i: int) -> List[tuple]:
-    """(boxes (M, 7), names (M,)) of each of the 6 future steps of sample i (empty past the scene end)."""
+def _step_boxes(cache: GTCache, i: int, exact_heading: bool = False) -> List[tuple]:
+    """(boxes (M, 7), names (M,)) of each of the 6 future steps of sample i (empty past the scene end).
+
+    ``exact_heading``: the yaw column is the cache's exact lidar-frame heading (``fut_box_heading``) instead of
+    SparseDrive's yaw.
+    """
     a = cache.arrays
     off = a["fut_box_offsets"]
     out = []
     for t in range(EGO_STEPS):
         lo, hi = int(off[i * EGO_STEPS + t]), int(off[i * EGO_STEPS + t + 1])
-        out.append((a["fut_boxes"][lo:hi], a["fut_box_names"][lo:hi]))
+        boxes = a["fut_boxes"][lo:hi]
+        if exact_heading:
+            boxes = boxes.copy()
+            boxes[:, 6] = a["fut_box_heading"][lo:hi]
+        out.append((boxes, a["fut_box_names"][lo:hi]))
     return out
 
 
@@ -63,8 +71,13 @@ def _agents_moved(cache: GTCache, i: int, keep: np.ndarray) -> List[np.ndarray]:
 
 
 def obstacles(cache: GTCache, protocol: str) -> List[List[np.ndarray]]:
-    """N lists of 6 (M, 7) obstacle arrays for `protocol`, from the cache (lidar frame of each sample)."""
+    """N lists of 6 (M, 7) obstacle arrays for `protocol`, from the cache (lidar frame of each sample).
+
+    BEV-Planner's boxes take the exact lidar-frame heading (``fut_box_heading``): it moves them global -> ego
+    with full quaternions, which the per-sample lidar -> ego map of that heading reproduces exactly.
+    """
     card = get_protocol(protocol)
+    exact_heading = card.lidar_to_grid_frame.startswith("ego_axes")
     out = []
     for i in range(len(cache)):
         if card.obstacles == "vad_current_agents":
@@ -74,7 +87,7 @@ def obstacles(cache: GTCache, protocol: str) -> List[List[np.ndarray]]:
             out.append(_agents_moved(cache, i, keep))
         else:
             out.append([b[select_obstacles(card, b, n)] if len(b) else b.reshape(0, 7)
-                        for b, n in _step_boxes(cache, i)])
+                        for b, n in _step_boxes(cache, i, exact_heading)])
     return out
 
 
@@ -92,7 +105,8 @@ def score_planning(preds: Predictions, cache: GTCache, protocols: Sequence[str])
     """Evaluate the predicted plans of the cache's samples (in cache order) under each protocol.
 
     A protocol's `min_past_frames` (ST-P3: 2) drops the samples with fewer earlier keyframes in their scene
-    before evaluation, as the reference's dataset does.
+    before evaluation, as the reference's dataset does. ``bevplanner`` gets each sample's LIDAR_TOP calibration and
+    BEV-Planner's own road boundaries (ego frame) from the cache.
     """
     tokens = np.array([t for t in cache.tokens if t in preds.results], dtype=object)
     index = np.array([cache.index_of(t) for t in tokens], dtype=np.int64)
@@ -107,9 +121,16 @@ def score_planning(preds: Predictions, cache: GTCache, protocols: Sequence[str])
         results[name] = evaluate_planning(
             plans[keep], cache.arrays["ego_fut"][rows].astype(np.float32),
             cache.arrays["ego_fut_mask"][rows].astype(np.float32), [boxes[i] for i in rows], protocol=name,
-            tokens=list(tokens[keep]), commands=cache.arrays["command"][rows],
-            boundaries=[cache[int(i)].boundaries for i in rows] if card.name == "bevplanner" else None)
+            tokens=list(tokens[keep]), commands=cache.arrays["command"][rows], **_frame_args(cache, card, rows))
     return results
+
+
+def _frame_args(cache: GTCache, card: PlanningProtocol, rows: np.ndarray) -> Dict[str, Any]:
+    """BEV-Planner's extra inputs: each sample's LIDAR_TOP calibration and its own ego-frame road boundaries."""
+    if not card.lidar_to_grid_frame.startswith("ego_axes"):
+        return {}
+    return {"lidar2ego": cache.lidar2ego(rows), "boundaries_frame": "ego",
+            "boundaries": [cache.bevplanner_boundaries(int(i)) for i in rows]}
 
 
 def _part_tokens(preds: Predictions, cache: GTCache, has: str) -> List[str]:

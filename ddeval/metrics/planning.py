@@ -5,7 +5,9 @@ protocol card (``ddeval.metrics.protocols``): its sample selection, per-step acc
 arithmetic), collision test and aggregation. It never modifies its inputs and has no Python loop over boxes.
 
 Frames: trajectories and boxes are in the current LIDAR_TOP frame (x right, y forward, metres); waypoints are
-absolute, T = 6 steps of 0.5 s. See ``docs/conventions.md`` for every protocol's quirks.
+absolute, T = 6 steps of 0.5 s. ``bevplanner`` maps them into BEV-Planner's ego (rear-axle) frame, with each sample's
+LIDAR_TOP calibration when ``lidar2ego=`` is given (``ddeval score`` passes the GT cache's), else the nominal one.
+See ``docs/conventions.md`` for every protocol's quirks.
 """
 from __future__ import annotations
 
@@ -17,6 +19,7 @@ import pandas as pd
 import shapely
 import torch
 
+from ddeval.errors import InputError
 from ddeval.metrics.protocols import (CONVENTIONS, PROTOCOLS, PlanningProtocol, get_protocol,
                                       select_obstacles)
 from ddeval.metrics.raster import draw_lines, fill_quads
@@ -176,18 +179,88 @@ def _box_collisions(traj: torch.Tensor, boxes: np.ndarray, owner: np.ndarray, ca
     return _segments_any(hit, owner, n * t).reshape(n, t)
 
 
-# --------------------------------------------------------------------------------------- grid protocols
-def _lidar_to_grid_xy(xy: torch.Tensor, card: PlanningProtocol) -> torch.Tensor:
-    """Apply the card's lidar -> protocol-frame map to trajectories (BEV-Planner: ego axes, x forward, y left).
+# ------------------------------------------------------------------------- lidar -> ego (BEV-Planner frames)
+BOUNDARY_FRAMES = ("lidar", "ego")
 
-    A pure rotation: BEV-Planner's trajectories are LIDAR_TOP displacements from the current lidar position, so
-    they keep the lidar origin; obstacles get ``card.obstacle_forward_shift`` in ``_box_vertices`` instead.
+
+def check_lidar2ego(lidar2ego: Any, n: int) -> Optional[np.ndarray]:
+    """Validate per-sample LIDAR_TOP -> ego transforms: None, or (N, 4, 4) rigid matrices -> float64 copy.
+
+    Raises:
+        InputError: wrong shape, non-finite values, or not a rigid transform (R R^T = I, det R = 1, last row
+            [0, 0, 0, 1], to 1e-6).
     """
-    if card.lidar_to_grid_frame.startswith("ego_axes"):
+    if lidar2ego is None:
+        return None
+    what = "evaluate_planning: lidar2ego"
+    m = np.array(lidar2ego.detach().cpu() if isinstance(lidar2ego, torch.Tensor) else lidar2ego, dtype=np.float64)
+    if m.shape != (n, 4, 4):
+        raise InputError(what, f"({n}, 4, 4) LIDAR_TOP -> ego transforms, one per sample (or None)",
+                         f"shape {m.shape}")
+    if not np.isfinite(m).all():
+        raise InputError(what, "finite values", "NaN or inf")
+    rot = m[:, :3, :3]
+    ortho = float(np.abs(rot @ np.swapaxes(rot, 1, 2) - np.eye(3)).max()) if n else 0.0
+    bottom = float(np.abs(m[:, 3] - [0.0, 0.0, 0.0, 1.0]).max()) if n else 0.0
+    if ortho > 1e-6 or bottom > 1e-6 or (n and np.linalg.det(rot).min() < 0):
+        raise InputError(what, "rigid transforms (orthonormal R with det 1, last row [0, 0, 0, 1])",
+                         f"max |R R^T - I| = {ortho:.3g}, max |last row - [0, 0, 0, 1]| = {bottom:.3g}")
+    return m
+
+
+def waypoint_axes(lidar2ego: np.ndarray) -> np.ndarray:
+    """(N, 2, 2) map A with d_ego = A (x, y) for horizontal displacements given in the lidar frame.
+
+    A LIDAR_TOP displacement (x, y) in the (tilted) lidar frame is the xy part of R^T d for the ego-frame
+    displacement d; nuScenes ego poses are planar, so d_z = 0 and d_xy = (R[:2, :2]^T)^-1 (x, y) exactly.
+    (R[:2, :2] itself differs by second order in the LIDAR_TOP tilt of ~1.4 degrees: up to ~2 cm over 30 m.)
+    """
+    return np.linalg.inv(np.swapaxes(lidar2ego[:, :2, :2], 1, 2))
+
+
+def _lidar_to_grid_xy(xy: torch.Tensor, card: PlanningProtocol, lidar2ego: Optional[np.ndarray] = None
+                      ) -> torch.Tensor:
+    """Apply the card's lidar -> protocol-frame map to (N, T, 2) trajectories (BEV-Planner: ego axes, x forward,
+    y left), keeping their dtype.
+
+    No translation: BEV-Planner's trajectories are LIDAR_TOP displacements from the current lidar position, so they
+    keep the lidar origin. ``lidar2ego`` (N, 4, 4): each sample's calibration (:func:`waypoint_axes`); None: the
+    nominal one, an exact -90 degree rotation (x_e, y_e) = (y, -x).
+    """
+    if not card.lidar_to_grid_frame.startswith("ego_axes"):
+        return xy
+    if lidar2ego is None:
         return torch.stack([xy[..., 1], -xy[..., 0]], dim=-1)
-    return xy
+    axes = torch.from_numpy(waypoint_axes(lidar2ego))
+    return torch.einsum("nij,ntj->nti", axes, xy.to(torch.float64)).to(xy.dtype)
 
 
+def _boxes_to_ego(boxes: np.ndarray, lidar2ego: np.ndarray) -> np.ndarray:
+    """Lidar-frame boxes (B, 7) [x, y, z, l, w, h, yaw] -> ego frame with each box's own transform (B, 4, 4).
+
+    Centres: p_e = R p + t (3-D). Yaw: the heading (cos, sin), a horizontal direction, mapped by
+    :func:`waypoint_axes` (exact for upright boxes: nuScenes annotations and ego poses are yaw-only), then atan2.
+    """
+    out = np.array(boxes, dtype=np.float64)
+    out[:, :3] = np.einsum("bij,bj->bi", lidar2ego[:, :3, :3], out[:, :3]) + lidar2ego[:, :3, 3]
+    heading = np.einsum("bij,bj->bi", waypoint_axes(lidar2ego), np.stack([np.cos(out[:, 6]), np.sin(out[:, 6])], -1))
+    out[:, 6] = np.arctan2(heading[:, 1], heading[:, 0])
+    return out
+
+
+def _points_to_ego(points: np.ndarray, lidar2ego: np.ndarray) -> np.ndarray:
+    """2-D lidar-frame map points (P, 2) -> ego frame with one (4, 4) transform: p_e = Rot(heading) p + t_xy.
+
+    ddeval's map polylines (``map_annos``) are the global map turned by the lidar's heading (tilt ignored), so the
+    exact ego-frame counterpart is the rotation by the calibration's heading atan2(R[1, 0], R[0, 0]) plus t_xy.
+    """
+    yaw = np.arctan2(lidar2ego[1, 0], lidar2ego[0, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([c * points[:, 0] - s * points[:, 1] + lidar2ego[0, 3],
+                     s * points[:, 0] + c * points[:, 1] + lidar2ego[1, 3]], axis=-1)
+
+
+# --------------------------------------------------------------------------------------- grid protocols
 def _footprint_cells(card: PlanningProtocol) -> np.ndarray:
     """Integer (fwd, lat) pixel coordinates strictly inside the axis-aligned footprint (skimage.draw.polygon)."""
     bx = float(np.float32(-card.grid_bound + card.grid_res / 2))
@@ -220,10 +293,12 @@ def _bev_rotated_cells(traj: torch.Tensor, card: PlanningProtocol) -> np.ndarray
     return np.round(out).astype(np.int64)
 
 
-def _footprint_indices(traj: torch.Tensor, card: PlanningProtocol) -> Tuple[np.ndarray, np.ndarray]:
-    """(row, col) grid indices of every footprint cell at every step, clipped to the grid. -> 2 x (N, T, K)."""
+def _footprint_indices(xy: torch.Tensor, card: PlanningProtocol) -> Tuple[np.ndarray, np.ndarray]:
+    """(row, col) grid indices of every footprint cell at every step, clipped to the grid. -> 2 x (N, T, K).
+
+    ``xy`` (N, T, 2): trajectories already in the protocol frame (:func:`_lidar_to_grid_xy`).
+    """
     size = card.grid_size
-    xy = _lidar_to_grid_xy(traj, card)
     dx = torch.tensor(card.grid_res, dtype=torch.float32)
     if card.name == "bevplanner":
         cells = _bev_rotated_cells(xy, card)
@@ -245,9 +320,11 @@ def _footprint_indices(traj: torch.Tensor, card: PlanningProtocol) -> Tuple[np.n
     return np.clip(r, 0, size - 1), np.clip(c, 0, size - 1)
 
 
-def _point_indices(traj: torch.Tensor, card: PlanningProtocol) -> Tuple[np.ndarray, np.ndarray]:
-    """(row, col) of the centre-point check (``obj_col``), unclipped, in the traj dtype arithmetic. -> 2 x (N, T)."""
-    xy = _lidar_to_grid_xy(traj, card)
+def _point_indices(xy: torch.Tensor, card: PlanningProtocol) -> Tuple[np.ndarray, np.ndarray]:
+    """(row, col) of the centre-point check (``obj_col``), unclipped, in the traj dtype arithmetic. -> 2 x (N, T).
+
+    ``xy`` (N, T, 2): trajectories already in the protocol frame (:func:`_lidar_to_grid_xy`).
+    """
     bx = torch.tensor(-card.grid_bound + card.grid_res / 2, dtype=torch.float32)
     dx = torch.tensor(card.grid_res, dtype=torch.float32)
     x, y = xy[..., 0], xy[..., 1]
@@ -261,12 +338,21 @@ def _point_indices(traj: torch.Tensor, card: PlanningProtocol) -> Tuple[np.ndarr
     raise ValueError(f"unknown point lookup {card.point_lookup!r}")
 
 
-def _box_vertices(boxes: np.ndarray, card: PlanningProtocol) -> np.ndarray:
-    """Integer OpenCV vertices (x = col, y = row) of the obstacle boxes under the card's label code. -> (B, 4, 2)."""
-    corners = box_corners_bev(boxes.astype(np.float64))  # lidar frame
-    x, y = corners[..., 0], corners[..., 1] + card.obstacle_forward_shift  # shift: lidar -> grid origin (forward)
+def _box_vertices(boxes: np.ndarray, card: PlanningProtocol, lidar2ego: Optional[np.ndarray] = None) -> np.ndarray:
+    """Integer OpenCV vertices (x = col, y = row) of the obstacle boxes under the card's label code. -> (B, 4, 2).
+
+    ``lidar2ego`` (B, 4, 4): each box's LIDAR_TOP -> ego transform (BEV-Planner only; None = nominal calibration).
+    """
     bx = -card.grid_bound + card.grid_res / 2
     res = card.grid_res
+    if card.label_rounding == "trunc" and lidar2ego is not None:  # BEV-Planner, per-sample calibration
+        corners = box_corners_bev(_boxes_to_ego(boxes, lidar2ego))  # ego frame
+        bx32, dx32 = float(np.float32(bx)), float(np.float32(res))
+        col = np.trunc((corners[..., 0] - bx32) / dx32)
+        row = np.trunc((corners[..., 1] - bx32) / dx32)
+        return np.stack([col, row], axis=-1).astype(np.int64)
+    corners = box_corners_bev(boxes.astype(np.float64))  # lidar frame
+    x, y = corners[..., 0], corners[..., 1] + card.obstacle_forward_shift  # shift: lidar -> grid origin (forward)
     if card.label_rounding == "trunc":  # BEV-Planner: int((v - bx) / dx) with float32 constants, ego axes
         bx32, dx32 = float(np.float32(bx)), float(np.float32(res))
         xe, ye = y, -x
@@ -285,18 +371,22 @@ def _box_vertices(boxes: np.ndarray, card: PlanningProtocol) -> np.ndarray:
 
 
 def rasterise_obstacles(future_boxes: Sequence[Sequence[Any]], protocol: "str | PlanningProtocol",
-                        gt_mask: Optional[np.ndarray] = None) -> np.ndarray:
+                        gt_mask: Optional[np.ndarray] = None, lidar2ego: Optional[Any] = None) -> np.ndarray:
     """Occupancy grids of obstacle boxes in the protocol's own layout and label code. -> (N, T, H, W) bool.
 
     Every box is drawn as the reference draws it (one ``cv2.fillPoly`` per box; emulated, vectorised). Under
     ``uniad`` a step whose GT mask is 0 becomes a fully occupied "ignore" frame (UniAD fills it with 255).
+    ``lidar2ego`` (N, 4, 4): per-sample LIDAR_TOP -> ego transforms for ``bevplanner`` (None = the nominal
+    calibration); other protocols ignore it.
     """
     card = get_protocol(protocol)
     n = len(future_boxes)
     t = card.horizon
     boxes, si, ti = _flatten_boxes(future_boxes, n, t)
     size = card.grid_size
-    verts = _box_vertices(boxes, card)
+    l2e = check_lidar2ego(lidar2ego, n)
+    use = l2e is not None and card.lidar_to_grid_frame.startswith("ego_axes")
+    verts = _box_vertices(boxes, card, l2e[si] if use else None)
     occ = np.zeros((n, t, size, size), dtype=bool)
     chunk = max(1, (4_000_000 // (size * size)) // t)  # samples per chunk: bounded scratch memory
     for lo in range(0, n, chunk):  # memory chunking only; each chunk is one vectorised call
@@ -309,18 +399,36 @@ def rasterise_obstacles(future_boxes: Sequence[Sequence[Any]], protocol: "str | 
     return occ
 
 
-def rasterise_boundaries(boundaries: Sequence[Sequence[Any]], protocol: "str | PlanningProtocol" = "bevplanner"
-                         ) -> np.ndarray:
-    """BEV-Planner's road-boundary raster: polylines -> cells (clip, truncate), ``cv2.line`` width 1. -> (N, H, W)."""
+def rasterise_boundaries(boundaries: Sequence[Sequence[Any]], protocol: "str | PlanningProtocol" = "bevplanner",
+                         lidar2ego: Optional[Any] = None, boundaries_frame: str = "lidar") -> np.ndarray:
+    """BEV-Planner's road-boundary raster: polylines -> cells (clip, truncate), ``cv2.line`` width 1. -> (N, H, W).
+
+    Args:
+        boundaries: N lists of (P, 2) polylines, metres.
+        protocol: the card (``bevplanner``).
+        lidar2ego: (N, 4, 4) per-sample LIDAR_TOP -> ego transforms for lidar-frame polylines (None = nominal:
+            (x_e, y_e) = (y + 0.985793, -x)); per sample p_e = Rot(heading) p + t_xy (:func:`_points_to_ego`).
+        boundaries_frame: "lidar" (2-D lidar frame, as ``map_annos``) or "ego": BEV-Planner's own ego-frame
+            points (GT cache ``bevplanner_boundary_*``), rasterised as the reference does, in float32:
+            int(clip((float32(p) - bx) / dx, 0, 999)).
+    """
     card = get_protocol(protocol)
+    if boundaries_frame not in BOUNDARY_FRAMES:
+        raise InputError("boundaries_frame", f"one of {list(BOUNDARY_FRAMES)}", repr(boundaries_frame))
+    l2e = check_lidar2ego(lidar2ego, len(boundaries)) if boundaries_frame == "lidar" else None
     size = card.grid_size
     bx32, dx32 = float(np.float32(-card.grid_bound + card.grid_res / 2)), float(np.float32(card.grid_res))
     p0s, p1s, owner = [], [], []
     for i, lines in enumerate(boundaries):
         for line in lines:
-            pts = np.asarray(line, dtype=np.float64).reshape(-1, 2)
-            ego = np.stack([pts[:, 1] + card.obstacle_forward_shift, -pts[:, 0]], axis=-1)
-            cells = np.clip((ego - bx32) / dx32, 0, size - 1).astype(np.int64)
+            if boundaries_frame == "ego":
+                pts = np.asarray(line, dtype=np.float32).reshape(-1, 2)
+                cells = np.clip((pts - np.float32(bx32)) / np.float32(dx32), 0, size - 1).astype(np.int64)
+            else:
+                pts = np.asarray(line, dtype=np.float64).reshape(-1, 2)
+                ego = (np.stack([pts[:, 1] + card.obstacle_forward_shift, -pts[:, 0]], axis=-1) if l2e is None
+                       else _points_to_ego(pts, l2e[i]))
+                cells = np.clip((ego - bx32) / dx32, 0, size - 1).astype(np.int64)
             p0s.append(cells[:-1])
             p1s.append(cells[1:])
             owner.append(np.full(len(cells) - 1, i))
@@ -484,7 +592,10 @@ def _l2_errors(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, card: P
 
 def _collisions(card: PlanningProtocol, pred: torch.Tensor, gt: torch.Tensor, boxes_flat: Tuple,
                 occ: Optional[np.ndarray], boundary: Optional[np.ndarray]) -> Dict[str, np.ndarray]:
-    """Per-sample per-step flags: pred hit ``col``, ``gt_col``, ``obj_col``, ``obj_box_col`` (+ boundary)."""
+    """Per-sample per-step flags: pred hit ``col``, ``gt_col``, ``obj_col``, ``obj_box_col`` (+ boundary).
+
+    ``pred`` / ``gt`` (N, T, 2) are lidar-frame for ``box_polygon`` and in the protocol frame for the grids.
+    """
     n, t, _ = pred.shape
     if card.collision_test == "box_polygon":
         boxes, si, ti = boxes_flat
@@ -540,7 +651,8 @@ def evaluate_planning(pred_traj: Any, gt_traj: Any, gt_mask: Any, future_boxes: 
                       protocol: "str | PlanningProtocol" = "sparsedrive", occupancy: Optional[Any] = None,
                       tokens: Optional[Sequence[str]] = None, commands: Optional[Any] = None,
                       boundaries: Optional[Sequence[Sequence[Any]]] = None,
-                      stationary_threshold: float = 1.0) -> PlanningResult:
+                      stationary_threshold: float = 1.0, lidar2ego: Optional[Any] = None,
+                      boundaries_frame: str = "lidar") -> PlanningResult:
     """L2 and collision rates of planned trajectories under one published protocol.
 
     Args:
@@ -555,15 +667,24 @@ def evaluate_planning(pred_traj: Any, gt_traj: Any, gt_mask: Any, future_boxes: 
             rasterisation of ``future_boxes``.
         tokens: optional N sample tokens for ``per_sample``.
         commands: optional (N,) command index or (N, 3) one-hot [right, left, straight] for the per-command breakdown.
-        boundaries: optional N lists of (P, 2) GT road-boundary polylines (lidar frame) for BEV-Planner's
-            road-boundary intersection (``obj_box_col_plus``).
+        boundaries: optional N lists of (P, 2) GT road-boundary polylines for BEV-Planner's road-boundary
+            intersection (``obj_box_col_plus``), in the frame named by ``boundaries_frame``.
         stationary_threshold: a sample is "stationary" when its GT displacement at the last step is below this (m).
+        lidar2ego: optional (N, 4, 4) float64 LIDAR_TOP -> ego transforms, one per sample (GT cache
+            ``lidar2ego_*``), used by ``bevplanner`` only (the other protocols are lidar-frame and ignore it):
+            waypoints (pred and GT) p_e = (R[:2, :2]^T)^-1 p (lidar displacements in ego axes), boxes R c + t with
+            the heading mapped alike (the yaw column read as the box's BEV heading in the lidar frame, GT cache
+            ``fut_box_heading``), lidar-frame boundaries Rot(heading) p + t_xy. None: the nominal calibration, an
+            exact -90 degree rotation and the lidar 0.985793 m ahead of the rear axle (card 1.1 behaviour).
+        boundaries_frame: "lidar" (2-D lidar frame, like ``map_annos``) or "ego" (BEV-Planner's own ego-frame
+            boundary points, GT cache ``bevplanner_boundary_*``; drawn as given, float32 cell arithmetic).
 
     Returns:
         A :class:`PlanningResult`. N = 0 (or every sample skipped) gives ``num_samples = 0`` and NaN rates.
 
     Raises:
         ValueError: on a shape mismatch (the message gives the expected and received shapes) or unknown protocol.
+        InputError: a bad ``lidar2ego`` (shape, non-finite, not rigid) or ``boundaries_frame``.
     """
     card = get_protocol(protocol)
     pred, gt = _as_tensor(pred_traj, "pred_traj"), _as_tensor(gt_traj, "gt_traj")
@@ -577,9 +698,14 @@ def evaluate_planning(pred_traj: Any, gt_traj: Any, gt_mask: Any, future_boxes: 
     if tokens is not None:
         _check(len(tokens) == n, "tokens", f"{n} tokens", len(tokens))
     cmd = _commands_index(commands, n) if commands is not None else None
+    l2e = check_lidar2ego(lidar2ego, n)
+    if boundaries_frame not in BOUNDARY_FRAMES:
+        raise InputError("evaluate_planning: boundaries_frame", f"one of {list(BOUNDARY_FRAMES)}",
+                         repr(boundaries_frame))
 
     keep = np.ones(n, dtype=bool) if card.sample_rule == "all" else (mask.numpy() != 0).all(1)
     idx = np.nonzero(keep)[0]
+    l2e_sel = None if l2e is None else l2e[idx]
     occ = boxes_flat = bnd = None
     if card.collision_test == "box_polygon":
         _check(future_boxes is not None, "future_boxes", "N lists of T (M, 7) arrays for 'sparsedrive'", None)
@@ -597,13 +723,18 @@ def evaluate_planning(pred_traj: Any, gt_traj: Any, gt_mask: Any, future_boxes: 
         else:
             _check(future_boxes is not None, "future_boxes", "N lists of T (M, 7) arrays (or occupancy=)", None)
             _flatten_boxes(future_boxes, n, card.horizon)  # validates
-            occ = rasterise_obstacles([future_boxes[i] for i in idx], card, mask.numpy()[idx])
+            occ = rasterise_obstacles([future_boxes[i] for i in idx], card, mask.numpy()[idx], l2e_sel)
         if boundaries is not None:
             _check(len(boundaries) == n, "boundaries", f"{n} lists of (P, 2) polylines", len(boundaries))
-            bnd = rasterise_boundaries([boundaries[i] for i in idx], card)
+            bnd = rasterise_boundaries([boundaries[i] for i in idx], card, l2e_sel, boundaries_frame)
 
-    err = _l2_errors(pred[idx], gt[idx], mask[idx], card)
-    flags = _collisions(card, pred[idx], gt[idx], boxes_flat, occ, bnd)
+    # the grid protocols' own frame (BEV-Planner: ego axes, where it also computes L2; the nominal map is a pure
+    # rotation, a per-sample one stretches distances by at most ~3e-4 through the LIDAR_TOP tilt)
+    p_sel, g_sel = pred[idx], gt[idx]
+    if card.collision_test == "grid_footprint":
+        p_sel, g_sel = _lidar_to_grid_xy(p_sel, card, l2e_sel), _lidar_to_grid_xy(g_sel, card, l2e_sel)
+    err = _l2_errors(p_sel, g_sel, mask[idx], card)
+    flags = _collisions(card, p_sel, g_sel, boxes_flat, occ, bnd)
     per_step, native = _aggregate(card, err, flags)
     report_flags = {k: v for k, v in flags.items() if k in per_step}
     result = PlanningResult(card, len(idx), n - len(idx), per_step,

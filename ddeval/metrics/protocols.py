@@ -5,7 +5,8 @@ averaging rule, collision test, ego size and forward offset, grid layout, raster
 sample skipping. ``docs/conventions.md`` explains each card and names the reference file it reproduces.
 
 Frames: every public input is in the current LIDAR_TOP frame (x right, y forward, metres). The grid protocols map
-that frame onto their own grid axes; the mapping is part of the card (``grid_axes``).
+that frame onto their own grid axes; the mapping is part of the card (``grid_axes``, ``lidar_to_grid_frame``).
+BEV-Planner's ego frame depends on the sample's LIDAR_TOP calibration, passed per sample as ``lidar2ego``.
 """
 from __future__ import annotations
 
@@ -61,7 +62,8 @@ class PlanningProtocol:
         lidar_to_grid_frame: extra frame map applied to trajectories and boxes before the grid step.
         obstacle_forward_shift: metres added along the protocol frame's forward axis to obstacle boxes and road
             boundaries only (not to trajectories): the lidar's position in a reference grid whose origin is the ego
-            (rear axle) while its trajectories are lidar displacements (BEV-Planner: 0.985793 m).
+            (rear axle) while its trajectories are lidar displacements (BEV-Planner: 0.985793 m). Used with the
+            nominal calibration only; ``evaluate_planning(lidar2ego=...)`` replaces it by each sample's own.
         reported_col_key: which counter the published "Col." column is.
     """
 
@@ -146,19 +148,27 @@ PROTOCOLS: Dict[str, PlanningProtocol] = {
         obstacles="vehicle", masked_step_occupancy="ignore_frame",
     ),
     "bevplanner": PlanningProtocol(
-        name="bevplanner", version="1.1",
+        name="bevplanner", version="1.2",
         reference="NVlabs/BEV-Planner@01c28d6: mmdet3d/models/fbbev/planner_head/metric_stp3.py, "
-                  "planner_head/naive_planner.py, datasets/pipelines/loading.py (LoadFutBoxInfo)",
+                  "planner_head/naive_planner.py, datasets/pipelines/loading.py (LoadFutBoxInfo, LoadVectorMap), "
+                  "datasets/vector_map.py",
         col_convention="any_up_to_t", forward_offset=0.5 + 0.985793, yaw_rule="bevplanner_segment",
         grid_res=0.1, grid_axes="row=-x,col=+y", label_rounding="trunc", point_lookup="bevplanner",
         obstacles="vehicle",
-        lidar_to_grid_frame="ego_axes: trajectories (x_e, y_e) = (y_lidar, -x_lidar); boxes and boundaries "
-                            "(x_e, y_e) = (y_lidar + 0.985793, -x_lidar)",
+        lidar_to_grid_frame="ego_axes: per sample with lidar2ego (R, t): waypoints (pred and GT) "
+                            "p_e = (R[:2,:2]^T)^-1 p (lidar displacements, no translation); boxes centre R c + t, "
+                            "heading mapped like waypoints; lidar-frame boundaries Rot(heading) p + t_xy; "
+                            "ego-frame boundaries as given. lidar2ego=None: nominal calibration, trajectories "
+                            "(x_e, y_e) = (y_lidar, -x_lidar), boxes and boundaries (y_lidar + 0.985793, -x_lidar)",
         obstacle_forward_shift=0.985793,
         notes="road-boundary intersection = obj_box_col_plus (max over horizon, GT-overlap steps excluded); "
               "1.1: boxes and boundaries are placed on BEV-Planner's rear-axle-centred grid (lidar 0.985793 m "
               "ahead of the grid origin) while trajectories stay lidar displacements, as in the reference "
-              "(1.0 drew the boxes lidar-centred, 0.985793 m too far back relative to the footprint)",
+              "(1.0 drew the boxes lidar-centred, 0.985793 m too far back relative to the footprint); "
+              "1.2: each sample's own LIDAR_TOP calibration (lidar2ego, from the GT cache in ddeval score) "
+              "instead of the nominal one, and L2 in the ego axes; ddeval score draws BEV-Planner's own road "
+              "boundaries (GT cache v3 bevplanner_boundary_*: ego frame, 102.4 x 50 m ROI, 20 points per "
+              "line) instead of SparseDrive's map_annos boundaries (lidar frame, 30 x 60 m, raw vertices)",
     ),
 }
 
