@@ -241,7 +241,10 @@ def test_agent_futures_follow_annotations(infos, tables):
 
 
 def test_future_boxes_in_gt_cache(converted, tables):
+    """Every annotation of the next keyframes (v4: no point filter), with its point counts and instance row."""
     out, _ = converted
+    instance_row = {tok: k for k, tok in enumerate(tables["instance"])}
+    counts = {"no_lidar": 0, "radar_only": 0}
     for split in ("train", "val"):
         cache = load_gt_cache(out, split)
         for i in range(len(cache)):
@@ -250,15 +253,21 @@ def test_future_boxes_in_gt_cache(converted, tables):
             nxt = tables["sample"][s.token]["next"]
             assert len(s.fut_boxes) == int(s.ego_fut_mask.sum())
             for t in range(len(s.fut_boxes)):
-                anns = [a for a in tables["sample_annotation"].values()
-                        if a["sample_token"] == nxt and a["num_lidar_pts"] > 0]
+                anns = [a for a in tables["sample_annotation"].values() if a["sample_token"] == nxt]
                 want = np.array([(g2l @ np.r_[a["translation"], 1])[:3] for a in anns]).reshape(-1, 3)
                 got = s.fut_boxes[t]
                 assert got.shape == (len(anns), 7)
-                np.testing.assert_allclose(np.sort(got[:, :3], axis=0), np.sort(want, axis=0), atol=1e-6)
-                sizes = np.array([np.array(a["size"])[[1, 0, 2]] for a in anns]).reshape(-1, 3)
-                np.testing.assert_allclose(np.sort(got[:, 3:6], axis=0), np.sort(sizes, axis=0))
+                for a, centre in zip(anns, want):
+                    j = int(np.argmin(np.linalg.norm(got[:, :3] - centre, axis=1)))
+                    np.testing.assert_allclose(got[j, :3], centre, atol=1e-6)
+                    np.testing.assert_allclose(got[j, 3:6], np.array(a["size"])[[1, 0, 2]])
+                    assert s.fut_box_num_lidar_pts[t][j] == a["num_lidar_pts"]
+                    assert s.fut_box_num_radar_pts[t][j] == a["num_radar_pts"]
+                    assert s.fut_box_instance[t][j] == instance_row[a["instance_token"]]
+                    counts["no_lidar"] += a["num_lidar_pts"] == 0
+                    counts["radar_only"] += a["num_lidar_pts"] == 0 and a["num_radar_pts"] > 0
                 nxt = tables["sample"][nxt]["next"]
+    assert counts["no_lidar"] > 0 and counts["radar_only"] > 0  # the cases the v3 cache dropped are there
 
 
 def _wrap(angle):
@@ -282,6 +291,8 @@ def test_agent_motion_fields_in_gt_cache(converted, tables):
                 j = int(np.argmin(np.linalg.norm(s.agent_global_xy - ann["translation"][:2], axis=1)))
                 np.testing.assert_allclose(s.agent_global_xy[j], ann["translation"][:2], atol=1e-9)
                 assert s.agent_num_radar_pts[j] == ann["num_radar_pts"]
+                assert s.agent_visibility[j] == int(ann["visibility_token"])
+                assert s.agent_instance[j] == list(tables["instance"]).index(ann["instance_token"])
                 yaws, nxt = [], ann["next"]
                 while nxt and len(yaws) < int(s.agent_fut_mask[j].sum()):
                     a = tables["sample_annotation"][nxt]
@@ -397,6 +408,7 @@ def test_gt_cache_matches_infos(converted, infos):
                 for a, b in zip(annos[label], info["map_annos"][label]):
                     np.testing.assert_array_equal(a, b)
             np.testing.assert_array_equal(s.agent_num_radar_pts, info["num_radar_pts"])
+            np.testing.assert_array_equal(s.agent_instance, info["instance_inds"])
             assert s.scene_token == info["scene_token"] and s.timestamp == info["timestamp"]
 
 

@@ -27,6 +27,10 @@ def _record(i: int, n_agents: int, steps: int) -> dict:
         "agent_fut_mask": rng.random((n_agents, 12)) > 0.5, "agent_fut_yaw": rng.normal(size=(n_agents, 12)),
         "ego_global_xy": rng.normal(size=2) + 400,
         "fut_box_heading": [rng.uniform(-3, 3, len(b)) for b in fut_boxes],
+        "fut_box_num_lidar_pts": [rng.integers(0, 3, len(b)) for b in fut_boxes],
+        "fut_box_num_radar_pts": [rng.integers(0, 3, len(b)) for b in fut_boxes],
+        "fut_box_instance": [rng.integers(0, 50, len(b)) for b in fut_boxes],
+        "agent_instance": np.arange(n_agents) + 7, "agent_visibility": np.arange(n_agents) % 4 + 1,
         "lidar2ego_translation": np.array([0.94 + 0.01 * i, 0.0, 1.84]), "lidar2ego_rotation": q / np.linalg.norm(q),
         "bevplanner_boundaries": [rng.normal(size=(20, 2)).astype(np.float32) * 30 for _ in range(i % 3 + 1)],
         "bevplanner_map_fallback": i == 1,
@@ -56,8 +60,8 @@ def test_round_trip(tmp_path):
             assert (s.token, s.scene_token, s.scene_name, s.timestamp, s.command) == (
                 rec["token"], "sc", "scene-0001", rec["timestamp"], rec["command"])
             for key in ("ego_fut", "ego_fut_mask", "ego_global_xy", "agent_boxes", "agent_names",
-                        "agent_num_lidar_pts", "agent_num_radar_pts", "agent_global_xy", "agent_fut",
-                        "agent_fut_mask", "agent_fut_yaw"):
+                        "agent_num_lidar_pts", "agent_num_radar_pts", "agent_instance", "agent_visibility",
+                        "agent_global_xy", "agent_fut", "agent_fut_mask", "agent_fut_yaw"):
                 np.testing.assert_array_equal(getattr(s, key), np.asarray(rec[key]).reshape(getattr(s, key).shape))
             assert len(s.fut_boxes) == len(rec["fut_boxes"])
             assert [len(s.ped_crossings), len(s.dividers), len(s.boundaries)] == [
@@ -70,7 +74,9 @@ def test_round_trip(tmp_path):
                                                                                   "boundaries")]
             assert all(np.array_equal(x, y) for k in (0, 1, 2) for x, y in zip(annos[k], s.map_annos()[k]))
             assert [list(n) for n in s.fut_box_names] == [list(n) for n in rec["fut_box_names"]]
-            assert all(np.array_equal(a, b) for a, b in zip(s.fut_box_heading, rec["fut_box_heading"]))
+            for key in ("fut_box_heading", "fut_box_num_lidar_pts", "fut_box_num_radar_pts", "fut_box_instance"):
+                got = getattr(s, key)
+                assert len(got) == len(rec[key]) and all(np.array_equal(a, b) for a, b in zip(got, rec[key]))
             # LIDAR_TOP calibration: stored as given, the matrix is the devkit's (pyquaternion) transform
             np.testing.assert_array_equal(s.lidar2ego_translation, rec["lidar2ego_translation"])
             np.testing.assert_array_equal(s.lidar2ego_rotation, rec["lidar2ego_rotation"])
@@ -106,26 +112,28 @@ def test_version_mismatch(tmp_path):
     index = json.loads((folder / "index.json").read_text())
     index["format_version"] = 99
     (folder / "index.json").write_text(json.dumps(index))
-    with pytest.raises(InputError, match="format_version 3.*found 99"):
+    with pytest.raises(InputError, match="format_version 4.*found 99"):
         gtc.load_gt_cache(tmp_path)
 
 
-@pytest.mark.parametrize("old", [1, 2])
+@pytest.mark.parametrize("old", [1, 2, 3])
 def test_older_cache_refused_by_version(tmp_path, old):
-    """A version-2 cache (no LIDAR_TOP calibration or BEV-Planner boundaries) or a version-1 one names the version
-    and the fix, not the missing arrays, whether read through the index or the npz."""
+    """A version-3 cache (future boxes with >= 1 lidar point only, no point counts), a version-2 one (no LIDAR_TOP
+    calibration or BEV-Planner boundaries) or a version-1 one names the version and the fix, not the missing
+    arrays, whether read through the index or the npz."""
     folder = _write(tmp_path, [_record(0, 1, 1)])
     index = json.loads((folder / "index.json").read_text())
     index["format_version"] = old
     (folder / "index.json").write_text(json.dumps(index))
-    with pytest.raises(InputError, match=f"format_version 3.*found {old}.*create-data --overwrite"):
+    with pytest.raises(InputError, match=f"format_version 4.*found {old}.*create-data --overwrite"):
         gtc.load_gt_cache(tmp_path)
     arrays = gtc.pack_records([_record(0, 1, 1)])
     arrays["format_version"] = np.array(old, dtype=np.int64)
-    for key in ("lidar2ego_translation", "bevplanner_boundary_points", "fut_box_heading"):
+    for key in ("lidar2ego_translation", "bevplanner_boundary_points", "fut_box_heading", "fut_box_num_radar_pts",
+                "agent_visibility"):
         arrays.pop(key)
     gtc.write_npz(tmp_path / "val.npz", arrays)
-    with pytest.raises(InputError, match=f"format_version 3.*found {old}.*create-data --overwrite"):
+    with pytest.raises(InputError, match=f"format_version 4.*found {old}.*create-data --overwrite"):
         gtc.load_gt_cache(tmp_path / "val.npz")
 
 

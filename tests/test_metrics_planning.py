@@ -7,6 +7,7 @@ import pytest
 import shapely
 import torch
 
+from ddeval.errors import InputError
 from ddeval.metrics.diversity import min_over_k_l2, mode_diversity
 from ddeval.metrics.planning import PROTOCOLS, box_corners_bev, evaluate_planning, sparsedrive_yaw
 from ddeval.metrics.protocols import select_obstacles
@@ -322,6 +323,63 @@ def test_select_obstacles_rules():
     assert select_obstacles("vad", boxes, names).tolist() == [True, False, False, True]
 
 
+# each box: (name, lidar points, radar points); near the origin, so VAD's range filter keeps all of them
+_OBSTACLE_CASES = [
+    ("car", 5, 0), ("car", 0, 3), ("car", 0, 0),  # lidar-seen, radar-only, no points at all
+    ("vehicle.emergency.ambulance", 4, 1), ("human.pedestrian.wheelchair", 2, 0), ("pedestrian", 0, 2),
+    ("barrier", 9, 0), ("traffic_cone", 0, 0), ("bus", 3, 3),
+]
+# which of them each reference counts (its file:line in docs/conventions.md, "Obstacle selection")
+_OBSTACLE_WANT = {
+    "sparsedrive": [1, 0, 0, 1, 1, 0, 1, 0, 1],  # any class, num_lidar_pts > 0
+    "stp3": [1, 1, 1, 1, 1, 1, 0, 0, 1],         # category contains vehicle / human, no point filter
+    "vad": [1, 0, 0, 0, 0, 0, 0, 0, 1],          # detection class vehicle / pedestrian, num_lidar_pts > 0
+    "uniad": [1, 1, 1, 0, 0, 0, 0, 0, 1],        # 7 vehicle classes, no point filter
+    "bevplanner": [1, 1, 0, 0, 0, 0, 0, 0, 1],   # 7 vehicle classes, lidar + radar > 0
+}
+
+
+@pytest.mark.parametrize("protocol", sorted(_OBSTACLE_WANT))
+def test_select_obstacles_points_and_classes(protocol):
+    """Radar-only boxes count under bevplanner, not sparsedrive / vad; point-less boxes only under the references
+    without a point filter (stp3, uniad); emergency vehicles and wheelchairs only where the category test is a
+    substring test (stp3) or there is no class filter (sparsedrive)."""
+    names = [c[0] for c in _OBSTACLE_CASES]
+    lidar = np.array([c[1] for c in _OBSTACLE_CASES])
+    radar = np.array([c[2] for c in _OBSTACLE_CASES])
+    boxes = np.zeros((len(names), 7)) + [1.0, 2.0, 0.0, 4.0, 2.0, 1.5, 0.0]
+    got = select_obstacles(protocol, boxes, names, lidar, radar)
+    assert got.astype(int).tolist() == _OBSTACLE_WANT[protocol]
+
+
+def test_stp3_future_obstacles_need_an_instance_seen_in_the_past_frames():
+    from ddeval.metrics.protocols import seen_instances
+
+    # past / present annotations: instance 1 car visible, 2 car 0-40 % visible only, 3 pedestrian, 4 barrier
+    seen = seen_instances("stp3", ["car", "car", "car", "pedestrian", "barrier"], np.array([1, 2, 1, 3, 4]),
+                          np.array([4, 1, 1, 2, 4]))
+    assert seen.tolist() == [1, 3]
+    boxes = np.zeros((4, 7)) + [1.0, 2.0, 0.0, 4.0, 2.0, 1.5, 0.0]
+    names = ["car", "car", "pedestrian", "car"]
+    ids = np.array([1, 2, 3, 9])  # 9: appears only in the future
+    assert select_obstacles("stp3", boxes, names, instances=ids, seen=seen).tolist() == [True, False, True, False]
+    assert select_obstacles("stp3", boxes, names).tolist() == [True] * 4  # seen=None: the caller applied the rule
+    # other cards have no history rule
+    assert select_obstacles("uniad", boxes, names, instances=ids, seen=seen).tolist() == [True, True, False, True]
+
+
+def test_select_obstacles_bad_inputs():
+    boxes = np.zeros((2, 7))
+    with pytest.raises(InputError, match="2 names"):
+        select_obstacles("uniad", boxes, ["car"])
+    with pytest.raises(InputError, match="2 values"):
+        select_obstacles("sparsedrive", boxes, ["car", "car"], num_lidar_pts=[1])
+    with pytest.raises(InputError, match="num_lidar_pts and num_radar_pts"):
+        select_obstacles("bevplanner", boxes, ["car", "car"], num_lidar_pts=[1, 0])
+    with pytest.raises(InputError, match="seen without instances"):
+        select_obstacles("stp3", boxes, ["car", "car"], seen=[1])
+
+
 def test_min_over_k_and_diversity():
     gt = straight(1)
     cands = np.stack([gt[0] + 2.0, gt[0] + 0.1, gt[0] - 1.0])[None]
@@ -356,7 +414,7 @@ def test_bevplanner_boxes_are_drawn_on_the_rear_axle_grid():
     from ddeval.metrics.planning import rasterise_boundaries, rasterise_obstacles
 
     card = PROTOCOLS["bevplanner"]
-    assert card.version == "1.2" and card.obstacle_forward_shift == 0.985793
+    assert card.version == "1.3" and card.obstacle_forward_shift == 0.985793
     b = [[box(0.0, 10.0, l=2.0, w=1.0, yaw=math.pi / 2)] + [np.zeros((0, 7))] * (T - 1)]
     rows, cols = np.nonzero(rasterise_obstacles(b, "bevplanner")[0, 0])
     # col = int((x_e + 49.95)/0.1) over x_e in [9.985793, 11.985793]; row = int((y_e + 49.95)/0.1), y_e in [-.5, .5]

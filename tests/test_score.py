@@ -188,7 +188,7 @@ def test_bevplanner_uses_each_samples_calibration_and_its_own_boundaries(infos_d
     path = str(tmp_path / "cv.json")
     _write_cv(cache, path)
     got = score(path, infos_dir, ["bevplanner"])["planning"]["bevplanner"]
-    assert got["protocol"]["version"] == "1.2"
+    assert got["protocol"]["version"] == "1.3"
     a = cache.arrays
     plans = np.stack([_cv_plan(cache[t].ego_fut) for t in cache.tokens]).astype(np.float32)
     want = evaluate_planning(plans, a["ego_fut"].astype(np.float32), a["ego_fut_mask"].astype(np.float32),
@@ -208,3 +208,71 @@ def test_bevplanner_uses_each_samples_calibration_and_its_own_boundaries(infos_d
     heading = obstacles(cache, "bevplanner")[i][t][:, 6]
     assert len(heading) and np.isin(heading, cache[i].fut_box_heading[t]).all()
     assert not np.isin(heading, cache[i].fut_boxes[t][:, 6]).all()
+
+
+# ------------------------------------------------------------------ obstacle selection from a hand-built GT cache
+def _obstacle_record(k: int, name: str, lidar: int, radar: int, visibility: int) -> dict:
+    """Keyframe k of a 3-keyframe scene: the ego drives straight ahead (lidar y, 2.5 m per step); one object
+    (instance 7) stands 5 m to its right, 8 m long along y and 4 m wide, at the ego's height at every future step,
+    both as the current agent (moved along its future) and as each future keyframe's annotation."""
+    steps = np.arange(1, 7)
+    box = np.array([5.0, 0.0, 0.0, 8.0, 4.0, 1.5, np.pi / 2])
+    fut = [np.array([[5.0, 2.5 * s, 0.0, 8.0, 4.0, 1.5, np.pi / 2]]) for s in steps]
+    one = [np.array([v]) for v in (name, lidar, radar, 7, np.pi / 2)]
+    return {
+        "token": f"s{k}", "scene_token": "sc", "scene_name": "scene-0001", "timestamp": 10 ** 6 + 500000 * k,
+        "ego_fut": np.stack([np.zeros(6), 2.5 * steps], axis=1), "ego_fut_mask": np.ones(6, bool), "command": 2,
+        "ego_global_xy": np.zeros(2), "lidar2ego_translation": np.array([0.985793, 0.0, 1.84]),
+        "lidar2ego_rotation": np.array([np.cos(-np.pi / 4), 0.0, 0.0, np.sin(-np.pi / 4)]),
+        "fut_boxes": fut, "fut_box_names": [one[0]] * 6, "fut_box_num_lidar_pts": [one[1]] * 6,
+        "fut_box_num_radar_pts": [one[2]] * 6, "fut_box_instance": [one[3]] * 6, "fut_box_heading": [one[4]] * 6,
+        "agent_boxes": box[None], "agent_names": np.array([name]), "agent_num_lidar_pts": np.array([lidar]),
+        "agent_num_radar_pts": np.array([radar]), "agent_instance": np.array([7]),
+        "agent_visibility": np.array([visibility]), "agent_global_xy": np.zeros((1, 2)),
+        "agent_fut": np.stack([np.full(12, 5.0), 2.5 * np.arange(1, 13)], axis=1)[None],
+        "agent_fut_mask": np.ones((1, 12), bool), "agent_fut_yaw": np.full((1, 12), np.pi / 2),
+        "ped_crossings": [], "boundaries": [], "dividers": [], "bevplanner_boundaries": [],
+        "bevplanner_map_fallback": False,
+    }
+
+
+# (name, lidar points, radar points, visibility bin) -> which protocols count the object as an obstacle
+_OBSTACLE_CASES = {
+    ("car", 5, 0, 4): {"sparsedrive", "stp3", "vad", "uniad", "bevplanner"},
+    ("car", 0, 3, 4): {"stp3", "uniad", "bevplanner"},      # radar only: BEV-Planner's lidar + radar > 0
+    ("car", 0, 0, 4): {"stp3", "uniad"},                    # no points: only the references without a point filter
+    ("car", 5, 0, 1): {"sparsedrive", "vad", "uniad", "bevplanner"},  # 0-40 % visible: not in ST-P3's instance map
+    ("barrier", 5, 0, 4): {"sparsedrive"},
+    ("vehicle.emergency.police", 5, 0, 4): {"sparsedrive", "stp3"},
+    ("pedestrian", 5, 0, 4): {"sparsedrive", "stp3", "vad"},
+    ("human.pedestrian.stroller", 5, 0, 4): {"sparsedrive", "stp3"},
+}
+
+
+@pytest.mark.parametrize("case", sorted(_OBSTACLE_CASES), ids=lambda c: "-".join(map(str, c)))
+def test_each_protocol_picks_its_own_obstacles_from_the_cache(tmp_path, case):
+    """A plan that swerves 5 m right into the object collides (Col. > 0) exactly under the protocols whose
+    reference counts that object; the GT (straight ahead) never does."""
+    import json as _json
+
+    from ddeval.data import gt_cache as gtc
+    from ddeval.eval.score import obstacles
+
+    records = [_obstacle_record(k, *case) for k in range(3)]
+    folder = tmp_path / "gt" / "gt_cache"
+    folder.mkdir(parents=True)
+    sha = gtc.write_npz(folder / "val.npz", gtc.pack_records(records))
+    index = gtc.index_json({"val": {"file": "val.npz", "samples": 3, "sha256": sha}}, {})
+    (folder / gtc.INDEX_NAME).write_text(_json.dumps(index))
+    pred = str(tmp_path / "swerve.json")
+    plan = np.stack([np.full(6, 5.0), 2.5 * np.arange(1, 7)], axis=1)
+    write_predictions(pred, make_meta("swerve", camera=False, command=False, command_source="none"),
+                      {"s2": {"plan": plan.tolist()}})
+    doc = score(pred, str(tmp_path / "gt"), ["all"], allow_missing=True)
+    cache = load_gt_cache(tmp_path / "gt")
+    for name, result in doc["planning"].items():
+        want = name in _OBSTACLE_CASES[case]
+        assert result["num_samples"] == 1
+        assert (max(result["table"]["obj_box_col"][:3]) > 0) == want, name
+        assert max(result["per_step"]["gt_col"]) == 0, name
+        assert (sum(len(b) for b in obstacles(cache, name)[2]) == 6) == want, name

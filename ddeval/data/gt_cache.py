@@ -2,7 +2,7 @@
 
 Layout (written by ``ddeval create-data``)::
 
-    DIR/gt_cache/index.json     {"format": "ddeval-gt-cache", "format_version": 3, "frame": ..., "splits":
+    DIR/gt_cache/index.json     {"format": "ddeval-gt-cache", "format_version": 4, "frame": ..., "splits":
                                  {"train": {"file": "train.npz", "samples": 323, "sha256": ...}, "val": {...}}, ...}
     DIR/gt_cache/<split>.npz    flat arrays (below); loads with ``np.load(allow_pickle=False)``
 
@@ -28,9 +28,13 @@ command                  int64 (N,)          0 right, 1 left, 2 straight (derive
 ego_global_xy            float64 (N, 2)      global x, y of the LIDAR_TOP keyframe's ego pose (motion range filter)
 lidar2ego_translation    float64 (N, 3)      the keyframe's LIDAR_TOP calibration (info ``lidar2ego_translation``), m
 lidar2ego_rotation       float64 (N, 4)      its quaternion [w, x, y, z] (info ``lidar2ego_rotation``); p_ego = R p + t
-fut_boxes                float64 (B, 7)      boxes of the next keyframes with >= 1 lidar point (any class, no range
-                                             filter), moved into this sample's lidar frame
-fut_box_names            str (B,)            their (mapped) class names
+fut_boxes                float64 (B, 7)      every annotated box of the next keyframes (any class, any number of
+                                             points, no range filter), moved into this sample's lidar frame; each
+                                             protocol selects its obstacles from them (``select_obstacles``)
+fut_box_names            str (B,)            their (mapped) class names; unmapped categories keep their raw name
+fut_box_num_lidar_pts    int64 (B,)          the annotation's ``num_lidar_pts`` (SparseDrive: obstacle if > 0)
+fut_box_num_radar_pts    int64 (B,)          its ``num_radar_pts`` (BEV-Planner: obstacle if lidar + radar > 0)
+fut_box_instance         int64 (B,)          its instance (row in ``instance.json``, as ``instance_inds``)
 fut_box_offsets          int64 (N * S + 1,)  boxes of sample i at step t (0 = +0.5 s) are rows
                                              ``fut_box_offsets[i*S+t] : fut_box_offsets[i*S+t+1]``
 fut_steps                int64 (N,)          number of future steps with boxes (= ego_fut_mask.sum, within the scene)
@@ -41,6 +45,8 @@ agent_boxes              float64 (A, 7)      current boxes (all annotations, ``g
 agent_names              str (A,)            mapped names (unmapped categories keep their raw name)
 agent_num_lidar_pts      int64 (A,)
 agent_num_radar_pts      int64 (A,)
+agent_instance           int64 (A,)          instance row in ``instance.json`` (= info ``instance_inds``)
+agent_visibility         int64 (A,)          nuScenes visibility bin 1..4 (1 = 0-40 % visible; ST-P3's instance rule)
 agent_global_xy          float64 (A, 2)      global annotation centre x, y (motion matching is in the global frame)
 agent_fut                float64 (A, T, 2)   absolute future centres (PredictHelper route, spec §1.5); steps past the
                                              last valid one repeat it
@@ -83,7 +89,9 @@ FORMAT = "ddeval-gt-cache"
 #: Bump when the arrays or their meaning change; readers refuse other versions.
 #: 3: lidar2ego_translation / lidar2ego_rotation, fut_box_heading and BEV-Planner's own boundaries
 #: (bevplanner_boundary_*).
-FORMAT_VERSION = 3
+#: 4: fut_boxes hold every annotation (v3: >= 1 lidar point) with fut_box_num_lidar_pts / _num_radar_pts /
+#: _instance; agent_instance and agent_visibility (each protocol's own obstacle rule).
+FORMAT_VERSION = 4
 EGO_STEPS = 6
 AGENT_STEPS = 12
 #: Map classes in SparseDrive's label order (``map_annos`` key = index): 0 ped_crossing, 1 divider, 2 boundary.
@@ -104,9 +112,12 @@ class GTSample:
         token, scene_token, scene_name: identity; timestamp: µs.
         ego_fut: (6, 2) absolute waypoints; ego_fut_mask: (6,) bool; command: 0 right, 1 left, 2 straight.
         fut_boxes: list over steps t = 0.. (+0.5 s ..) of (M_t, 7) boxes; fut_box_names: matching name arrays;
-        fut_box_heading: matching (M_t,) exact lidar-frame BEV headings (``fut_boxes`` keep SparseDrive's yaw).
+        fut_box_heading: matching (M_t,) exact lidar-frame BEV headings (``fut_boxes`` keep SparseDrive's yaw);
+        fut_box_num_lidar_pts, fut_box_num_radar_pts, fut_box_instance: matching (M_t,) int64 arrays.
+        (``fut_boxes`` hold every annotation; a protocol's obstacles are a subset, see ``select_obstacles``.)
         ego_global_xy: (2,) global x, y of the ego pose, m.
         agent_boxes (A, 7), agent_names (A,), agent_num_lidar_pts (A,), agent_num_radar_pts (A,),
+        agent_instance (A,) instance rows, agent_visibility (A,) visibility bins 1..4,
         agent_global_xy (A, 2) global centres, agent_fut (A, 12, 2), agent_fut_mask (A, 12),
         agent_fut_yaw (A, 12) lidar-frame yaw of the future boxes.
         ped_crossings, dividers, boundaries: lists of raw (n, 2) polylines (``map_annos`` 0 / 1 / 2).
@@ -126,10 +137,15 @@ class GTSample:
     fut_boxes: List[np.ndarray]
     fut_box_names: List[np.ndarray]
     fut_box_heading: List[np.ndarray]
+    fut_box_num_lidar_pts: List[np.ndarray]
+    fut_box_num_radar_pts: List[np.ndarray]
+    fut_box_instance: List[np.ndarray]
     agent_boxes: np.ndarray
     agent_names: np.ndarray
     agent_num_lidar_pts: np.ndarray
     agent_num_radar_pts: np.ndarray
+    agent_instance: np.ndarray
+    agent_visibility: np.ndarray
     agent_global_xy: np.ndarray
     agent_fut: np.ndarray
     agent_fut_mask: np.ndarray
@@ -188,8 +204,12 @@ class GTCache:
             command=int(a["command"][i]), ego_global_xy=a["ego_global_xy"][i],
             fut_boxes=[a["fut_boxes"][s:e] for s, e in fut], fut_box_names=[a["fut_box_names"][s:e] for s, e in fut],
             fut_box_heading=[a["fut_box_heading"][s:e] for s, e in fut],
+            fut_box_num_lidar_pts=[a["fut_box_num_lidar_pts"][s:e] for s, e in fut],
+            fut_box_num_radar_pts=[a["fut_box_num_radar_pts"][s:e] for s, e in fut],
+            fut_box_instance=[a["fut_box_instance"][s:e] for s, e in fut],
             agent_boxes=a["agent_boxes"][lo:hi], agent_names=a["agent_names"][lo:hi],
             agent_num_lidar_pts=a["agent_num_lidar_pts"][lo:hi], agent_num_radar_pts=a["agent_num_radar_pts"][lo:hi],
+            agent_instance=a["agent_instance"][lo:hi], agent_visibility=a["agent_visibility"][lo:hi],
             agent_global_xy=a["agent_global_xy"][lo:hi], agent_fut=a["agent_fut"][lo:hi],
             agent_fut_mask=a["agent_fut_mask"][lo:hi], agent_fut_yaw=a["agent_fut_yaw"][lo:hi],
             ped_crossings=_lines(a, "ped_crossing", i), boundaries=_lines(a, "boundary", i),
@@ -216,6 +236,9 @@ class GTCache:
 
 
 # ------------------------------------------------------------------------------------------------------- writing
+#: Per-box arrays stored alongside ``fut_boxes`` (record key = npz key) and their dtypes.
+FUT_BOX_FIELDS: Dict[str, Any] = {"fut_box_heading": np.float64, "fut_box_num_lidar_pts": np.int64,
+                                  "fut_box_num_radar_pts": np.int64, "fut_box_instance": np.int64}
 #: Record key of each of :data:`MAP_KINDS`.
 RECORD_MAP_KEYS = ("ped_crossings", "dividers", "boundaries")
 
@@ -236,19 +259,21 @@ def pack_records(records: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
 
     step_boxes: List[np.ndarray] = []
     step_names: List[np.ndarray] = []
-    step_heading: List[np.ndarray] = []
+    step_fields: Dict[str, List[np.ndarray]] = {key: [] for key in FUT_BOX_FIELDS}
     counts = np.zeros((n, EGO_STEPS), dtype=np.int64)
     for i, r in enumerate(records):
-        for t, (b, nm, head) in enumerate(zip(r["fut_boxes"], r["fut_box_names"], r["fut_box_heading"])):
+        for t, (b, nm) in enumerate(zip(r["fut_boxes"], r["fut_box_names"])):
             step_boxes.append(np.asarray(b, dtype=np.float64).reshape(-1, 7))
             step_names.append(np.asarray(nm))
-            step_heading.append(np.asarray(head, dtype=np.float64).reshape(-1))
             counts[i, t] = len(step_boxes[-1])
-            if len(step_heading[-1]) != counts[i, t]:
-                raise ValueError(f"record {i} step {t}: {len(step_heading[-1])} fut_box_heading for "
-                                 f"{counts[i, t]} boxes")
+            for key, dtype in FUT_BOX_FIELDS.items():
+                step_fields[key].append(np.asarray(r[key][t], dtype=dtype).reshape(-1))
+                if len(step_fields[key][-1]) != counts[i, t]:
+                    raise ValueError(f"record {i} step {t}: {len(step_fields[key][-1])} {key} for "
+                                     f"{counts[i, t]} boxes")
     out["fut_boxes"] = _concat(step_boxes, (7,), np.float64)
-    out["fut_box_heading"] = _concat(step_heading, (), np.float64)
+    for key, dtype in FUT_BOX_FIELDS.items():
+        out[key] = _concat(step_fields[key], (), dtype)
     out["fut_box_names"] = _str_array([s for nm in step_names for s in nm.tolist()])
     out["fut_box_offsets"] = _offsets(counts.reshape(-1))
     out["fut_steps"] = np.array([len(r["fut_boxes"]) for r in records], dtype=np.int64).reshape(n)
@@ -259,6 +284,8 @@ def pack_records(records: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
                                          np.int64)
     out["agent_num_radar_pts"] = _concat([np.asarray(r["agent_num_radar_pts"]).reshape(-1) for r in records], (),
                                          np.int64)
+    for key in ("agent_instance", "agent_visibility"):
+        out[key] = _concat([np.asarray(r[key]).reshape(-1) for r in records], (), np.int64)
     out["agent_global_xy"] = _concat([np.asarray(r["agent_global_xy"]).reshape(-1, 2) for r in records], (2,),
                                      np.float64)
     out["agent_fut_yaw"] = _concat([np.asarray(r["agent_fut_yaw"]).reshape(-1, AGENT_STEPS) for r in records],
@@ -358,8 +385,9 @@ def load_gt_cache(path_or_dir: Union[str, Path], split: str = "val", verify: boo
 
 REQUIRED_KEYS = ("format_version", "token", "scene_token", "scene_name", "timestamp", "ego_fut", "ego_fut_mask",
                  "command", "ego_global_xy", "fut_boxes", "fut_box_names", "fut_box_offsets", "fut_steps",
-                 "fut_box_heading",
-                 "agent_boxes", "agent_names", "agent_num_lidar_pts", "agent_num_radar_pts", "agent_global_xy",
+                 "fut_box_heading", "fut_box_num_lidar_pts", "fut_box_num_radar_pts", "fut_box_instance",
+                 "agent_boxes", "agent_names", "agent_num_lidar_pts", "agent_num_radar_pts", "agent_instance",
+                 "agent_visibility", "agent_global_xy",
                  "agent_fut", "agent_fut_mask", "agent_fut_yaw", "agent_offsets", "lidar2ego_translation",
                  "lidar2ego_rotation", "bevplanner_map_fallback") + tuple(
     f"{k}_{s}" for k in MAP_KINDS + (BEV_KIND,) for s in ("points", "point_offsets", "line_offsets"))

@@ -31,19 +31,14 @@ from ddeval.geometry import (
     apply_transform, invert_transform, matrix_yaw, normalize_quat, pyquaternion_yaw, quat_conjugate,
     pose_matrix, quat_multiply, quat_to_matrix, rotation_2d, transform_boxes,
 )
+from ddeval.metrics.protocols import CATEGORY_TO_CLASS
 
 #: Camera order of ``info['cams']`` (the camera index used everywhere downstream).
 CAMERAS: Tuple[str, ...] = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT",
                             "CAM_BACK_RIGHT")
-#: nuScenes category -> detection class name; categories not listed keep their full name.
-NAME_MAPPING: Dict[str, str] = {
-    "movable_object.barrier": "barrier", "vehicle.bicycle": "bicycle", "vehicle.bus.bendy": "bus",
-    "vehicle.bus.rigid": "bus", "vehicle.car": "car", "vehicle.construction": "construction_vehicle",
-    "vehicle.motorcycle": "motorcycle", "human.pedestrian.adult": "pedestrian",
-    "human.pedestrian.child": "pedestrian", "human.pedestrian.construction_worker": "pedestrian",
-    "human.pedestrian.police_officer": "pedestrian", "movable_object.trafficcone": "traffic_cone",
-    "vehicle.trailer": "trailer", "vehicle.truck": "truck",
-}
+#: nuScenes category -> detection class name; categories not listed keep their full name (the devkit / mmdet3d
+#: NameMapping, shared with the planning protocols' class rules).
+NAME_MAPPING: Dict[str, str] = CATEGORY_TO_CLASS
 MAX_SWEEPS = 10
 AGENT_STEPS = 12
 #: PredictHelper's time budget for 12 future annotations: 6 s plus its 0.15 s buffer (strict <).
@@ -62,8 +57,8 @@ class SceneResult:
 
     Attributes:
         infos: (index of the sample in ``nusc.sample``, info record) per keyframe, in time order.
-        gt: per keyframe a GT-cache record (see :func:`gt_record`, plus ``fut_boxes`` / ``fut_box_names`` and
-            ``fut_box_heading``, ``bevplanner_boundaries`` / ``bevplanner_map_fallback``).
+        gt: per keyframe a GT-cache record (see :func:`gt_record`, plus the ``fut_box*`` lists of
+            :func:`future_box_fields`, ``bevplanner_boundaries`` / ``bevplanner_map_fallback``).
         warnings: human-readable notes (e.g. "no CAN bus data: ego_status is zeros").
     """
 
@@ -80,7 +75,8 @@ class AnnotationTable:
         tokens: list of R tokens; ``row`` maps token -> row.
         translation (R, 3) global centre, m; size (R, 3) nuScenes [w, l, h], m; rotation (R, 4) [w, x, y, z] global.
         timestamp (R,) int64 µs of the annotation's sample; prev / next (R,) int64 rows (-1: none).
-        category (R,) raw category names; num_lidar_pts, num_radar_pts (R,) int64; instance_token list.
+        category (R,) raw category names; num_lidar_pts, num_radar_pts (R,) int64; visibility (R,) int64 nuScenes
+        visibility bin 1..4 (1 = 0-40 % visible); instance_token list.
     """
 
     def __init__(self, nusc, tokens: Sequence[str]):
@@ -110,6 +106,7 @@ class AnnotationTable:
         self.category = [r["category_name"] for r in records]
         self.num_lidar_pts = np.array([r["num_lidar_pts"] for r in records], dtype=np.int64)
         self.num_radar_pts = np.array([r["num_radar_pts"] for r in records], dtype=np.int64)
+        self.visibility = np.array([_visibility_bin(r) for r in records], dtype=np.int64)
         self.instance_token = [r["instance_token"] for r in records]
 
     def velocities(self) -> np.ndarray:
@@ -320,13 +317,15 @@ def build_scene(nusc, scene_token: str, map_for: Callable[[str], Any], canbus,
             map_for, location, frame.ego_pose["translation"], frame.ego_pose["rotation"])
         result.gt.append(record)
     boxes = [i["gt_boxes"] for _, i in result.infos]
-    lidar_pts = [i["num_lidar_pts"] for _, i in result.infos]
-    names = [i["gt_names"] for _, i in result.infos]
+    per_frame = {"fut_box_names": [i["gt_names"] for _, i in result.infos],
+                 "fut_box_num_lidar_pts": [np.asarray(i["num_lidar_pts"], dtype=np.int64) for _, i in result.infos],
+                 "fut_box_num_radar_pts": [np.asarray(i["num_radar_pts"], dtype=np.int64) for _, i in result.infos],
+                 "fut_box_instance": [np.asarray(i["instance_inds"], dtype=np.int64).reshape(-1)
+                                      for _, i in result.infos]}
     quats = [normalize_quat(table.rotation[[table.row[t] for t in s["anns"]]].reshape(-1, 4)) for s in samples]
     for k, rec in enumerate(result.gt):
-        rec["fut_boxes"], rec["fut_box_names"] = future_boxes(
-            l2g, k, int(rec["ego_fut_mask"].sum()), boxes, lidar_pts, names)
-        rec["fut_box_heading"] = future_box_heading(quats, lidar_pts, k, len(rec["fut_boxes"]), frames[k])
+        rec.update(future_box_fields(l2g, k, int(rec["ego_fut_mask"].sum()), boxes, per_frame))
+        rec["fut_box_heading"] = future_box_heading(quats, k, len(rec["fut_boxes"]), frames[k])
     return result
 
 
@@ -335,7 +334,8 @@ def sample_info(nusc, sample: dict, frame: LidarFrame, location: str, location_m
                 k: int, ego_status: np.ndarray, check_files: bool = True
                 ) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
     """The info record of keyframe k of a scene (SparseDrive's key order) and the agents' extra GT-cache fields
-    (``agent_fut`` (N, 12, 2), ``agent_fut_yaw`` (N, 12), ``agent_global_xy`` (N, 2), see :func:`_agents`).
+    (``agent_fut`` (N, 12, 2), ``agent_fut_yaw`` (N, 12), ``agent_global_xy`` (N, 2), ``agent_visibility`` (N,),
+    see :func:`_agents`).
     ``lidar2global`` (K, 4, 4) holds the scene's keyframe poses."""
     info = _base_info(nusc, sample, frame, location, check_files)
     info["map_annos"] = location_map.annos(*lidar_map_pose(
@@ -367,7 +367,9 @@ def gt_record(info: Dict[str, Any], agent_gt: Dict[str, np.ndarray], scene_name:
         "timestamp": int(info["timestamp"]), "ego_fut": pos[1:, :2].copy(), "ego_fut_mask": mask[1:] > 0,
         "command": int(np.argmax(info["gt_ego_fut_cmd"])), "agent_boxes": info["gt_boxes"],
         "agent_names": info["gt_names"], "agent_num_lidar_pts": info["num_lidar_pts"],
-        "agent_num_radar_pts": info["num_radar_pts"], "agent_fut": agent_gt["agent_fut"],
+        "agent_num_radar_pts": info["num_radar_pts"],
+        "agent_instance": np.asarray(info["instance_inds"], dtype=np.int64).reshape(-1),
+        "agent_visibility": agent_gt["agent_visibility"], "agent_fut": agent_gt["agent_fut"],
         "agent_fut_mask": info["gt_agent_fut_masks"] > 0, "agent_fut_yaw": agent_gt["agent_fut_yaw"],
         "agent_global_xy": agent_gt["agent_global_xy"],
         "ego_global_xy": np.asarray(info["ego2global_translation"][:2], dtype=np.float64),
@@ -377,24 +379,33 @@ def gt_record(info: Dict[str, Any], agent_gt: Dict[str, np.ndarray], scene_name:
     }
 
 
-def future_boxes(lidar2global: np.ndarray, k: int, n: int, boxes: Sequence[np.ndarray],
-                 num_lidar_pts: Sequence[np.ndarray], names: Sequence[np.ndarray]
-                 ) -> Tuple[List[np.ndarray], List[np.ndarray]]:
-    """SparseDrive's ``fut_boxes`` for keyframe k: for t = 1..n the boxes (any class, >= 1 lidar point, no range
-    filter) of keyframe k + t moved into keyframe k's lidar frame: list of n float64 (M_t, 7), and their names."""
+def future_box_fields(lidar2global: np.ndarray, k: int, n: int, boxes: Sequence[np.ndarray],
+                      per_frame: Dict[str, Sequence[np.ndarray]]) -> Dict[str, List[np.ndarray]]:
+    """The GT cache's future boxes of keyframe k: for t = 1..n **every** annotation of keyframe k + t (any class,
+    any number of points, no range filter) moved into keyframe k's lidar frame, with its per-box fields.
+
+    Each protocol picks its own obstacles from them when scoring (:func:`ddeval.metrics.protocols.select_obstacles`:
+    SparseDrive's >= 1 lidar point, BEV-Planner's lidar + radar > 0, ...).
+
+    Args:
+        lidar2global: (K, 4, 4) the scene's keyframe LIDAR_TOP poses.
+        k, n: the keyframe and its number of future steps (the ego mask sum); steps past the scene end are dropped.
+        boxes: per keyframe (M, 7) ``gt_boxes`` (own lidar frame).
+        per_frame: name -> per keyframe (M,) arrays aligned with ``boxes`` (names, point counts, instance ids).
+
+    Returns:
+        ``{"fut_boxes": n float64 (M_t, 7) arrays, <name>: n (M_t,) arrays for each key of per_frame}``.
+    """
     g2l_k = invert_transform(lidar2global[k])
-    out_boxes, out_names = [], []
-    for t in range(1, n + 1):
-        if k + t >= len(boxes):
-            break
-        keep = num_lidar_pts[k + t] > 0
-        out_boxes.append(transform_boxes(boxes[k + t][keep], g2l_k @ lidar2global[k + t]))
-        out_names.append(names[k + t][keep])
-    return out_boxes, out_names
+    steps = [t for t in range(1, n + 1) if k + t < len(boxes)]
+    out: Dict[str, List[np.ndarray]] = {
+        "fut_boxes": [transform_boxes(boxes[k + t], g2l_k @ lidar2global[k + t]) for t in steps]}
+    for key, frames in per_frame.items():
+        out[key] = [np.asarray(frames[k + t]) for t in steps]
+    return out
 
 
-def future_box_heading(q_global: Sequence[np.ndarray], num_lidar_pts: Sequence[np.ndarray], k: int, n: int,
-                       frame: LidarFrame) -> List[np.ndarray]:
+def future_box_heading(q_global: Sequence[np.ndarray], k: int, n: int, frame: LidarFrame) -> List[np.ndarray]:
     """Exact BEV heading of the ``fut_boxes`` of keyframe k in its lidar frame: the future annotation's global
     orientation rotated into keyframe k's lidar frame with full quaternions, then the angle of its +x (length) axis
     projected onto the lidar x-y plane, atan2(R[1, 0], R[0, 0]). (SparseDrive's ``fut_boxes`` yaw turns the
@@ -403,14 +414,13 @@ def future_box_heading(q_global: Sequence[np.ndarray], num_lidar_pts: Sequence[n
 
     Args:
         q_global: per keyframe of the scene, (M, 4) global orientations [w, x, y, z] in ``sample['anns']`` order.
-        num_lidar_pts: per keyframe (M,) lidar point counts (the >= 1 filter of :func:`future_boxes`).
         k, n: the keyframe and its number of future steps with boxes.
         frame: keyframe k's poses.
 
     Returns:
-        n float64 (M_t,) arrays, radians, aligned with :func:`future_boxes`' boxes.
+        n float64 (M_t,) arrays, radians, aligned with :func:`future_box_fields`' boxes (all annotations).
     """
-    return [lidar_heading(q_global[k + t][num_lidar_pts[k + t] > 0], frame) for t in range(1, n + 1)]
+    return [lidar_heading(q_global[k + t], frame) for t in range(1, n + 1)]
 
 
 def lidar_heading(q_global: np.ndarray, frame: LidarFrame) -> np.ndarray:
@@ -451,7 +461,8 @@ def _agents(nusc, table: AnnotationTable, rows: np.ndarray, frame: LidarFrame, v
     future positions in the lidar frame (steps past the last valid one repeat it, as cumsum of the stored offsets
     does), ``agent_fut_yaw`` (N, 12) float64 yaw (rad, pyquaternion convention as ``gt_boxes``) of the future
     annotations rotated into this keyframe's lidar frame (past the last valid step: the last valid yaw, the current
-    one without any) and ``agent_global_xy`` (N, 2) the annotations' global centres, m}.
+    one without any), ``agent_global_xy`` (N, 2) the annotations' global centres, m, and ``agent_visibility`` (N,)
+    int64 visibility bins 1..4}.
     """
     n = len(rows)
     cs, pose = frame.calibrated_sensor, frame.ego_pose
@@ -488,7 +499,8 @@ def _agents(nusc, table: AnnotationTable, rows: np.ndarray, frame: LidarFrame, v
         "gt_agent_fut_masks": valid.astype(np.float32).reshape(n, AGENT_STEPS),
     }
     gt = {"agent_fut": fut_abs.reshape(n, AGENT_STEPS, 2), "agent_fut_yaw": fut_yaw,
-          "agent_global_xy": table.translation[rows, :2].reshape(n, 2).copy()}
+          "agent_global_xy": table.translation[rows, :2].reshape(n, 2).copy(),
+          "agent_visibility": table.visibility[rows].reshape(n).copy()}
     return {"info": info, "gt": gt}
 
 
@@ -514,3 +526,16 @@ def _future_yaw(q_fut_global: np.ndarray, valid: np.ndarray, yaw_now: np.ndarray
     last = np.maximum.accumulate(np.where(valid, np.arange(t)[None, :], -1), axis=1)  # last valid step <= t
     with_now = np.concatenate([np.asarray(yaw_now, dtype=np.float64).reshape(n, 1), yaw], axis=1)
     return np.take_along_axis(with_now, last + 1, axis=1)
+
+
+def _visibility_bin(annotation: dict) -> int:
+    """The annotation's nuScenes visibility bin 1..4 (``visibility_token`` '1' = 0-40 % ... '4' = 80-100 %)."""
+    token = annotation.get("visibility_token")
+    try:
+        value = int(token)
+    except (TypeError, ValueError):
+        value = 0
+    if not 1 <= value <= 4:
+        raise InputError(f"sample_annotation {annotation.get('token')}", "visibility_token '1' to '4'",
+                         repr(token), "check the sample_annotation table (ST-P3's obstacles need it)")
+    return value

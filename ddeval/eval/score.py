@@ -24,7 +24,7 @@ from ddeval.eval.predictions import Predictions, load_predictions
 from ddeval.metrics.map_ap import evaluate_map, map_predictions_from
 from ddeval.metrics.motion import evaluate_motion, motion_gt_from_cache, motion_predictions_from
 from ddeval.metrics.planning import PROTOCOLS, PlanningResult, evaluate_planning
-from ddeval.metrics.protocols import PlanningProtocol, get_protocol, select_obstacles
+from ddeval.metrics.protocols import PlanningProtocol, get_protocol, seen_instances, select_obstacles
 
 METRICS_SCHEMA = "ddeval.metrics"
 METRICS_VERSION = 1
@@ -32,23 +32,43 @@ HALF_SECONDS = tuple(f"{0.5 * k:.1f}s" for k in range(1, EGO_STEPS + 1))
 
 
 # ------------------------------------------------------------------------------------------- obstacles per protocol
+def _step_rows(cache: GTCache, i: int) -> List[slice]:
+    """Rows of the cache's ``fut_box*`` arrays of each of the 6 future steps of sample i (empty past the scene
+    end)."""
+    off = cache.arrays["fut_box_offsets"]
+    return [slice(int(off[i * EGO_STEPS + t]), int(off[i * EGO_STEPS + t + 1])) for t in range(EGO_STEPS)]
+
+
 def _step_boxes(cache: GTCache, i: int, exact_heading: bool = False) -> List[tuple]:
-    """(boxes (M, 7), names (M,)) of each of the 6 future steps of sample i (empty past the scene end).
+    """(boxes (M, 7), names (M,)) of each of the 6 future steps of sample i: every annotation (GT cache v4),
+    before any protocol's selection; empty past the scene end.
 
     ``exact_heading``: the yaw column is the cache's exact lidar-frame heading (``fut_box_heading``) instead of
     SparseDrive's yaw.
     """
     a = cache.arrays
-    off = a["fut_box_offsets"]
     out = []
-    for t in range(EGO_STEPS):
-        lo, hi = int(off[i * EGO_STEPS + t]), int(off[i * EGO_STEPS + t + 1])
-        boxes = a["fut_boxes"][lo:hi]
+    for rows in _step_rows(cache, i):
+        boxes = a["fut_boxes"][rows]
         if exact_heading:
             boxes = boxes.copy()
-            boxes[:, 6] = a["fut_box_heading"][lo:hi]
-        out.append((boxes, a["fut_box_names"][lo:hi]))
+            boxes[:, 6] = a["fut_box_heading"][rows]
+        out.append((boxes, a["fut_box_names"][rows]))
     return out
+
+
+def seen_in_past(cache: GTCache, i: int, protocol: "str | PlanningProtocol") -> np.ndarray:
+    """Instance ids that ``protocol``'s history rule admits for sample i (``stp3``): those of the vehicle / human
+    annotations with visibility bin > 1 in sample i's keyframe and its ``min_past_frames`` earlier keyframes of the
+    same scene (fewer at the start of a scene; such samples are dropped by ``min_past_frames`` anyway)."""
+    card = get_protocol(protocol)
+    a = cache.arrays
+    scene = a["scene_token"][i]
+    first = i
+    while first > max(0, i - card.min_past_frames) and a["scene_token"][first - 1] == scene:
+        first -= 1
+    lo, hi = int(a["agent_offsets"][first]), int(a["agent_offsets"][i + 1])
+    return seen_instances(card, a["agent_names"][lo:hi], a["agent_instance"][lo:hi], a["agent_visibility"][lo:hi])
 
 
 def _agents_moved(cache: GTCache, i: int, keep: np.ndarray) -> List[np.ndarray]:
@@ -73,21 +93,32 @@ def _agents_moved(cache: GTCache, i: int, keep: np.ndarray) -> List[np.ndarray]:
 def obstacles(cache: GTCache, protocol: str) -> List[List[np.ndarray]]:
     """N lists of 6 (M, 7) obstacle arrays for `protocol`, from the cache (lidar frame of each sample).
 
+    The cache holds every future annotation with its lidar / radar point counts and instance; the card's rules
+    (:func:`ddeval.metrics.protocols.select_obstacles`: classes, ``obstacle_points``, ``obstacle_history``) pick
+    the obstacles. ``vad`` uses the current agents moved along their GT futures instead.
+
     BEV-Planner's boxes take the exact lidar-frame heading (``fut_box_heading``): it moves them global -> ego
     with full quaternions, which the per-sample lidar -> ego map of that heading reproduces exactly.
     """
     card = get_protocol(protocol)
     exact_heading = card.lidar_to_grid_frame.startswith("ego_axes")
+    a = cache.arrays
     out = []
     for i in range(len(cache)):
         if card.obstacles == "vad_current_agents":
-            a = cache.arrays
             lo, hi = int(a["agent_offsets"][i]), int(a["agent_offsets"][i + 1])
-            keep = select_obstacles(card, a["agent_boxes"][lo:hi], a["agent_names"][lo:hi])
+            keep = select_obstacles(card, a["agent_boxes"][lo:hi], a["agent_names"][lo:hi],
+                                    a["agent_num_lidar_pts"][lo:hi], a["agent_num_radar_pts"][lo:hi])
             out.append(_agents_moved(cache, i, keep))
-        else:
-            out.append([b[select_obstacles(card, b, n)] if len(b) else b.reshape(0, 7)
-                        for b, n in _step_boxes(cache, i, exact_heading)])
+            continue
+        rows = _step_rows(cache, i)
+        every = slice(rows[0].start, rows[-1].stop)  # the sample's 6 steps are consecutive rows
+        seen = seen_in_past(cache, i, card) if card.obstacle_history == "seen" else None
+        keep = select_obstacles(card, a["fut_boxes"][every], a["fut_box_names"][every],
+                                a["fut_box_num_lidar_pts"][every], a["fut_box_num_radar_pts"][every],
+                                a["fut_box_instance"][every], seen)
+        out.append([boxes[keep[r.start - every.start:r.stop - every.start]].reshape(-1, 7)
+                    for (boxes, _), r in zip(_step_boxes(cache, i, exact_heading), rows)])
     return out
 
 

@@ -16,6 +16,8 @@ from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ddeval.errors import InputError
+
 #: nuScenes detection classes (SparseDrive / VAD order).
 DETECTION_CLASSES: Tuple[str, ...] = (
     "car", "truck", "construction_vehicle", "bus", "trailer",
@@ -25,6 +27,20 @@ VEHICLE_CLASSES: Tuple[str, ...] = (
     "car", "truck", "construction_vehicle", "bus", "trailer", "motorcycle", "bicycle",
 )
 HUMAN_CLASSES: Tuple[str, ...] = ("pedestrian",)
+#: nuScenes category -> detection class, the NameMapping of the devkit / mmdet3d that every reference converter
+#: applies (SparseDrive, VAD, UniAD; BEV-Planner's own table maps the same 14 categories and 'ignore's the rest).
+#: Categories not listed (emergency vehicles, wheelchairs, strollers, personal mobility, animals, debris, ...) keep
+#: their raw name and are in no detection class.
+CATEGORY_TO_CLASS: Dict[str, str] = {
+    "movable_object.barrier": "barrier", "vehicle.bicycle": "bicycle", "vehicle.bus.bendy": "bus",
+    "vehicle.bus.rigid": "bus", "vehicle.car": "car", "vehicle.construction": "construction_vehicle",
+    "vehicle.motorcycle": "motorcycle", "human.pedestrian.adult": "pedestrian",
+    "human.pedestrian.child": "pedestrian", "human.pedestrian.construction_worker": "pedestrian",
+    "human.pedestrian.police_officer": "pedestrian", "movable_object.trafficcone": "traffic_cone",
+    "vehicle.trailer": "trailer", "vehicle.truck": "truck",
+}
+#: ``obstacle_points`` rules: which per-box point counts an obstacle needs.
+POINT_RULES: Tuple[str, ...] = ("none", "lidar", "lidar+radar")
 
 CONVENTIONS: Tuple[str, ...] = ("avg_up_to_t", "at_t", "any_up_to_t")
 
@@ -57,7 +73,14 @@ class PlanningProtocol:
         point_lookup: formula of the centre-point check (``obj_col``): "stp3", "vad_bug" or "bevplanner".
         footprint_rows: "stp3" (row = trunc(fwd/res + r)) or "vad" (row = trunc(H - (fwd/res + r))).
         obj_col_meaning: what ``obj_col`` counts under this card.
-        obstacles: the obstacle selection rule, see :func:`select_obstacles`.
+        obstacles: the obstacle class / source rule, see :func:`select_obstacles`: "all" (any annotation),
+            "vehicle+human" (ST-P3: nuScenes category containing "vehicle" or "human"), "vehicle" (the 7 vehicle
+            detection classes) or "vad_current_agents" (the current agents, moved along their GT futures).
+        obstacle_points: point-count filter of an obstacle, one of :data:`POINT_RULES`: "lidar" (num_lidar_pts
+            > 0), "lidar+radar" (num_lidar_pts + num_radar_pts > 0) or "none".
+        obstacle_history: "none", or "seen" (ST-P3): a future box counts only when its instance is among the
+            vehicle / human annotations with visibility bin > 1 in the sample's own keyframe and its
+            ``min_past_frames`` earlier ones (:func:`seen_instances`).
         masked_step_occupancy: "ignore_frame" makes a step with GT mask 0 fully occupied (UniAD's 255 frames).
         lidar_to_grid_frame: extra frame map applied to trajectories and boxes before the grid step.
         obstacle_forward_shift: metres added along the protocol frame's forward axis to obstacle boxes and road
@@ -90,6 +113,8 @@ class PlanningProtocol:
     footprint_rows: str = "stp3"
     obj_col_meaning: str = "predicted centre point on an occupied cell, GT-colliding steps excluded"
     obstacles: str = "vehicle+human"
+    obstacle_points: str = "none"
+    obstacle_history: str = "none"
     masked_step_occupancy: str = "none"
     lidar_to_grid_frame: str = "identity"
     obstacle_forward_shift: float = 0.0
@@ -121,40 +146,49 @@ PROTOCOLS: Dict[str, PlanningProtocol] = {
         grid_bound=float("nan"), grid_res=float("nan"), grid_axes="n/a", label_rounding="n/a",
         point_lookup="n/a", footprint_rows="n/a",
         obj_col_meaning="GT trajectory's own box collision rate (not a prediction metric)",
-        obstacles="all", notes="DiffusionDrive's released nuScenes evaluation; Col. = obj_box_col",
+        obstacles="all", obstacle_points="lidar",
+        notes="DiffusionDrive's released nuScenes evaluation; Col. = obj_box_col",
     ),
     "stp3": PlanningProtocol(
-        name="stp3", version="1.0",
+        name="stp3", version="1.1",
         reference="OpenDriveLab/ST-P3@6b11e13: stp3/metrics.py (PlanningMetric), evaluate.py; "
                   "= E2E-AD/AD-MLP@4b93ba0 deps/stp3/stp3/planning_metrics.py, evaluate_for_mlp.py",
-        grid_axes="row=+y,col=-x", obstacles="vehicle+human", min_past_frames=2,
+        grid_axes="row=+y,col=-x", obstacles="vehicle+human", obstacle_history="seen", min_past_frames=2,
         notes="AD-MLP gives identical numbers; the 3-past/present-frames rule (4819 of 6019 val samples) is "
               "min_past_frames=2: ddeval score applies it from the GT cache; evaluate_planning callers pass "
-              "only those samples",
+              "only those samples. 1.1 (GT cache v4): obstacles are every future box (no lidar-point filter; 1.0 "
+              "kept >= 1 lidar point) whose nuScenes category contains 'vehicle' or 'human' (1.0 missed emergency "
+              "vehicles) and whose instance was annotated with visibility > 0-40 % in the sample's keyframe or "
+              "its 2 earlier ones (1.0 had no instance rule)",
     ),
     "vad": PlanningProtocol(
-        name="vad", version="1.0",
+        name="vad", version="1.1",
         reference="hustvl/VAD@1044de3: projects/mmdet3d_plugin/VAD/planner/metric_stp3.py, VAD/VAD.py "
                   "(compute_planner_metric_stp3), datasets/nuscenes_vad_dataset.py (evaluate)",
         grid_axes="row=-y,col=+x", footprint_rows="vad", point_lookup="vad_bug",
         obj_col_meaning="centre point check with VAD's -bx/2 bug (reads a cell ~25 m away): meaningless",
-        obstacles="vad_current_agents",
+        obstacles="vad_current_agents", obstacle_points="lidar",
+        notes="1.1: the current agents need >= 1 lidar point (the test set's use_valid_flag=False mask; 1.0 kept "
+              "agents without points) and a detection class name (wheelchairs, strollers and personal-mobility "
+              "riders were counted as pedestrians in 1.0)",
     ),
     "uniad": PlanningProtocol(
-        name="uniad", version="1.0",
+        name="uniad", version="1.1",
         reference="OpenDriveLab/UniAD@main: uniad/dense_heads/planning_head_plugin/planning_metrics.py, "
                   "datasets/nuscenes_e2e_dataset.py (evaluate, planning_evaluation_strategy='uniad')",
         l2_convention="at_t", col_convention="at_t", sample_rule="all", grid_axes="row=+y,col=+x",
-        obstacles="vehicle", masked_step_occupancy="ignore_frame",
+        obstacles="vehicle", obstacle_points="none", masked_step_occupancy="ignore_frame",
+        notes="1.1 (GT cache v4): every future vehicle box counts, with or without points "
+              "(occ_filter_by_valid_flag=False); 1.0 kept boxes with >= 1 lidar point",
     ),
     "bevplanner": PlanningProtocol(
-        name="bevplanner", version="1.2",
+        name="bevplanner", version="1.3",
         reference="NVlabs/BEV-Planner@01c28d6: mmdet3d/models/fbbev/planner_head/metric_stp3.py, "
                   "planner_head/naive_planner.py, datasets/pipelines/loading.py (LoadFutBoxInfo, LoadVectorMap), "
                   "datasets/vector_map.py",
         col_convention="any_up_to_t", forward_offset=0.5 + 0.985793, yaw_rule="bevplanner_segment",
         grid_res=0.1, grid_axes="row=-x,col=+y", label_rounding="trunc", point_lookup="bevplanner",
-        obstacles="vehicle",
+        obstacles="vehicle", obstacle_points="lidar+radar",
         lidar_to_grid_frame="ego_axes: per sample with lidar2ego (R, t): waypoints (pred and GT) "
                             "p_e = (R[:2,:2]^T)^-1 p (lidar displacements, no translation); boxes centre R c + t, "
                             "heading mapped like waypoints; lidar-frame boundaries Rot(heading) p + t_xy; "
@@ -168,7 +202,9 @@ PROTOCOLS: Dict[str, PlanningProtocol] = {
               "1.2: each sample's own LIDAR_TOP calibration (lidar2ego, from the GT cache in ddeval score) "
               "instead of the nominal one, and L2 in the ego axes; ddeval score draws BEV-Planner's own road "
               "boundaries (GT cache v3 bevplanner_boundary_*: ego frame, 102.4 x 50 m ROI, 20 points per "
-              "line) instead of SparseDrive's map_annos boundaries (lidar frame, 30 x 60 m, raw vertices)",
+              "line) instead of SparseDrive's map_annos boundaries (lidar frame, 30 x 60 m, raw vertices); "
+              "1.3 (GT cache v4): future vehicle boxes with lidar + radar points > 0 (create_data_bev_planner.py "
+              "get_gt) instead of >= 1 lidar point, so radar-only vehicles count",
     ),
 }
 
@@ -182,55 +218,116 @@ def get_protocol(protocol: "str | PlanningProtocol") -> PlanningProtocol:
     return PROTOCOLS[protocol]
 
 
-def _short_class(name: str) -> str:
-    """Map a nuScenes category ('vehicle.car', 'human.pedestrian.adult') or detection name to a detection name."""
-    n = name.lower()
-    if n in DETECTION_CLASSES:
-        return n
-    if n.startswith("human."):
-        return "pedestrian"
-    table = {"vehicle.car": "car", "vehicle.truck": "truck", "vehicle.bus": "bus", "vehicle.trailer": "trailer",
-             "vehicle.construction": "construction_vehicle", "vehicle.motorcycle": "motorcycle",
-             "vehicle.bicycle": "bicycle", "movable_object.barrier": "barrier",
-             "movable_object.trafficcone": "traffic_cone"}
-    for prefix, short in table.items():
-        if n.startswith(prefix):
-            return short
-    return n
+def detection_class(name: str) -> str:
+    """A nuScenes category ("vehicle.car") or detection name ("car") -> its detection class via
+    :data:`CATEGORY_TO_CLASS`; categories outside the 14 mapped ones keep their raw name."""
+    return CATEGORY_TO_CLASS.get(name, name)
+
+
+def _is_stp3_obstacle(name: str) -> bool:
+    """ST-P3's category test (``'vehicle' in category_name`` -> segmentation, ``'human' in`` -> pedestrian) on a
+    raw category or on a mapped detection name (the GT cache stores mapped names for the 14 mapped categories)."""
+    return detection_class(name) in VEHICLE_CLASSES + HUMAN_CLASSES or "vehicle" in name or "human" in name
+
+
+def _counts(values: Optional[np.ndarray], m: int, what: str) -> Optional[np.ndarray]:
+    """Optional per-box integer array as an (m,) array, or InputError naming ``what``."""
+    if values is None:
+        return None
+    arr = np.asarray(values).reshape(-1)
+    if len(arr) != m:
+        raise InputError(f"select_obstacles {what}", f"{m} values (one per box)", f"{len(arr)}")
+    return arr
 
 
 def select_obstacles(protocol: "str | PlanningProtocol", boxes: np.ndarray, names: Sequence[str],
-                     num_lidar_pts: Optional[np.ndarray] = None) -> np.ndarray:
+                     num_lidar_pts: Optional[np.ndarray] = None, num_radar_pts: Optional[np.ndarray] = None,
+                     instances: Optional[np.ndarray] = None,
+                     seen: Optional[np.ndarray] = None) -> np.ndarray:
     """Apply a protocol's obstacle selection rule to one frame's boxes.
 
     Args:
         protocol: protocol name or card.
-        boxes: (M, 7) [x, y, z, l, w, h, yaw], lidar frame. For ``vad`` these are the *current* agents
-            (the rule is applied before they are moved along their GT futures).
+        boxes: (M, 7) [x, y, z, l, w, h, yaw], lidar frame, metres / radians. For ``vad`` these are the *current*
+            agents (the rule is applied before they are moved along their GT futures).
         names: M class names, nuScenes categories ("vehicle.car") or detection names ("car").
-        num_lidar_pts: optional (M,) counts; ``sparsedrive`` keeps boxes with at least one lidar point.
+        num_lidar_pts, num_radar_pts: optional (M,) point counts for the card's ``obstacle_points`` rule
+            (``sparsedrive``, ``vad``: lidar > 0; ``bevplanner``: lidar + radar > 0; ``stp3``, ``uniad``: none).
+            Leave both out when the boxes already passed the rule; ``bevplanner`` needs both or neither.
+        instances: optional (M,) instance ids of the boxes, with ``seen`` (any shape) the ids that the card's
+            ``obstacle_history`` rule admits (``stp3``: :func:`seen_instances` of the sample's keyframe and its 2
+            earlier ones). ``seen=None`` skips the rule (the caller applied it).
 
     Returns:
         (M,) bool mask of the boxes that are obstacles under this protocol.
     """
     card = get_protocol(protocol)
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
-    if len(names) != len(boxes):
-        raise ValueError(f"select_obstacles: expected {len(boxes)} names, received {len(names)}")
-    short = np.array([_short_class(str(n)) for n in names], dtype=object)
+    m = len(boxes)
+    if len(names) != m:
+        raise InputError("select_obstacles names", f"{m} names (one per box)", f"{len(names)}")
+    lidar = _counts(num_lidar_pts, m, "num_lidar_pts")
+    radar = _counts(num_radar_pts, m, "num_radar_pts")
+    ids = _counts(instances, m, "instances")
+    if card.obstacle_points not in POINT_RULES or card.obstacle_history not in ("none", "seen"):
+        raise ValueError(f"protocol {card.name!r} has unknown obstacle rules {card.obstacle_points!r} / "
+                         f"{card.obstacle_history!r}")
+    keep = _class_rule(card, boxes, [str(n) for n in names])
+    if card.obstacle_points == "lidar" and lidar is not None:
+        keep &= lidar > 0
+    if card.obstacle_points == "lidar+radar" and (lidar is not None or radar is not None):
+        if lidar is None or radar is None:
+            raise InputError(f"select_obstacles ({card.name})", "both num_lidar_pts and num_radar_pts (its "
+                             "obstacles have lidar + radar points > 0)", "only one of them",
+                             "pass both, or neither for boxes already filtered")
+        keep &= (lidar + radar) > 0
+    if card.obstacle_history == "seen" and seen is not None:
+        if ids is None:
+            raise InputError(f"select_obstacles ({card.name})", "instances with seen (its future obstacles are "
+                             "the instances seen in the past frames)", "seen without instances")
+        keep &= np.isin(ids, np.asarray(seen).reshape(-1))
+    return keep
+
+
+def _class_rule(card: PlanningProtocol, boxes: np.ndarray, names: Sequence[str]) -> np.ndarray:
+    """(M,) bool: the card's class (and, for ``vad``, range) rule on one frame's boxes."""
+    short = np.array([detection_class(n) for n in names], dtype=object)
     rule = card.obstacles
     if rule == "all":
-        keep = np.ones(len(boxes), dtype=bool)
-        if num_lidar_pts is not None:
-            keep &= np.asarray(num_lidar_pts) > 0
-        return keep
+        return np.ones(len(boxes), dtype=bool)
     if rule == "vehicle+human":
-        return np.isin(short, VEHICLE_CLASSES + HUMAN_CLASSES)
+        return np.array([_is_stp3_obstacle(n) for n in names], dtype=bool).reshape(-1)
     if rule == "vehicle":
         return np.isin(short, VEHICLE_CLASSES)
     if rule == "vad_current_agents":
         # CustomObjectRangeFilter (strict inequalities, mmdet3d in_range_bev) with |x| < 15 m, |y| < 30 m,
-        # the 10-class name filter, then vehicle + human categories only.
+        # CustomObjectNameFilter (a detection class), then the vehicle + human category indices only.
         in_range = (boxes[:, 0] > -15.0) & (boxes[:, 0] < 15.0) & (boxes[:, 1] > -30.0) & (boxes[:, 1] < 30.0)
         return in_range & np.isin(short, VEHICLE_CLASSES + HUMAN_CLASSES)
     raise ValueError(f"protocol {card.name!r} has an unknown obstacle rule {rule!r}")
+
+
+def seen_instances(protocol: "str | PlanningProtocol", names: Sequence[str], instances: np.ndarray,
+                   visibility: np.ndarray) -> np.ndarray:
+    """Instance ids that a ``obstacle_history="seen"`` card (``stp3``) admits as future obstacles.
+
+    ST-P3 draws a future box only if its instance entered the instance map in the past / present frames: an
+    annotation of those frames with visibility bin != 1 (``FILTER_INVISIBLE_VEHICLES``, applied to every
+    category) whose category contains "vehicle" or "human".
+
+    Args:
+        protocol: protocol name or card (its class rule decides "vehicle or human").
+        names: K names of the annotations of the sample's keyframe and its earlier ones (any order).
+        instances: (K,) int instance ids; visibility: (K,) int nuScenes visibility bins 1..4 (1 = 0-40 %).
+
+    Returns:
+        (S,) sorted unique instance ids.
+    """
+    card = get_protocol(protocol)
+    k = len(names)
+    if instances is None or visibility is None:
+        raise InputError("seen_instances", "instance ids and visibility bins of the past annotations", "None")
+    ids = _counts(instances, k, "instances")
+    vis = _counts(visibility, k, "visibility")
+    keep = _class_rule(card, np.zeros((k, 7)), [str(n) for n in names]) & (vis != 1)
+    return np.unique(ids[keep]).astype(np.int64)
