@@ -31,6 +31,15 @@ def _assign(cost: torch.Tensor) -> Tuple[np.ndarray, np.ndarray]:
     return linear_sum_assignment(c)
 
 
+def _empty_targets(cls_logits: torch.Tensor, pred: torch.Tensor):
+    """All-background targets for a layer: cls (B, P) = C, regression target and weights zeros like ``pred``,
+    and an empty list for the per-sample indices."""
+    b, p, c = cls_logits.shape
+    cls_target = torch.full((b, p), c, dtype=torch.long, device=cls_logits.device)
+    indices: List[Optional[Tuple[torch.Tensor, torch.Tensor]]] = []
+    return cls_target, pred.new_zeros(pred.shape), pred.new_zeros(pred.shape), indices
+
+
 class BoxTarget:
     """One-to-one box targets: cost = cls_weight * focal_cost + box_weight * sum_d |pred - gt| w_inst,d w_d.
 
@@ -78,11 +87,8 @@ class BoxTarget:
             cls_target (B, P) long (C = background), box_target (B, P, 10) encoded, reg_weights (B, P, 10),
             indices: per sample (pred_idx, gt_idx) long tensors, or None without GT.
         """
-        b, p, c = cls_logits.shape
-        cls_target = torch.full((b, p), c, dtype=torch.long, device=cls_logits.device)
-        box_target, reg_w = box_pred.new_zeros(box_pred.shape), box_pred.new_zeros(box_pred.shape)
-        indices: List[Optional[Tuple[torch.Tensor, torch.Tensor]]] = []
-        for i in range(b):
+        cls_target, box_target, reg_w, indices = _empty_targets(cls_logits, box_pred)
+        for i in range(cls_logits.shape[0]):
             if len(gt_labels[i]) == 0:
                 indices.append(None)
                 continue
@@ -165,11 +171,8 @@ class PolylineTarget:
         Returns:
             cls_target (B, P) long, pts_target (B, P, 2S) metres, weights (B, P, 2S), indices per sample or None.
         """
-        b, p, c = cls_logits.shape
-        cls_target = torch.full((b, p), c, dtype=torch.long, device=cls_logits.device)
-        pts_target, weights = pts_pred.new_zeros(pts_pred.shape), pts_pred.new_zeros(pts_pred.shape)
-        indices: List[Optional[Tuple[torch.Tensor, torch.Tensor]]] = []
-        for i in range(b):
+        cls_target, pts_target, weights, indices = _empty_targets(cls_logits, pts_pred)
+        for i in range(cls_logits.shape[0]):
             if len(gt_labels[i]) == 0:
                 indices.append(None)
                 continue
