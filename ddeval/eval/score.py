@@ -101,7 +101,7 @@ def obstacles(cache: GTCache, protocol: str) -> List[List[np.ndarray]]:
     with full quaternions, which the per-sample lidar -> ego map of that heading reproduces exactly.
     """
     card = get_protocol(protocol)
-    exact_heading = card.lidar_to_grid_frame.startswith("ego_axes")
+    exact_heading = card.ego_frame
     a = cache.arrays
     out = []
     for i in range(len(cache)):
@@ -158,7 +158,7 @@ def score_planning(preds: Predictions, cache: GTCache, protocols: Sequence[str])
 
 def _frame_args(cache: GTCache, card: PlanningProtocol, rows: np.ndarray) -> Dict[str, Any]:
     """BEV-Planner's extra inputs: each sample's LIDAR_TOP calibration and its own ego-frame road boundaries."""
-    if not card.lidar_to_grid_frame.startswith("ego_axes"):
+    if not card.ego_frame:
         return {}
     return {"lidar2ego": cache.lidar2ego(rows), "boundaries_frame": "ego",
             "boundaries": [cache.bevplanner_boundaries(int(i)) for i in rows]}

@@ -227,7 +227,7 @@ def _lidar_to_grid_xy(xy: torch.Tensor, card: PlanningProtocol, lidar2ego: Optio
     keep the lidar origin. ``lidar2ego`` (N, 4, 4): each sample's calibration (:func:`waypoint_axes`); None: the
     nominal one, an exact -90 degree rotation (x_e, y_e) = (y, -x).
     """
-    if not card.lidar_to_grid_frame.startswith("ego_axes"):
+    if not card.ego_frame:
         return xy
     if lidar2ego is None:
         return torch.stack([xy[..., 1], -xy[..., 0]], dim=-1)
@@ -246,6 +246,12 @@ def _boxes_to_ego(boxes: np.ndarray, lidar2ego: np.ndarray) -> np.ndarray:
     heading = np.einsum("bij,bj->bi", waypoint_axes(lidar2ego), np.stack([np.cos(out[:, 6]), np.sin(out[:, 6])], -1))
     out[:, 6] = np.arctan2(heading[:, 1], heading[:, 0])
     return out
+
+
+def _nominal_lidar_to_ego(points: np.ndarray, card: PlanningProtocol) -> np.ndarray:
+    """(..., 2) lidar-frame positions (box corners, boundary points) -> BEV-Planner's ego frame under the nominal
+    calibration: (x_e, y_e) = (y + obstacle_forward_shift, -x)."""
+    return np.stack([points[..., 1] + card.obstacle_forward_shift, -points[..., 0]], axis=-1)
 
 
 def _points_to_ego(points: np.ndarray, lidar2ego: np.ndarray) -> np.ndarray:
@@ -345,20 +351,16 @@ def _box_vertices(boxes: np.ndarray, card: PlanningProtocol, lidar2ego: Optional
     """
     bx = -card.grid_bound + card.grid_res / 2
     res = card.grid_res
-    if card.label_rounding == "trunc" and lidar2ego is not None:  # BEV-Planner, per-sample calibration
-        corners = box_corners_bev(_boxes_to_ego(boxes, lidar2ego))  # ego frame
+    if card.label_rounding == "trunc":  # BEV-Planner: int((v - bx) / dx) with float32 constants, ego axes
+        if lidar2ego is not None:  # per-sample calibration
+            ego = box_corners_bev(_boxes_to_ego(boxes, lidar2ego))
+        else:
+            ego = _nominal_lidar_to_ego(box_corners_bev(boxes.astype(np.float64)), card)
         bx32, dx32 = float(np.float32(bx)), float(np.float32(res))
-        col = np.trunc((corners[..., 0] - bx32) / dx32)
-        row = np.trunc((corners[..., 1] - bx32) / dx32)
-        return np.stack([col, row], axis=-1).astype(np.int64)
+        return np.trunc((ego - bx32) / dx32).astype(np.int64)  # (x_e, y_e) = (col, row)
     corners = box_corners_bev(boxes.astype(np.float64))  # lidar frame
     x, y = corners[..., 0], corners[..., 1] + card.obstacle_forward_shift  # shift: lidar -> grid origin (forward)
-    if card.label_rounding == "trunc":  # BEV-Planner: int((v - bx) / dx) with float32 constants, ego axes
-        bx32, dx32 = float(np.float32(bx)), float(np.float32(res))
-        xe, ye = y, -x
-        col = np.trunc((xe - bx32) / dx32)
-        row = np.trunc((ye - bx32) / dx32)
-    elif card.grid_axes == "row=+y,col=-x":  # ST-P3: row forward, col left
+    if card.grid_axes == "row=+y,col=-x":  # ST-P3: row forward, col left
         row = np.round((y - bx + res / 2) / res)
         col = np.round((-x - bx + res / 2) / res)
     elif card.grid_axes == "row=-y,col=+x":  # VAD cv frame
@@ -385,7 +387,7 @@ def rasterise_obstacles(future_boxes: Sequence[Sequence[Any]], protocol: "str | 
     boxes, si, ti = _flatten_boxes(future_boxes, n, t)
     size = card.grid_size
     l2e = check_lidar2ego(lidar2ego, n)
-    use = l2e is not None and card.lidar_to_grid_frame.startswith("ego_axes")
+    use = l2e is not None and card.ego_frame
     verts = _box_vertices(boxes, card, l2e[si] if use else None)
     occ = np.zeros((n, t, size, size), dtype=bool)
     chunk = max(1, (4_000_000 // (size * size)) // t)  # samples per chunk: bounded scratch memory
@@ -426,8 +428,7 @@ def rasterise_boundaries(boundaries: Sequence[Sequence[Any]], protocol: "str | P
                 cells = np.clip((pts - np.float32(bx32)) / np.float32(dx32), 0, size - 1).astype(np.int64)
             else:
                 pts = np.asarray(line, dtype=np.float64).reshape(-1, 2)
-                ego = (np.stack([pts[:, 1] + card.obstacle_forward_shift, -pts[:, 0]], axis=-1) if l2e is None
-                       else _points_to_ego(pts, l2e[i]))
+                ego = _nominal_lidar_to_ego(pts, card) if l2e is None else _points_to_ego(pts, l2e[i])
                 cells = np.clip((ego - bx32) / dx32, 0, size - 1).astype(np.int64)
             p0s.append(cells[:-1])
             p1s.append(cells[1:])

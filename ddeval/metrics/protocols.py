@@ -123,6 +123,12 @@ class PlanningProtocol:
     notes: str = ""
 
     @property
+    def ego_frame(self) -> bool:
+        """True when the protocol works in the ego (rear-axle) frame (BEV-Planner), so that each sample's
+        LIDAR_TOP -> ego calibration matters; the others are lidar-frame."""
+        return self.lidar_to_grid_frame.startswith("ego_axes")
+
+    @property
     def grid_size(self) -> int:
         """Number of cells per grid side (200 for 0.5 m, 1000 for 0.1 m)."""
         return int(round(2 * self.grid_bound / self.grid_res))
