@@ -4,8 +4,8 @@ The model is built from the config (``config.model.build()``) and, when given, t
 with ``torch.load(weights_only=True)`` (any missing, unexpected or mis-shaped key is one error listing them all). A
 model with parameters needs a checkpoint; the sensor-free baselines without parameters (constant velocity, GT
 oracle) run without one. Under torchrun every rank takes a contiguous block of whole scenes, rank 0 gathers the
-results and writes the file; batches never cross a scene boundary, so the file is the same for any number of
-processes.
+results and writes the file; batches never cross a scene boundary and ``model.reset()`` clears temporal state at
+every scene start, so the file is the same for any number of processes.
 
 What runs depends on ``model.tasks`` (default ``("planning",)``): with "planning", ``model(batch)`` -> PlanOutput ->
 ``plan`` (+ candidates, scores, command); with any other task, ``model.predictions(batch)`` (the
