@@ -1,11 +1,15 @@
-"""Helpers of the engine tests: infos made once per session by `create_data` on the tiny dataset, CLI subprocesses."""
+"""Helpers of the engine tests: infos made once per session by `create_data` on the tiny dataset, CLI subprocesses,
+killing a training run mid-way."""
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import pickle
+import signal
 import subprocess
 import sys
+import time
 from typing import Dict, Iterator, List, Optional
 
 import torch
@@ -83,3 +87,30 @@ def torch_threads(n: int) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def last_logged_iter(wd: str) -> int:
+    """The largest iteration in the last complete lines of a work dir's log.jsonl (-1: none yet)."""
+    try:
+        with open(os.path.join(wd, "log.jsonl"), "rb") as f:
+            f.seek(max(0, os.path.getsize(f.name) - 4096))
+            lines = f.read().decode("utf-8", "replace").splitlines()
+        return max((json.loads(line).get("iter", -1) for line in lines[1:-1] if line.startswith("{")), default=-1)
+    except (OSError, ValueError):
+        return -1
+
+
+def kill_mid_run(cmd: List[str], wd: str, at_least: int) -> int:
+    """Start `cmd` and SIGKILL it once its log shows iteration >= at_least; returns the last logged iteration."""
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            if last_logged_iter(wd) >= at_least:
+                proc.send_signal(signal.SIGKILL)
+                break
+            time.sleep(0.005)
+    finally:
+        proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL, f"run ended before the kill: {proc.returncode}"
+    return last_logged_iter(wd)

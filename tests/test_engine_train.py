@@ -4,15 +4,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import signal
-import subprocess
-import time
 from dataclasses import dataclass
 
 import pytest
 import torch
 from ddeval_plugins.baselines.planners import EgoMLP
-from engine_utils import EGO_MLP, GT_ORACLE, ROOT, ddeval_cmd, engine_infos, env, final_weights, run, torch_threads
+from engine_utils import (EGO_MLP, GT_ORACLE, ddeval_cmd, engine_infos, final_weights, kill_mid_run, run,
+                          torch_threads)
 
 from ddeval.config import ConfigError, load_config
 from ddeval.engine import checkpoint as ck
@@ -122,37 +120,11 @@ def _train_args(infos, wd, iterations, extra=()):
                       "--set", "model.hidden=64", "--device", "cpu", *extra)
 
 
-def _last_logged_iter(wd):
-    try:
-        with open(os.path.join(wd, "log.jsonl"), "rb") as f:
-            f.seek(max(0, os.path.getsize(f.name) - 4096))
-            lines = f.read().decode("utf-8", "replace").splitlines()
-        return max((json.loads(line).get("iter", -1) for line in lines[1:-1] if line.startswith("{")), default=-1)
-    except (OSError, ValueError):
-        return -1
-
-
-def _kill_mid_run(cmd, wd, at_least):
-    """Start `cmd` and SIGKILL it once its log shows iteration >= at_least; returns the last logged iteration."""
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.time() + 120
-    try:
-        while time.time() < deadline and proc.poll() is None:
-            if _last_logged_iter(wd) >= at_least:
-                proc.send_signal(signal.SIGKILL)
-                break
-            time.sleep(0.005)
-    finally:
-        proc.wait(timeout=60)
-    assert proc.returncode == -signal.SIGKILL, f"run ended before the kill: {proc.returncode}"
-    return _last_logged_iter(wd)
-
-
 def test_resume_after_sigkill_is_bit_identical(infos, tmp_path):
     total = 400
     ref, cut = str(tmp_path / "ref"), str(tmp_path / "cut")
     run(_train_args(infos, ref, total))
-    killed_at = _kill_mid_run(_train_args(infos, cut, total), cut, at_least=60)  # checkpoints every 25
+    killed_at = kill_mid_run(_train_args(infos, cut, total), cut, at_least=60)  # checkpoints every 25
     saved_at = torch.load(ck.WorkDir(cut).latest(), weights_only=True)["iteration"]
     assert saved_at <= killed_at < total  # iterations past the last checkpoint are lost and are redone
     run(_train_args(infos, cut, total, ["--resume"]))

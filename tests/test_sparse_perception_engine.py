@@ -8,8 +8,7 @@ import os
 
 import pytest
 import torch
-from engine_utils import ROOT, ddeval_cmd, engine_infos, final_weights, run
-from test_engine_train import _kill_mid_run
+from engine_utils import ROOT, ddeval_cmd, engine_infos, final_weights, kill_mid_run, run
 
 from ddeval.engine import checkpoint as ck
 from ddeval.engine.logging import read_jsonl
@@ -48,7 +47,7 @@ def test_stage1_resume_after_sigkill_is_bit_identical(infos, tmp_path):
     total = 8
     ref, cut = str(tmp_path / "ref"), str(tmp_path / "cut")
     run(_train(infos, ref, total), timeout=300)
-    killed_at = _kill_mid_run(_train(infos, cut, total), cut, at_least=5)
+    killed_at = kill_mid_run(_train(infos, cut, total), cut, at_least=5)
     saved = torch.load(ck.WorkDir(cut).latest(), weights_only=True)
     assert saved["iteration"] <= killed_at < total
     bank = saved["model"]["det_head.instance_bank._extra_state"]
