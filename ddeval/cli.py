@@ -22,7 +22,7 @@ class _Parser(argparse.ArgumentParser):
 # Each command lives in its own module, imported only when that command is used (so `ddeval --help` stays fast).
 # name: (module, function adding the arguments, function running it, one-line help)
 COMMANDS: Dict[str, tuple] = {
-    "make-synthetic": ("ddeval.data.synthetic.generate", "add_arguments", "run",
+    "make-synthetic": ("ddeval.synthetic.generate", "add_arguments", "run",
                        "write a synthetic dataset in the exact nuScenes v1.0-mini format"),
     "create-data": ("ddeval.data.convert", "add_arguments", "run",
                     "convert nuScenes into SparseDrive info pickles + a GT cache (npz/JSON) for scoring; info "

@@ -7,7 +7,7 @@ import pytest
 @pytest.fixture(scope="session")
 def tiny_root(tmp_path_factory) -> str:
     """A `tiny` synthetic nuScenes dataroot (2 scenes x 10 keyframes, 800 x 450 images), generated once."""
-    from ddeval.data.synthetic.generate import make_synthetic
+    from ddeval.synthetic.generate import make_synthetic
 
     root = str(tmp_path_factory.mktemp("synthetic") / "tiny")
     make_synthetic(root, "tiny", seed=0, image_size=(800, 450), workers=2, progress=False)

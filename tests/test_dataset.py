@@ -39,8 +39,8 @@ def _denormalise(img: torch.Tensor) -> np.ndarray:
 @functools.lru_cache(maxsize=2)
 def _world(scene_name: str):
     """Rebuild the simulated world of one tiny scene (generation is deterministic, seed 0): city, scene, ground."""
-    from ddeval.data.synthetic.camera import prepare_ground
-    from ddeval.data.synthetic.generate import scene_world
+    from ddeval.synthetic.camera import prepare_ground
+    from ddeval.synthetic.generate import scene_world
 
     city, world = scene_world("tiny", scene_name, seed=0)
     return city, world, prepare_ground(city.layers)
@@ -50,8 +50,8 @@ def _check_centres_on_painted_pixels(ds, nusc, index, key_extra=None):
     """Project every GT centre with projection_mat into the network input; the renderer's instance map, put
     through the same image transform as the camera image, shows that very object there. Also returns, per centre,
     the colour difference between the network input there and the source image at the inverse-mapped pixel."""
-    from ddeval.data.synthetic.camera import render_camera
-    from ddeval.data.synthetic.generate import token
+    from ddeval.synthetic.camera import render_camera
+    from ddeval.synthetic.generate import token
     from ddeval.geometry import transform_matrix
 
     item = ds[dict(index=index, **(key_extra or {}))]

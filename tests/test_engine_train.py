@@ -14,7 +14,7 @@ from engine_utils import (EGO_MLP, GT_ORACLE, ddeval_cmd, engine_infos, final_we
 
 from ddeval.config import ConfigError, load_config
 from ddeval.engine import checkpoint as ck
-from ddeval.engine.logging import read_jsonl
+from ddeval.engine.train_log import read_jsonl
 from ddeval.engine.train import NonFiniteLossError, train
 from ddeval.errors import InputError
 

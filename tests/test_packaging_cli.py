@@ -83,7 +83,7 @@ def test_python_dash_m_and_console_script():
 
 
 def test_failed_generation_leaves_nothing(tmp_path, monkeypatch):
-    from ddeval.data.synthetic import generate
+    from ddeval.synthetic import generate
 
     def boom(*args, **kwargs):
         raise RuntimeError("simulated failure")

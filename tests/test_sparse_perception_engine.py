@@ -11,7 +11,7 @@ import torch
 from engine_utils import ROOT, ddeval_cmd, engine_infos, final_weights, kill_mid_run, run
 
 from ddeval.engine import checkpoint as ck
-from ddeval.engine.logging import read_jsonl
+from ddeval.engine.train_log import read_jsonl
 
 TINY = os.path.join(ROOT, "configs", "tiny_stage1.py")
 #: A smaller stage-1 model for fast engine checks (0.2 s per iteration on one core).

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from ddeval.data.synthetic.camera import (
+from ddeval.synthetic.camera import (
     GROUND_COLOURS,
     PreparedGround,
     class_colour,
@@ -11,7 +11,7 @@ from ddeval.data.synthetic.camera import (
     render_camera,
     zebra_stripes,
 )
-from ddeval.data.synthetic.primitives import Cuboids, MapLayers
+from ddeval.synthetic.primitives import Cuboids, MapLayers
 
 W, H = 480, 270
 K = np.array([[378.0, 0.0, 240.0], [0.0, 378.0, 135.0], [0.0, 0.0, 1.0]])  # nuScenes-like fov, 0.3 scale

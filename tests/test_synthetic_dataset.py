@@ -9,10 +9,10 @@ from nuscenes.utils.data_classes import LidarPointCloud
 from nuscenes.utils.geometry_utils import points_in_box, view_points
 from pyquaternion import Quaternion
 
-from ddeval.data.synthetic.city import LOCATIONS, build_city
-from ddeval.data.synthetic.generate import PRESETS, token
-from ddeval.data.synthetic.rig import CAMERAS
-from ddeval.data.synthetic.tables import TABLE_NAMES
+from ddeval.synthetic.city import LOCATIONS, build_city
+from ddeval.synthetic.generate import PRESETS, token
+from ddeval.synthetic.rig import CAMERAS
+from ddeval.synthetic.tables import TABLE_NAMES
 
 DETECTION_CLASSES = {"vehicle.car", "vehicle.truck", "vehicle.bus.rigid", "vehicle.trailer", "vehicle.motorcycle",
                      "vehicle.bicycle", "human.pedestrian.adult", "human.pedestrian.child",
@@ -118,14 +118,14 @@ def test_lidar_points_on_boxes_and_ground(tiny_nusc):
 
 def _scene_world(scene_name: str, seed: int = 0):
     """Rebuild the simulated world of one tiny scene (generation is deterministic)."""
-    from ddeval.data.synthetic.generate import scene_world
+    from ddeval.synthetic.generate import scene_world
 
     return scene_world("tiny", scene_name, seed)
 
 
 def test_projected_box_centres_land_on_their_painted_pixels(tiny_nusc):
     """The devkit's projection of a box centre hits pixels the renderer painted for that very object."""
-    from ddeval.data.synthetic.camera import prepare_ground, render_camera
+    from ddeval.synthetic.camera import prepare_ground, render_camera
     from ddeval.geometry import transform_matrix
 
     scene = tiny_nusc.scene[1]
@@ -229,7 +229,7 @@ def test_command_rule_on_ego_poses(tiny_nusc):
 def test_generation_is_deterministic(tmp_path, seed):
     import hashlib
 
-    from ddeval.data.synthetic.generate import Preset, make_synthetic
+    from ddeval.synthetic.generate import Preset, make_synthetic
 
     preset = Preset((("scene-0061", "singapore-onenorth", 3),), sweeps=1)
 
@@ -251,7 +251,7 @@ def test_generation_is_deterministic(tmp_path, seed):
 
 def test_mini_command_mix_covers_every_command():
     """Each driving command covers at least 15% of the mini preset's keyframes (simulation only, no sensors)."""
-    from ddeval.data.synthetic.generate import scene_world
+    from ddeval.synthetic.generate import scene_world
 
     commands = []
     for name, _, _ in PRESETS["mini"].scenes:

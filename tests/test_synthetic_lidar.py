@@ -5,12 +5,12 @@ from nuscenes.utils.data_classes import Box
 from nuscenes.utils.geometry_utils import points_in_box
 from pyquaternion import Quaternion
 
-from ddeval.data.synthetic.lidar import (
+from ddeval.synthetic.lidar import (
     HDL32E_ELEVATIONS_DEG,
     cast_lidar,
     count_points_in_boxes,
 )
-from ddeval.data.synthetic.primitives import Cuboids
+from ddeval.synthetic.primitives import Cuboids
 
 
 def pose(yaw=0.0, t=(0.0, 0.0, 0.0), pitch=0.0):

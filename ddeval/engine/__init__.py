@@ -2,7 +2,7 @@
 torch.distributed) and ``ddeval test`` (a model over a split -> predictions file).
 
 Modules: :mod:`~ddeval.engine.train`, :mod:`~ddeval.engine.test`, :mod:`~ddeval.engine.checkpoint`,
-:mod:`~ddeval.engine.optim`, :mod:`~ddeval.engine.distributed`, :mod:`~ddeval.engine.data`,
-:mod:`~ddeval.engine.logging`, :mod:`~ddeval.engine.cli`. Nothing is imported here, so ``import ddeval.engine``
+:mod:`~ddeval.engine.optim`, :mod:`~ddeval.engine.distributed`, :mod:`~ddeval.engine.loaders`,
+:mod:`~ddeval.engine.train_log`, :mod:`~ddeval.engine.cli`. Nothing is imported here, so ``import ddeval.engine``
 stays light; see docs/training.md.
 """

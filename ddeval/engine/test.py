@@ -37,7 +37,7 @@ from ddeval.fileio import sha256_file
 from ddeval.config import config_to_dict
 from ddeval.engine import checkpoint as ck
 from ddeval.engine import distributed as D
-from ddeval.engine.data import Source, build_source, infer_loader, scene_batches, to_device
+from ddeval.engine.loaders import Source, build_source, infer_loader, scene_batches, to_device
 from ddeval.errors import InputError, OutputExistsError
 
 log = logging.getLogger("ddeval")

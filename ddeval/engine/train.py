@@ -29,8 +29,8 @@ from ddeval import __version__
 from ddeval.config import ConfigError, config_to_dict
 from ddeval.engine import checkpoint as ck
 from ddeval.engine import distributed as D
-from ddeval.engine.data import build_source, make_train_sampler, to_device
-from ddeval.engine.logging import JsonlLog, Meter, Progress, eta_seconds
+from ddeval.engine.loaders import build_source, make_train_sampler, to_device
+from ddeval.engine.train_log import JsonlLog, Meter, Progress, eta_seconds
 from ddeval.engine.optim import Schedule, WarmupCosineLR, build_optimizer, clip_gradients, trainable_parameters
 from ddeval.errors import DdevalError, InputError
 

@@ -1,6 +1,6 @@
 """Benchmark: ddeval's k-means objective against scikit-learn's KMeans(n_init=10) on the same anchor data.
 
-    python benchmarks/kmeans_vs_sklearn.py --infos data/infos/train.pkl [--kind all] [--seed 0]
+    python tools/benchmarks/kmeans_vs_sklearn.py --infos data/infos/train.pkl [--kind all] [--seed 0]
 
 For every kind and group (command / class) it clusters the data ddeval's `kmeans` would cluster, with the same K,
 and prints both inertias (sum of squared distances, recomputed by one function) and their relative difference.

@@ -15,14 +15,14 @@ import cv2
 import numpy as np
 
 from ddeval.data.summary import driving_commands
-from ddeval.data.synthetic import canbus
-from ddeval.data.synthetic.camera import box_corners, prepare_ground, render_camera
-from ddeval.data.synthetic.city import City
-from ddeval.data.synthetic.lidar import cast_lidar, count_points_in_boxes
-from ddeval.data.synthetic.primitives import Cuboids
-from ddeval.data.synthetic.rig import CAMERAS, LIDAR, Calibration, make_rig
-from ddeval.data.synthetic.scene import ANNOTATION_RANGE, Scene
-from ddeval.data.synthetic.tables import SceneTables, visibility_token, vocab_token
+from ddeval.synthetic import canbus
+from ddeval.synthetic.camera import box_corners, prepare_ground, render_camera
+from ddeval.synthetic.city import City
+from ddeval.synthetic.lidar import cast_lidar, count_points_in_boxes
+from ddeval.synthetic.primitives import Cuboids
+from ddeval.synthetic.rig import CAMERAS, LIDAR, Calibration, make_rig
+from ddeval.synthetic.scene import ANNOTATION_RANGE, Scene
+from ddeval.synthetic.tables import SceneTables, visibility_token, vocab_token
 from ddeval.geometry import apply_transform, quat_from_yaw, transform_matrix
 
 SENSOR_RANGE = 80.0  # objects within this distance of the ego are seen by the sensors
@@ -30,7 +30,7 @@ JPEG_QUALITY = 92
 
 
 def _token(*key) -> str:
-    from ddeval.data.synthetic.generate import token
+    from ddeval.synthetic.generate import token
 
     return token(*key)
 

@@ -6,7 +6,7 @@ from typing import Dict, List
 
 import numpy as np
 
-from ddeval.data.synthetic.city import LANE_WIDTH, City, LanePath, _rect
+from ddeval.synthetic.city import LANE_WIDTH, City, LanePath, _rect
 
 MAP_VERSION = "1.3"
 MASK_RESOLUTION = 0.1  # metres per pixel of the semantic prior, as the devkit's MapMask assumes

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ddeval.data.synthetic.primitives import Cuboids
+from ddeval.synthetic.primitives import Cuboids
 
 #: HDL-32E beam elevations (degrees), lowest first; the ring index of a point is its position in this array.
 HDL32E_ELEVATIONS_DEG = np.linspace(-30.67, 10.67, 32)

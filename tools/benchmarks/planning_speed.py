@@ -4,8 +4,8 @@ Both compute the same thing (ego box at each waypoint, +0.5 m along the trajecto
 against every future box of that step) on the same seeded data of nuScenes val size. Prints both times and the
 ratio measured in this one run.
 
-    python benchmarks/planning_speed.py                    # 6019 samples x 6 steps x 40 boxes
-    python benchmarks/planning_speed.py --loop-samples 600 # time the loop on a subset and scale it linearly
+    python tools/benchmarks/planning_speed.py                    # 6019 samples x 6 steps x 40 boxes
+    python tools/benchmarks/planning_speed.py --loop-samples 600 # time the loop on a subset and scale it linearly
 """
 from __future__ import annotations
 

@@ -14,7 +14,7 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from ddeval.data.synthetic.primitives import MapLayers
+from ddeval.synthetic.primitives import MapLayers
 
 LANE_WIDTH = 3.5
 SIDEWALK_WIDTH = 3.0

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from ddeval.data.synthetic.primitives import Cuboids, MapLayers
+from ddeval.synthetic.primitives import Cuboids, MapLayers
 
 # ---------------------------------------------------------------------------------------------------------------
 # Appearance (RGB, uint8 scale)

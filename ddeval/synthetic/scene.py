@@ -11,9 +11,9 @@ from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
-from ddeval.data.synthetic.city import LANE_WIDTH, SIDEWALK_WIDTH, City
-from ddeval.data.synthetic.primitives import Cuboids
-from ddeval.data.synthetic.traffic import (
+from ddeval.synthetic.city import LANE_WIDTH, SIDEWALK_WIDTH, City
+from ddeval.synthetic.primitives import Cuboids
+from ddeval.synthetic.traffic import (
     SIZES, WARMUP, Agent, Signals, Route, Trajectories, ego_lane_plan, lane_sequence_route, make_route,
     random_lane_walk, simulate,
 )
@@ -80,7 +80,7 @@ class Scene:
     def keyframe_commands(self) -> List[str]:
         """Driving command of each keyframe from the simulated ego motion (nominal LIDAR_TOP mount, no jitter)."""
         from ddeval.data.summary import driving_commands
-        from ddeval.data.synthetic.rig import LIDAR_ROTATION, LIDAR_TRANSLATION
+        from ddeval.synthetic.rig import LIDAR_ROTATION, LIDAR_TRANSLATION
         from ddeval.geometry import transform_matrix
 
         lidar2ego = transform_matrix(LIDAR_TRANSLATION, LIDAR_ROTATION)

@@ -13,7 +13,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ddeval.data.synthetic.city import City, LanePath
+from ddeval.synthetic.city import City, LanePath
 
 SIM_DT = 0.05  # seconds per simulation step
 WARMUP = 8.0  # seconds simulated before the scene starts

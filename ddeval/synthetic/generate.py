@@ -22,11 +22,11 @@ from dataclasses import dataclass
 from typing import Dict, List, Tuple
 
 
-from ddeval.data.synthetic import rig as rig_mod
-from ddeval.data.synthetic.city import LOCATIONS, build_city
-from ddeval.data.synthetic.map_expansion import city_to_map_json, semantic_prior_mask
-from ddeval.data.synthetic.scene import SceneSpec, drive_scene
-from ddeval.data.synthetic.tables import SceneTables, attribute_table, category_table, visibility_table
+from ddeval.synthetic import rig as rig_mod
+from ddeval.synthetic.city import LOCATIONS, build_city
+from ddeval.synthetic.map_expansion import city_to_map_json, semantic_prior_mask
+from ddeval.synthetic.scene import SceneSpec, drive_scene
+from ddeval.synthetic.tables import SceneTables, attribute_table, category_table, visibility_table
 from ddeval.argtypes import integer, positive_int
 from ddeval.errors import InputError, OutputExistsError
 
@@ -171,7 +171,7 @@ def scene_world(preset: "str | Preset", scene_name: str, seed: int = 0):
 
 
 def _scene_job(job) -> "SceneTables":
-    from ddeval.data.synthetic.sensors import record_scene
+    from ddeval.synthetic.sensors import record_scene
 
     root, spec, index, image_size, sweeps, min_turn_share = job
     city = build_city(spec.location, spec.seed // 1000)
