@@ -8,7 +8,9 @@ import pytest
 
 from ddeval.anchors import cli
 from ddeval.anchors.build import build_anchors
-from ddeval.anchors.extract import CLASSES, extract, extract_motion, extract_plan, load_infos, to_agent_frame
+from ddeval.anchors.extract import extract, extract_motion, extract_plan, to_agent_frame
+from ddeval.data.info_file import load_infos
+from ddeval.vocab import DETECTION_CLASSES
 from ddeval.anchors.io import load_anchors
 from ddeval.anchors.report import coverage, min_ade
 from ddeval.errors import InputError, OutputExistsError
@@ -96,7 +98,7 @@ def test_motion_agent_frame_range_class_and_mask_filters():
     counts = g.counts()
     assert counts["car"] == 1 and sum(counts.values()) == 1
     assert g.stats == {"infos": 1, "boxes": 4, "other_names": 1, "out_of_range": 1, "incomplete_future": 1}
-    np.testing.assert_allclose(g.data[CLASSES.index("car")][0], np.arange(1, 13)[:, None] * [1.0, 0.0],
+    np.testing.assert_allclose(g.data[DETECTION_CLASSES.index("car")][0], np.arange(1, 13)[:, None] * [1.0, 0.0],
                                atol=1e-12)
 
 
@@ -135,7 +137,7 @@ def _plan_infos(n_per_cmd=12):
             boxes = rng.uniform(-40, 40, size=(3, 7))
             boxes[:, 2], boxes[:, 6] = 0.0, rng.uniform(-np.pi, np.pi, 3)
             agent = np.tile(rng.normal(size=(3, 1, 2)), (1, 12, 1))
-            names = [CLASSES[(i + j) % 10] for j in range(3)]
+            names = [DETECTION_CLASSES[(i + j) % 10] for j in range(3)]
             lines = {1: [rng.uniform(-15, 15, size=(4, 2))], 0: [], 2: [rng.uniform(-15, 15, size=(3, 2))]}
             infos.append(make_info(ts, off, cmd=cmd, boxes=boxes, names=names, agent=agent, map_annos=lines))
     return infos

@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 from pyquaternion import Quaternion
 
-from ddeval.anchors.extract import extract, load_infos
+from ddeval.anchors.extract import extract
+from ddeval.data.info_file import load_infos
 from ddeval.data.convert import create_data
 from ddeval.data.gt_cache import load_gt_cache
-from ddeval.data.infos import command_index
+from ddeval.vocab import command_index
 from ddeval.errors import InputError, OutputExistsError
 
 
@@ -174,12 +175,12 @@ def test_command_rule():
 
 
 def test_command_matches_last_future_position(infos):
-    from ddeval.data.summary import COMMAND_NAMES
+    from ddeval.vocab import COMMANDS
 
     for info in _all(infos):
         x = np.cumsum(info["gt_ego_fut_trajs"].astype(np.float64), axis=0)[-1, 0]
         want = "right" if x >= 2 else "left" if x <= -2 else "straight"
-        assert COMMAND_NAMES[int(np.argmax(info["gt_ego_fut_cmd"]))] == want
+        assert COMMANDS[int(np.argmax(info["gt_ego_fut_cmd"]))] == want
 
 
 # hand-written from spec/data.md §1.4; anything else keeps its raw category name

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from ddeval.data.collate import collate
-from ddeval.data.dataset import CAMERAS, DatasetConfig, NuScenesE2EDataset
+from ddeval.data.dataset import DatasetConfig, NuScenesE2EDataset
+from ddeval.vocab import CAMERAS, DETECTION_CLASSES
 from ddeval.data.transforms import (IMAGENET_MEAN, IMAGENET_STD, ImageAug, load_image_bgr, project_points,
                                     resize_crop_flip_rotate)
 from ddeval.data import targets as T
@@ -145,7 +146,7 @@ def test_test_item_fields_and_exact_preprocessing(val):
     ref = np.asarray(Image.fromarray(bgr).resize(size, Image.BICUBIC), dtype=np.float64)[top:, :704, ::-1]
     np.testing.assert_allclose(_denormalise(item["img"][0]), ref, atol=1e-3)
     # targets: filters and absolute futures
-    keep = ((info["num_lidar_pts"] > 0) & np.isin(info["gt_names"], T.CLASSES)
+    keep = ((info["num_lidar_pts"] > 0) & np.isin(info["gt_names"], DETECTION_CLASSES)
             & (np.hypot(info["gt_boxes"][:, 0], info["gt_boxes"][:, 1]) <= 55))
     assert len(item["gt_bboxes_3d"]) == keep.sum() and item["gt_bboxes_3d"].shape[1] == 9
     np.testing.assert_allclose(item["ego_fut_trajs"].numpy(), np.cumsum(info["gt_ego_fut_trajs"], 0), atol=1e-5)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from engine_utils import CONST_VEL, EGO_MLP, GT_ORACLE, ddeval_cmd, engine_infos, run, torch_threads
 
-from ddeval.anchors.extract import load_infos
+from ddeval.data.info_file import load_infos
 from ddeval.cli import main
 from ddeval.config import load_config
 from ddeval.fileio import sha256_file

@@ -11,7 +11,7 @@ import pytest
 import torch
 from engine_utils import ROOT, engine_infos, torch_threads
 
-from ddeval.anchors.extract import load_infos
+from ddeval.data.info_file import load_infos
 from ddeval.cli import main
 from ddeval.config import load_config
 from ddeval.data.gt_cache import load_gt_cache
@@ -75,7 +75,7 @@ def test_gt_boxes_through_the_conversion_score_as_the_gt(infos, tiny_nusc, tmp_p
 
     recs, _ = load_infos(os.path.join(infos, "val.pkl"))
     names_all = list(DETECTION_NAMES)
-    from ddeval_plugins.sparse_perception.decode import DET_CLASSES
+    from ddeval.vocab import DETECTION_CLASSES
 
     cache = load_gt_cache(infos, "val")
     decoded = []
@@ -87,7 +87,7 @@ def test_gt_boxes_through_the_conversion_score_as_the_gt(infos, tiny_nusc, tmp_p
         dec = np.concatenate([boxes, vel, np.zeros((len(boxes), 1))], axis=1)  # index 3 = along the heading
         decoded.append({"token": r["token"], "boxes_3d": torch.from_numpy(dec).float(),
                         "scores_3d": torch.ones(len(dec)),
-                        "labels_3d": torch.tensor([DET_CLASSES.index(n) for n in names[keep]], dtype=torch.long)})
+                        "labels_3d": torch.tensor([DETECTION_CLASSES.index(n) for n in names[keep]], dtype=torch.long)})
         annos = cache.map_annos(cache.index_of(r["token"]))  # GT polylines, lidar frame, resampled to 20 points
         lines = [(k, _resample(line)) for k in (0, 1, 2) for line in annos[k] if len(line) >= 2]
         decoded[-1].update(vectors=torch.tensor(np.stack([p for _, p in lines])).float(),

@@ -14,7 +14,7 @@ from ddeval.data.gt_cache import load_gt_cache
 from ddeval.eval.predictions import make_meta, write_predictions
 from ddeval.eval.score import score
 from ddeval.metrics.detection import evaluate_detection, ground_truth_submission
-from ddeval.metrics.map_ap import MAP_CLASSES
+from ddeval.vocab import MAP_CLASSES
 from ddeval.metrics.motion import CLASS_RANGE, MOTION_NAME_MAPPING
 
 

@@ -11,7 +11,7 @@ from pyquaternion import Quaternion
 
 from ddeval.synthetic.city import LOCATIONS, build_city
 from ddeval.synthetic.generate import PRESETS, token
-from ddeval.synthetic.rig import CAMERAS
+from ddeval.vocab import CAMERAS
 from ddeval.synthetic.tables import TABLE_NAMES
 
 DETECTION_CLASSES = {"vehicle.car", "vehicle.truck", "vehicle.bus.rigid", "vehicle.trailer", "vehicle.motorcycle",
@@ -212,7 +212,7 @@ def test_can_bus_messages_for_every_scene(tiny_root, tiny_nusc):
 
 
 def test_command_rule_on_ego_poses(tiny_nusc):
-    from ddeval.data.summary import driving_commands
+    from ddeval.data.infos import driving_commands
 
     straight = np.stack([np.eye(4)] * 7)
     straight[:, 1, 3] = np.arange(7) * 5.0  # lidar frame = ego here: y forward

@@ -18,7 +18,8 @@ from typing import Any, Dict, Optional, Tuple
 import numpy as np
 
 import ddeval
-from ddeval.anchors.extract import DT, Groups
+from ddeval.anchors.extract import Groups
+from ddeval.vocab import DT_S
 from ddeval.anchors.io import DEFAULT_K, FORMAT_VERSION, expected_shape
 from ddeval.anchors.kmeans import KMeansResult, kmeans
 from ddeval.errors import InputError
@@ -130,7 +131,7 @@ def _meta(
         "k": k,
         "shape": list(anchors.shape),
         "frame": _FRAME[kind],
-        "dt": DT if _HORIZON[kind] else None,
+        "dt": DT_S if _HORIZON[kind] else None,
         "horizon": _HORIZON[kind],
         "groups": list(groups.names),
         "source": source,

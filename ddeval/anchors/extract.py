@@ -12,33 +12,19 @@ All selections follow SparseDrive's ``tools/kmeans/kmeans_*.py`` (spec/data.md �
 * det: the (x, y, z) centres of *all* boxes (any name, no lidar-point filter) with x-y distance < 55 m.
 * map: the mean of the raw vertices of every polyline of every label in ``map_annos`` (lidar frame, m).
 
-Info pickles are loaded with :mod:`pickle`, which can run arbitrary code: only load files from a trusted source
-(your own ``ddeval create-data`` / SparseDrive converter output).
+Info files are read by :func:`ddeval.data.info_file.load_infos`.
 """
 from __future__ import annotations
 
-import pickle
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Dict, List, Mapping, Sequence, Tuple
 
 import numpy as np
 
+from ddeval.data.info_file import INFOS_FIX as _FIX
 from ddeval.errors import InputError
+from ddeval.vocab import AGENT_STEPS, COMMANDS, DETECTION_CLASSES, EGO_STEPS
 
-#: Detection classes in SparseDrive's config order (labels 0..9).
-CLASSES: Tuple[str, ...] = (
-    "car", "truck", "construction_vehicle", "bus", "trailer",
-    "barrier", "motorcycle", "bicycle", "pedestrian", "traffic_cone",
-)
-#: Driving commands in the order of the one-hot ``gt_ego_fut_cmd``.
-COMMANDS: Tuple[str, ...] = ("right", "left", "straight")
-#: Ego future: 6 waypoints, 0.5 s apart.
-EGO_STEPS = 6
-#: Agent future: 12 waypoints, 0.5 s apart.
-AGENT_STEPS = 12
-#: Time between waypoints (s).
-DT = 0.5
 #: Boxes / agents are kept when sqrt(x² + y²) < this many metres (strict, as SparseDrive).
 RANGE_M = 55.0
 
@@ -50,8 +36,6 @@ REQUIRED_FIELDS: Dict[str, Tuple[str, ...]] = {
     "map": ("map_annos",),
 }
 
-_FIX = ("build the infos with `ddeval create-data` or SparseDrive's tools/data_converter (train/val splits; the "
-        "test split has no gt_* fields)")
 
 
 @dataclass(frozen=True)
@@ -73,33 +57,6 @@ class Groups:
     def counts(self) -> Dict[str, int]:
         """Number of samples per group name."""
         return {n: int(len(d)) for n, d in zip(self.names, self.data)}
-
-
-def load_infos(path: str | Path) -> Tuple[List[Mapping[str, Any]], Dict[str, Any]]:
-    """Read an info pickle ``{'infos': [...], 'metadata': {...}}`` and sort the infos by ``timestamp``.
-
-    Only load pickles from a trusted source: unpickling can run arbitrary code.
-
-    Args:
-        path: e.g. ``data/infos/nuscenes_infos_train.pkl``.
-
-    Returns:
-        (infos sorted by timestamp (stable), metadata dict).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("infos file", "an existing info pickle", f"no file at {path}", _FIX)
-    with open(path, "rb") as f:
-        obj = pickle.load(f)  # trusted input only (see docstring)
-    if not isinstance(obj, dict) or not isinstance(obj.get("infos"), list):
-        found = type(obj).__name__ if not isinstance(obj, dict) else f"a dict with keys {sorted(obj)}"
-        raise InputError(f"infos file {path}", "a dict with an 'infos' list and a 'metadata' dict", found, _FIX)
-    infos = obj["infos"]
-    for i, info in enumerate(infos):
-        if not isinstance(info, Mapping) or "timestamp" not in info:
-            raise InputError(f"infos file {path}, info {i}", "a dict with a 'timestamp'",
-                             _describe(info), _FIX)
-    return sorted(infos, key=lambda e: e["timestamp"]), dict(obj.get("metadata") or {})
 
 
 def check_fields(infos: Sequence[Mapping[str, Any]], kind: str) -> None:
@@ -153,7 +110,7 @@ def extract_plan(infos: Sequence[Mapping[str, Any]]) -> Groups:
 
 def extract_motion(infos: Sequence[Mapping[str, Any]], range_m: float = RANGE_M) -> Groups:
     """Agent-frame futures (n, 12, 2) per detection class (x along the box heading, y to its left), metres."""
-    groups: List[List[np.ndarray]] = [[] for _ in CLASSES]
+    groups: List[List[np.ndarray]] = [[] for _ in DETECTION_CLASSES]
     stats = {"infos": len(infos), "boxes": 0, "other_names": 0, "out_of_range": 0, "incomplete_future": 0}
     for i, info in enumerate(infos):
         boxes = _boxes(info, i)
@@ -166,7 +123,8 @@ def extract_motion(infos: Sequence[Mapping[str, Any]], range_m: float = RANGE_M)
         if len(names) != n:
             raise InputError(f"{_where(info, i)} field 'gt_names'", f"{n} names (one per gt_boxes row)",
                              f"{len(names)}", _FIX)
-        labels = np.array([CLASSES.index(s) if s in CLASSES else -1 for s in names.tolist()], dtype=np.int64)
+        labels = np.array([DETECTION_CLASSES.index(s) if s in DETECTION_CLASSES else -1 for s in names.tolist()],
+                          dtype=np.int64)
         in_range = np.hypot(boxes[:, 0], boxes[:, 1]) < range_m
         full = np.all(masks == 1, axis=1)
         stats["boxes"] += n
@@ -180,7 +138,7 @@ def extract_motion(infos: Sequence[Mapping[str, Any]], range_m: float = RANGE_M)
         for c in np.unique(labels[keep]):
             groups[int(c)].append(trajs[labels[keep] == c])
     data = tuple(_concat(g, (AGENT_STEPS, 2)) for g in groups)
-    return Groups("motion", CLASSES, data, stats)
+    return Groups("motion", DETECTION_CLASSES, data, stats)
 
 
 def extract_det(infos: Sequence[Mapping[str, Any]], range_m: float = RANGE_M) -> Groups:

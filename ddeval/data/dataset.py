@@ -44,7 +44,7 @@ import torch
 from PIL import Image
 from torch.utils.data import Dataset
 
-from ddeval.anchors.extract import load_infos
+from ddeval.data.info_file import load_infos
 from ddeval.data import targets as T
 from ddeval.data.sampler import (SampleKey, SceneSampler, SequenceStreamSampler, scene_ids, scene_starts,
                                  sequence_groups)
@@ -52,10 +52,8 @@ from ddeval.data.transforms import (IMAGENET_MEAN, IMAGENET_STD, REFERENCE_INPUT
                                     Photometric, hwc_to_chw, lidar_to_image, load_image_bgr, normalize_image,
                                     photometric_distortion, resize_crop_flip_rotate, rotation_3d)
 from ddeval.errors import InputError
+from ddeval.vocab import DETECTION_CLASSES
 
-#: Camera order (``info['cams']`` insertion order).
-CAMERAS: Tuple[str, ...] = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT",
-                            "CAM_BACK_RIGHT")
 
 
 @dataclass(frozen=True)
@@ -87,7 +85,7 @@ class DatasetConfig:
     photometric_cfg: Photometric = field(default_factory=Photometric)
     mean: Tuple[float, float, float] = IMAGENET_MEAN
     std: Tuple[float, float, float] = IMAGENET_STD
-    classes: Tuple[str, ...] = T.CLASSES
+    classes: Tuple[str, ...] = DETECTION_CLASSES
     range_m: float = 55.0
     with_velocity: bool = True
     map_sample_num: int = 20

@@ -84,6 +84,7 @@ import numpy as np
 from ddeval.errors import InputError
 from ddeval.fileio import sha256_file
 from ddeval.geometry import pose_matrix
+from ddeval.vocab import AGENT_STEPS, COMMANDS, DT_S, EGO_STEPS, MAP_CLASSES
 
 FORMAT = "ddeval-gt-cache"
 #: Bump when the arrays or their meaning change; readers refuse other versions.
@@ -92,10 +93,6 @@ FORMAT = "ddeval-gt-cache"
 #: 4: fut_boxes hold every annotation (v3: >= 1 lidar point) with fut_box_num_lidar_pts / _num_radar_pts /
 #: _instance; agent_instance and agent_visibility (each protocol's own obstacle rule).
 FORMAT_VERSION = 4
-EGO_STEPS = 6
-AGENT_STEPS = 12
-#: Map classes in SparseDrive's label order (``map_annos`` key = index): 0 ped_crossing, 1 divider, 2 boundary.
-MAP_KINDS = ("ped_crossing", "divider", "boundary")
 #: The BEV-Planner boundary polylines (ego frame, float32) use the map kinds' CSR layout under this name.
 BEV_KIND = "bevplanner_boundary"
 FRAME = ("current keyframe LIDAR_TOP frame: x right, y forward, z up, metres; yaw radians; boxes [x, y, z, l, w, "
@@ -232,14 +229,14 @@ class GTCache:
 
     def map_annos(self, i: int) -> Dict[int, List[np.ndarray]]:
         """``{0: ped crossings, 1: dividers, 2: boundaries}`` of sample i (raw polylines, lidar frame, m)."""
-        return {k: _lines(self.arrays, kind, int(i)) for k, kind in enumerate(MAP_KINDS)}
+        return {k: _lines(self.arrays, kind, int(i)) for k, kind in enumerate(MAP_CLASSES)}
 
 
 # ------------------------------------------------------------------------------------------------------- writing
 #: Per-box arrays stored alongside ``fut_boxes`` (record key = npz key) and their dtypes.
 FUT_BOX_FIELDS: Dict[str, Any] = {"fut_box_heading": np.float64, "fut_box_num_lidar_pts": np.int64,
                                   "fut_box_num_radar_pts": np.int64, "fut_box_instance": np.int64}
-#: Record key of each of :data:`MAP_KINDS`.
+#: Record key of each of :data:`MAP_CLASSES`.
 RECORD_MAP_KEYS = ("ped_crossings", "dividers", "boundaries")
 
 
@@ -296,7 +293,7 @@ def pack_records(records: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
                                     (AGENT_STEPS,), bool)
     out["agent_offsets"] = _offsets([len(np.asarray(r["agent_boxes"]).reshape(-1, 7)) for r in records])
 
-    for kind, key in zip(MAP_KINDS, RECORD_MAP_KEYS):
+    for kind, key in zip(MAP_CLASSES, RECORD_MAP_KEYS):
         lines = [np.asarray(line, dtype=np.float64).reshape(-1, 2) for r in records for line in r[key]]
         out[f"{kind}_points"] = _concat(lines, (2,), np.float64)
         out[f"{kind}_point_offsets"] = _offsets([len(line) for line in lines])
@@ -330,7 +327,7 @@ def write_npz(path: Union[str, Path], arrays: Mapping[str, np.ndarray]) -> str:
 def index_json(splits: Mapping[str, Mapping[str, Any]], source: Mapping[str, Any]) -> Dict[str, Any]:
     """The index document: format, version, frame, per split {file, samples, sha256}, and the source dataset."""
     return {"format": FORMAT, "format_version": FORMAT_VERSION, "frame": FRAME, "ego_steps": EGO_STEPS,
-            "agent_steps": AGENT_STEPS, "dt_s": 0.5, "commands": ["right", "left", "straight"],
+            "agent_steps": AGENT_STEPS, "dt_s": DT_S, "commands": list(COMMANDS),
             "splits": {k: dict(v) for k, v in splits.items()}, "source": dict(source)}
 
 
@@ -390,7 +387,7 @@ REQUIRED_KEYS = ("format_version", "token", "scene_token", "scene_name", "timest
                  "agent_visibility", "agent_global_xy",
                  "agent_fut", "agent_fut_mask", "agent_fut_yaw", "agent_offsets", "lidar2ego_translation",
                  "lidar2ego_rotation", "bevplanner_map_fallback") + tuple(
-    f"{k}_{s}" for k in MAP_KINDS + (BEV_KIND,) for s in ("points", "point_offsets", "line_offsets"))
+    f"{k}_{s}" for k in MAP_CLASSES + (BEV_KIND,) for s in ("points", "point_offsets", "line_offsets"))
 
 
 def _read_npz(path: Path) -> Dict[str, np.ndarray]:

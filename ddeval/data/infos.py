@@ -31,22 +31,11 @@ from ddeval.geometry import (
     apply_transform, invert_transform, matrix_yaw, normalize_quat, pyquaternion_yaw, quat_conjugate,
     pose_matrix, quat_multiply, quat_to_matrix, rotation_2d, transform_boxes,
 )
-from ddeval.metrics.protocols import CATEGORY_TO_CLASS
+from ddeval.vocab import AGENT_STEPS, CAMERAS, CATEGORY_TO_CLASS, COMMANDS, EGO_STEPS, command_index
 
-#: Camera order of ``info['cams']`` (the camera index used everywhere downstream).
-CAMERAS: Tuple[str, ...] = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT",
-                            "CAM_BACK_RIGHT")
-#: nuScenes category -> detection class name; categories not listed keep their full name (the devkit / mmdet3d
-#: NameMapping, shared with the planning protocols' class rules).
-NAME_MAPPING: Dict[str, str] = CATEGORY_TO_CLASS
 MAX_SWEEPS = 10
-AGENT_STEPS = 12
 #: PredictHelper's time budget for 12 future annotations: 6 s plus its 0.15 s buffer (strict <).
 AGENT_BUDGET_S = 6.0 + 0.15
-EGO_STEPS = 6
-#: Command threshold on the lateral lidar x (m) of the lidar origin at the last future step.
-COMMAND_THRESHOLD_M = 2.0
-COMMANDS: Tuple[str, ...] = ("right", "left", "straight")
 #: box_velocity: maximum gap (s) for a one-sided difference; twice this for a centred one.
 VELOCITY_MAX_GAP_S = 1.5
 
@@ -224,9 +213,17 @@ def ego_future(lidar2global: np.ndarray, k: int, steps: int = EGO_STEPS) -> Tupl
     return pos, mask
 
 
-def command_index(lateral_x: float, threshold: float = COMMAND_THRESHOLD_M) -> int:
-    """0 right if x >= threshold, 1 left if x <= -threshold, else 2 straight (x: lidar lateral, right-positive)."""
-    return 0 if lateral_x >= threshold else 1 if lateral_x <= -threshold else 2
+def driving_commands(lidar2global: List[np.ndarray], horizon: int = EGO_STEPS) -> List[str]:
+    """Command name of each keyframe of one scene from its LIDAR_TOP -> global (4, 4) poses, in time order.
+
+    The lateral x (lidar frame, right-positive) of the lidar origin ``horizon`` keyframes ahead (or at the last
+    keyframe) decides it with :func:`ddeval.vocab.command_index`.
+    """
+    names = []
+    for k, pose in enumerate(lidar2global):
+        ahead = lidar2global[min(k + horizon, len(lidar2global) - 1)][:3, 3]
+        names.append(COMMANDS[command_index(apply_transform(invert_transform(pose), ahead)[0])])
+    return names
 
 
 def agent_futures_lidar(fut_xy_global: np.ndarray, center_global: np.ndarray, yaw_global: np.ndarray,
@@ -475,7 +472,7 @@ def _agents(nusc, table: AnnotationTable, rows: np.ndarray, frame: LidarFrame, v
     vel = np.zeros((n, 3))
     vel[:, :2] = velocity_global[rows, :2]
     vel = vel @ frame.global2lidar[:3, :3].T
-    names = np.array([NAME_MAPPING.get(table.category[r], table.category[r]) for r in rows])
+    names = np.array([CATEGORY_TO_CLASS.get(table.category[r], table.category[r]) for r in rows])
     lidar_pts, radar_pts = table.num_lidar_pts[rows], table.num_radar_pts[rows]
 
     valid = fut_valid[rows]

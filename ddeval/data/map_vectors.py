@@ -35,7 +35,6 @@ from shapely.geometry.base import BaseGeometry
 from ddeval.errors import InputError
 
 #: Map classes; the label of a class is its index (SparseDrive's MAP_CLASSES).
-MAP_CLASSES: Tuple[str, ...] = ("ped_crossing", "divider", "boundary")
 #: Labels in the insertion order of ``map_annos`` (divider, ped_crossing, boundary).
 LABEL_ORDER: Tuple[int, ...] = (1, 0, 2)
 #: ROI (x extent, y extent) in metres in the lidar frame (x right, y forward).

@@ -7,10 +7,9 @@ from typing import Dict, List
 
 import numpy as np
 
-from ddeval.geometry import apply_transform, transform_matrix
-
-COMMAND_NAMES = ("right", "left", "straight")
-
+from ddeval.data.infos import driving_commands
+from ddeval.geometry import transform_matrix
+from ddeval.vocab import COMMANDS
 
 def lidar_poses(nusc, scene: dict) -> List[np.ndarray]:
     """LIDAR_TOP -> global (4, 4) of every keyframe of `scene`, in time order."""
@@ -24,17 +23,6 @@ def lidar_poses(nusc, scene: dict) -> List[np.ndarray]:
                    @ transform_matrix(cs["translation"], cs["rotation"]))
         token = sample["next"]
     return out
-
-
-def driving_commands(poses: List[np.ndarray], horizon: int = 6, threshold: float = 2.0) -> List[str]:
-    """Command of each keyframe: lateral x (lidar frame, right-positive) of the lidar origin `horizon` keyframes
-    ahead (or the last one available): right if x >= threshold, left if x <= -threshold, else straight."""
-    names = []
-    for k, pose in enumerate(poses):
-        ahead = poses[min(k + horizon, len(poses) - 1)][:3, 3]
-        x = apply_transform(np.linalg.inv(pose), ahead)[0]
-        names.append("right" if x >= threshold else "left" if x <= -threshold else "straight")
-    return names
 
 
 def dataset_summary(dataroot: str, version: str = "v1.0-mini") -> Dict:
@@ -57,7 +45,7 @@ def dataset_summary(dataroot: str, version: str = "v1.0-mini") -> Dict:
         "samples": len(nusc.sample), "samples_per_split": per_split,
         "sample_annotations": len(nusc.sample_annotation), "instances": len(nusc.instance),
         "locations": sorted({log["location"] for log in nusc.log}),
-        "command_mix": {c: round(counts[c] / max(len(commands), 1), 3) for c in COMMAND_NAMES},
+        "command_mix": {c: round(counts[c] / max(len(commands), 1), 3) for c in COMMANDS},
     }
 
 

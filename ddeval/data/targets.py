@@ -23,14 +23,8 @@ import numpy as np
 from ddeval.errors import InputError
 from ddeval.data.transforms import project_points
 from ddeval.geometry import invert_transform, transform_boxes, transform_matrix
+from ddeval.vocab import AGENT_STEPS, DETECTION_CLASSES, EGO_STEPS
 
-#: Detection classes in the reference config order (labels 0..9).
-CLASSES: Tuple[str, ...] = ("car", "truck", "construction_vehicle", "bus", "trailer", "barrier", "motorcycle",
-                            "bicycle", "pedestrian", "traffic_cone")
-#: Map classes (labels 0..2), the integer keys of ``map_annos``.
-MAP_CLASSES: Tuple[str, ...] = ("ped_crossing", "divider", "boundary")
-EGO_STEPS = 6
-AGENT_STEPS = 12
 #: Padding value of the unused permutation rows of open polylines (metres).
 MAP_PAD = 1e5
 
@@ -60,13 +54,13 @@ def wrap_yaw(yaw: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------------- boxes and agents
 
 
-def class_labels(names: Sequence[str], classes: Sequence[str] = CLASSES) -> np.ndarray:
+def class_labels(names: Sequence[str], classes: Sequence[str] = DETECTION_CLASSES) -> np.ndarray:
     """int64 (N,) label per name, -1 for names outside ``classes``."""
     index = {c: i for i, c in enumerate(classes)}
     return np.array([index.get(str(n), -1) for n in names], dtype=np.int64).reshape(-1)
 
 
-def detection_targets(info: Mapping[str, Any], classes: Sequence[str] = CLASSES, range_m: float = 55.0,
+def detection_targets(info: Mapping[str, Any], classes: Sequence[str] = DETECTION_CLASSES, range_m: float = 55.0,
                       with_velocity: bool = True) -> Dict[str, np.ndarray]:
     """Boxes, labels, instance ids and agent futures after the reference's filters.
 

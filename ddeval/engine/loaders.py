@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from ddeval.anchors.extract import load_infos
+from ddeval.data.info_file import load_infos
 from ddeval.data.info_batches import InfoBatches
 from ddeval.data.sampler import SampleKey, SequenceStreamSampler, scene_ids, scene_starts, sequence_groups, shard_scenes
 from ddeval.errors import InputError

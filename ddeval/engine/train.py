@@ -33,6 +33,7 @@ from ddeval.engine.loaders import build_source, make_train_sampler, to_device
 from ddeval.engine.train_log import JsonlLog, Meter, Progress, eta_seconds
 from ddeval.engine.optim import Schedule, WarmupCosineLR, build_optimizer, clip_gradients, trainable_parameters
 from ddeval.errors import DdevalError, InputError
+from ddeval.fileio import atomic_write_text
 
 log = logging.getLogger("ddeval")
 
@@ -361,8 +362,8 @@ def train(experiment: Any, work_dir: str, resume: bool = False, overwrite: bool 
                                      "global_batch": trainer.global_batch, "lr": trainer.lr,
                                      "device": str(ctx.device)})
             if ctx.is_main:
-                ck.atomic_write_text(json.dumps(trainer.config_dict, indent=1, sort_keys=True) + "\n",
-                                     trainer.dir.config_json)
+                atomic_write_text(trainer.dir.config_json,
+                                  json.dumps(trainer.config_dict, indent=1, sort_keys=True) + "\n")
             result = trainer.run()
             trainer.jsonl.write({"event": "end", "iter": trainer.iteration, "skipped": trainer.skipped})
             return result

@@ -20,6 +20,8 @@ from typing import Any, Dict, List, Mapping, Optional
 
 from tqdm import tqdm
 
+from ddeval.fileio import atomic_write_text
+
 log = logging.getLogger("ddeval")
 
 
@@ -74,9 +76,7 @@ class JsonlLog:
                     dropped += 1
                     continue
                 kept.append(line if line.endswith("\n") else line + "\n")
-        from ddeval.engine.checkpoint import atomic_write_text
-
-        atomic_write_text("".join(kept), self.path)
+        atomic_write_text(self.path, "".join(kept))
         return dropped
 
 

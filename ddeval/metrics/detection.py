@@ -30,17 +30,11 @@ import numpy as np
 
 from ddeval.errors import InputError
 from ddeval.geometry import quat_from_yaw, quat_multiply, quat_to_matrix
+from ddeval.vocab import DEFAULT_ATTRIBUTE
 
 __all__ = ["TokenSubsetDetectionEval", "evaluate_detection", "split_sample_tokens", "lidar_boxes_to_submission",
            "ground_truth_submission", "DEFAULT_ATTRIBUTE"]
 
-#: SparseDrive's ``NuScenes3DDataset.DefaultAttribute`` (the attribute written for a class when no rule applies).
-DEFAULT_ATTRIBUTE: Dict[str, str] = {
-    "car": "vehicle.parked", "pedestrian": "pedestrian.moving", "trailer": "vehicle.parked",
-    "truck": "vehicle.parked", "bus": "vehicle.moving", "motorcycle": "cycle.without_rider",
-    "construction_vehicle": "vehicle.parked", "bicycle": "cycle.without_rider", "barrier": "",
-    "traffic_cone": "",
-}
 _MOVING_VEHICLES = ("car", "construction_vehicle", "bus", "truck", "trailer")
 
 

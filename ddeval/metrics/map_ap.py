@@ -30,12 +30,12 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 import shapely
 import torch
+from ddeval.vocab import MAP_CLASSES
 
 __all__ = ["MAP_CLASSES", "THRESHOLDS", "INTERP_NUM", "GT_SIMPLIFY", "resample_polylines", "simplify_polylines",
            "chamfer_distance_matrix", "match_predictions", "average_precision", "evaluate_map",
            "map_predictions_from"]
 
-MAP_CLASSES: Tuple[str, ...] = ("ped_crossing", "divider", "boundary")
 THRESHOLDS: Tuple[float, ...] = (0.5, 1.0, 1.5)
 INTERP_NUM = 200
 GT_SIMPLIFY = 0.2

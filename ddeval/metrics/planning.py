@@ -23,11 +23,11 @@ from ddeval.errors import InputError
 from ddeval.metrics.protocols import (CONVENTIONS, PROTOCOLS, PlanningProtocol, get_protocol,
                                       select_obstacles)
 from ddeval.metrics.raster import draw_lines, fill_quads
+from ddeval.vocab import COMMANDS
 
 __all__ = ["evaluate_planning", "PROTOCOLS", "PlanningResult", "select_obstacles", "sparsedrive_yaw",
            "box_corners_bev"]
 
-COMMANDS = ("right", "left", "straight")  # one-hot order of gt_ego_fut_cmd
 _F32 = np.float32
 
 

@@ -7,8 +7,8 @@ from typing import Dict, List, Tuple
 import numpy as np
 
 from ddeval.geometry import quat_multiply
+from ddeval.vocab import CAMERAS
 
-CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 LIDAR = "LIDAR_TOP"
 NATIVE_SIZE = (1600, 900)
 

@@ -8,17 +8,19 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import cv2
 import numpy as np
 
-from ddeval.data.summary import driving_commands
+from ddeval.data.infos import driving_commands
 from ddeval.synthetic import canbus
-from ddeval.synthetic.camera import box_corners, prepare_ground, render_camera
+from ddeval.synthetic.camera import PreparedGround, box_corners, image_draws, prepare_ground, render_camera
 from ddeval.synthetic.city import City
-from ddeval.synthetic.lidar import cast_lidar, count_points_in_boxes
+from ddeval.synthetic.lidar import cast_lidar, count_points_in_boxes, visible_fractions
+from ddeval.synthetic.presets import LogSlot
 from ddeval.synthetic.primitives import Cuboids
 from ddeval.synthetic.rig import CAMERAS, LIDAR, Calibration, make_rig
 from ddeval.synthetic.scene import ANNOTATION_RANGE, Scene
@@ -26,6 +28,7 @@ from ddeval.synthetic.tables import SceneTables, visibility_token, vocab_token
 from ddeval.geometry import apply_transform, quat_from_yaw, transform_matrix
 
 SENSOR_RANGE = 80.0  # objects within this distance of the ego are seen by the sensors
+SCENE_SPACING = 60.0  # seconds between the starts of consecutive scenes of one log
 JPEG_QUALITY = 92
 
 
@@ -45,25 +48,35 @@ def _log_name(location: str, index: int) -> Tuple[str, datetime]:
     return f"{vehicle}-{start.strftime('%Y-%m-%d-%H-%M-%S')}{offset}", start
 
 
-def record_scene(root: str, city: City, scene: Scene, index: int, image_size: Tuple[int, int],
-                 sweeps: int) -> SceneTables:
+@dataclass(frozen=True)
+class RecordOptions:
+    """How to record a scene: camera image size (W, H) pixels, lidar sweeps between keyframes, and whether the
+    camera images are rendered and written (without them every table and sample_data record is still written)."""
+
+    image_size: Tuple[int, int]
+    sweeps: int
+    images: bool = True
+
+
+def record_scene(root: str, city: City, scene: Scene, log: LogSlot, options: RecordOptions) -> SceneTables:
     """Render and write every sensor file of `scene` under `root`; return its table records."""
     spec = scene.spec
     rng = np.random.default_rng([spec.seed, 7])
     out = SceneTables()
-    logfile, start = _log_name(spec.location, index)
+    logfile, start = _log_name(spec.location, log.number)
+    start += timedelta(seconds=SCENE_SPACING * log.slot)
     t0_us = int(start.timestamp() * 1e6) + int(rng.integers(0, 999_999))
-    log_token, scene_token = _token("log", spec.name), _token("scene", spec.name)
+    log_token, scene_token = _token("log", log.first_scene), _token("scene", spec.name)
     out.log.append({"token": log_token, "logfile": logfile, "vehicle": logfile[:4],
                     "date_captured": start.strftime("%Y-%m-%d"), "location": spec.location})
-    rig = make_rig(image_size, rng)
+    rig = make_rig(options.image_size, rng)
     calib_tokens = {c: _token("calibrated_sensor", spec.name, c) for c in rig}
     for channel, cal in rig.items():
         out.calibrated_sensor.append({
             "token": calib_tokens[channel], "sensor_token": _token("sensor", channel),
             "translation": list(cal.translation), "rotation": list(cal.rotation),
             "camera_intrinsic": cal.intrinsic.tolist() if cal.intrinsic is not None else []})
-    ground = prepare_ground(city.layers)
+    cameras = _Cameras(rig, prepare_ground(city.layers) if options.images else None, options.image_size)
     key_times = [0.5 * k + float(rng.normal(0, 0.002)) * (k > 0) for k in range(spec.n_keyframes)]
     sample_tokens = [_token("sample", spec.name, k) for k in range(spec.n_keyframes)]
     chains: Dict[str, List[dict]] = {c: [] for c in rig}
@@ -74,20 +87,14 @@ def record_scene(root: str, city: City, scene: Scene, index: int, image_size: Tu
                            "prev": sample_tokens[k - 1] if k else "",
                            "next": sample_tokens[k + 1] if k + 1 < spec.n_keyframes else ""})
         if k > 0:
-            for j in range(1, sweeps + 1):
-                ts = key_times[k - 1] + (t - key_times[k - 1]) * j / (sweeps + 1)
+            for j in range(1, options.sweeps + 1):
+                ts = key_times[k - 1] + (t - key_times[k - 1]) * j / (options.sweeps + 1)
                 _lidar_record(out, chains, root, scene, rig[LIDAR], calib_tokens, logfile, t0_us, ts,
                               sample_tokens[k], False, rng)
         counts = _lidar_record(out, chains, root, scene, rig[LIDAR], calib_tokens, logfile, t0_us, t,
                                sample_tokens[k], True, rng)
-        visible = {}
-        for channel in CAMERAS:
-            visible_c = _camera_record(out, chains, root, scene, ground, rig[channel], calib_tokens, logfile, t0_us,
-                                       t, sample_tokens[k], image_size, rng)
-            for agent_id, (painted, area) in visible_c.items():
-                acc = visible.setdefault(agent_id, [0.0, 0.0])
-                acc[0] += painted
-                acc[1] += area
+        visible = _camera_records(out, chains, root, scene, cameras, calib_tokens, logfile, t0_us, t,
+                                  sample_tokens[k], rng)
         _annotate(out, annotations, scene, t, sample_tokens[k], counts, visible, rng)
     _link_chains(out, chains)
     _link_annotations(out, annotations, scene)
@@ -95,9 +102,49 @@ def record_scene(root: str, city: City, scene: Scene, index: int, image_size: Tu
                       "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[-1],
                       "name": spec.name, "description": f"synthetic drive, manoeuvres {', '.join(spec.turns)}"})
     out.commands = _commands(out, rig[LIDAR])
-    out.n_images = len(CAMERAS) * spec.n_keyframes
+    out.n_images = len(CAMERAS) * spec.n_keyframes if options.images else 0
     _write_can_bus(root, scene, t0_us)
     return out
+
+
+@dataclass
+class _Cameras:
+    """The six camera calibrations of a log, the city's prepared ground (None: images are not rendered) and the
+    image size (W, H) pixels."""
+
+    rig: Dict[str, Calibration]
+    ground: Optional[PreparedGround]
+    image_size: Tuple[int, int]
+
+    def eye(self) -> np.ndarray:
+        """(3,) ego-frame centre of the camera mounts: the viewpoint of the visibility panorama."""
+        return np.mean([self.rig[c].translation for c in CAMERAS], axis=0)
+
+
+def _camera_records(out, chains, root, scene: Scene, cameras: _Cameras, calib_tokens, logfile, t0_us: int,
+                    t_key: float, sample_token: str, rng) -> Dict[int, Tuple[float, float]]:
+    """The six camera sample_data records of a keyframe, each with its image when images are rendered.
+
+    Returns {agent id: (visible amount, unoccluded amount)}: pixels summed over the six images, or, without images,
+    the visible share of the agent in a panorama from the camera mounts (`visible_fractions`) over 1.
+    """
+    visible: Dict[int, Tuple[float, float]] = {}
+    for channel in CAMERAS:
+        cal = cameras.rig[channel]
+        if cameras.ground is None:
+            image_draws(rng)  # the draws of the image that is not rendered: the later ones stay the same
+            _sample_data(out, chains, scene, cal, calib_tokens, t0_us, t_key + cal.delay, sample_token, True,
+                         _camera_filename(cal, logfile, t0_us, t_key), cameras.image_size)
+            continue
+        for agent_id, (painted, area) in _camera_record(out, chains, root, scene, cameras, cal, calib_tokens,
+                                                        logfile, t0_us, t_key, sample_token, rng).items():
+            acc = visible.get(agent_id, (0.0, 0.0))
+            visible[agent_id] = (acc[0] + painted, acc[1] + area)
+    if cameras.ground is None:
+        objects = scene.objects_at(t_key, SENSOR_RANGE)
+        eye2global = transform_matrix(*scene.ego_pose(t_key)) @ transform_matrix(cameras.eye(), (1.0, 0.0, 0.0, 0.0))
+        visible = {int(i): (float(f), 1.0) for i, f in zip(objects.ids, visible_fractions(objects, eye2global))}
+    return visible
 
 
 def _sensor_pose(scene: Scene, cal: Calibration, t: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -135,15 +182,21 @@ def _lidar_record(out, chains, root, scene, cal, calib_tokens, logfile, t0_us, t
     return count_points_in_boxes(points, scene.objects_at(t, ANNOTATION_RANGE), lidar2global) if key else np.zeros(0)
 
 
-def _camera_record(out, chains, root, scene, ground, cal, calib_tokens, logfile, t0_us, t_key, sample_token,
-                   image_size, rng) -> Dict[int, Tuple[float, float]]:
+def _camera_filename(cal: Calibration, logfile: str, t0_us: int, t_key: float) -> str:
+    us = t0_us + int(round((t_key + cal.delay) * 1e6))
+    return f"samples/{cal.channel}/{logfile}__{cal.channel}__{us}.jpg"
+
+
+def _camera_record(out, chains, root, scene, cameras: _Cameras, cal, calib_tokens, logfile, t0_us, t_key,
+                   sample_token, rng) -> Dict[int, Tuple[float, float]]:
     """Render and write one camera image; returns {agent id: (painted pixels, unoccluded projected area)}."""
     t = t_key + cal.delay
-    us = t0_us + int(round(t * 1e6))
-    filename = f"samples/{cal.channel}/{logfile}__{cal.channel}__{us}.jpg"
+    filename = _camera_filename(cal, logfile, t0_us, t_key)
+    image_size = cameras.image_size
     _, _, cam2global = _sensor_pose(scene, cal, t)
     objects = scene.objects_at(t, SENSOR_RANGE)
-    rgb, instance = render_camera(ground, objects, cal.intrinsic, cam2global, image_size[0], image_size[1], rng)
+    rgb, instance = render_camera(cameras.ground, objects, cal.intrinsic, cam2global, image_size[0], image_size[1],
+                                  rng)
     cv2.imwrite(os.path.join(root, filename), rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
     _sample_data(out, chains, scene, cal, calib_tokens, t0_us, t, sample_token, True, filename, image_size)
     painted = np.bincount(instance[instance >= 0].ravel(), minlength=len(objects))

@@ -7,14 +7,8 @@ from typing import Dict, List, Optional, Sequence
 import torch
 
 from .box3d import CNS, decode_box
+from ddeval.vocab import DEFAULT_ATTRIBUTE, DETECTION_CLASSES
 
-DET_CLASSES = ("car", "truck", "construction_vehicle", "bus", "trailer", "barrier", "motorcycle", "bicycle",
-               "pedestrian", "traffic_cone")
-MAP_CLASSES = ("ped_crossing", "divider", "boundary")
-DEFAULT_ATTRIBUTE = {"car": "vehicle.parked", "pedestrian": "pedestrian.moving", "trailer": "vehicle.parked",
-                     "truck": "vehicle.parked", "bus": "vehicle.moving", "motorcycle": "cycle.without_rider",
-                     "construction_vehicle": "vehicle.parked", "bicycle": "cycle.without_rider", "barrier": "",
-                     "traffic_cone": ""}
 
 
 @torch.no_grad()
@@ -76,7 +70,7 @@ def attribute_name(name: str, speed: float) -> str:
 
 
 def to_nuscenes_boxes(decoded: Dict[str, torch.Tensor], sample_token: str,
-                      class_names: Sequence[str] = DET_CLASSES) -> List[dict]:
+                      class_names: Sequence[str] = DETECTION_CLASSES) -> List[dict]:
     """nuScenes detection-submission records for one sample, still in the **lidar frame**.
 
     translation [x, y, z] m; size [width, length, height] (nuScenes w, l, h: our index 4, 3, 5); rotation the

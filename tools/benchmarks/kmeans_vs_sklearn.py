@@ -12,7 +12,8 @@ import time
 
 import numpy as np
 
-from ddeval.anchors.extract import extract, load_infos
+from ddeval.anchors.extract import extract
+from ddeval.data.info_file import load_infos
 from ddeval.anchors.kmeans import inertia, kmeans
 
 DEFAULT_K = {"plan": 6, "motion": 6, "det": 900, "map": 100}
