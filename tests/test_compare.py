@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import io
 import math
 import os
@@ -107,11 +108,24 @@ def test_refuses_to_mix_protocols_in_a_column():
     assert not math.isnan(float(_csv(compare([("x", sd)], fmt="csv"))[0]["L2_1s[sparsedrive]"]))
 
 
-def _hand_run(name, l2, col, fps=None):
+#: metrics.json data blocks: ddeval's synthetic mini val (seed 0) and the full nuScenes val of the published rows.
+SYNTH = {"dataset": "ddeval-synthetic", "synthetic_seed": 0, "synthetic_preset": "mini", "version": "v1.0-mini",
+         "split": "val", "samples": 81, "scored": 81}
+NUSC_VAL = {"dataset": "nuScenes", "version": "v1.0-trainval", "split": "val", "samples": 6019, "scored": 6019}
+
+
+def _hand_run(name, l2, col, fps=None, data=SYNTH):
     """A run dict with hand-set tables (L2 m, collision fractions) under the registry's sparsedrive card."""
     card = _run("sparsedrive")["protocol"]
-    out = {"name": name, "protocol": card, "table": {"L2": list(l2), "obj_box_col": list(col)}}
+    out = {"name": name, "protocol": card, "table": {"L2": list(l2), "obj_box_col": list(col)}, "data": data}
     return dict(out, fps=fps) if fps is not None else out
+
+
+def _md_rows(md):
+    """{row label: (data marker, [cells])} of the first Markdown table in ``md``."""
+    lines = md.split("\n\n")[1].splitlines()
+    cells = [line.strip("|").split(" | ") for line in lines[2:]]
+    return {c[0].strip(): (c[1].strip(), [x.strip() for x in c[2:]]) for c in cells}
 
 
 def test_best_bold_second_underlined_and_fps():
@@ -119,17 +133,19 @@ def test_best_bold_second_underlined_and_fps():
             _hand_run("b", (0.2, 0.2, 0.4, 0.3), (0.000, 0.004, 0.003, 0.0023), fps=9.0),
             _hand_run("c", (0.3, 0.5, 0.5, 0.4), (0.002, 0.001, 0.009, 0.005))]
     md = compare(runs, fmt="markdown")
-    rows = {line.split(" | ")[0].strip("| "): line.strip("|").split(" | ")[1:] for line in md.splitlines()
-            if line.startswith("| ") and not line.startswith("| method")}
-    assert md.splitlines()[0].endswith("| FPS |")
+    rows = {k: v for k, (_, v) in _md_rows(md).items()}
+    assert md.splitlines()[0] == ("Data: [A] ddeval-synthetic (seed 0, preset mini) v1.0-mini val, 81 samples "
+                                  "(all rows).")
+    assert md.splitlines()[2].startswith("| method | data | L2 1s") and md.splitlines()[2].endswith("| FPS |")
     # L2 1s: a best, b second; L2 2s: a and b tie for best, c second; Col 1s (%): 0.00 b, 0.10 a, 0.20 c
     assert [rows[k][0] for k in "abc"] == ["**0.10**", "<u>0.20</u>", "0.30"]
     assert [rows[k][1] for k in "abc"] == ["**0.20**", "**0.20**", "<u>0.50</u>"]
     assert [rows[k][4] for k in "abc"] == ["<u>0.10</u>", "**0.00**", "0.20"]
-    assert [rows[k][-1].strip(" |") for k in "abc"] == ["<u>5.0</u>", "**9.0**", "–"]  # higher FPS is better
+    assert [rows[k][-1] for k in "abc"] == ["<u>5.0</u>", "**9.0**", "–"]  # higher FPS is better
     tex = compare(runs, fmt="latex")
     assert r"\textbf{0.10} & \underline{0.20}" not in tex  # marks are per column, not per row
-    assert r"a & \textbf{0.10} & \textbf{0.20}" in tex and r"\underline{5.0} \\" in tex and "|c}" in tex
+    assert r"a & A & \textbf{0.10} & \textbf{0.20}" in tex and r"\underline{5.0} \\" in tex and "|c}" in tex
+    assert tex.startswith("% Data: [A] ddeval-synthetic (seed 0, preset mini)")
     plain = _csv(compare(runs, fmt="csv"))
     assert plain[0]["L2_1s[sparsedrive]"] == "0.10" and plain[1]["fps"] == "9.0" and plain[2]["fps"] == ""
 
@@ -138,7 +154,7 @@ def test_published_fps_and_other_protocols_listed_separately():
     run = _hand_run("ours", (0.2, 0.4, 0.7, 0.43), (0.0, 0.001, 0.002, 0.001))
     md = compare([run], published_rows(("DiffusionDrive", "SparseDrive", "VAD")), protocol="sparsedrive")
     main, other = md.split("Published rows under other protocols than 'sparsedrive'")
-    assert "DiffusionDrive [1]" in main and "| FPS |" in main.splitlines()[0]
+    assert "DiffusionDrive [1]" in main and "| FPS |" in main.splitlines()[2]
     assert "[vad]" not in main and "[sparsedrive_prerelease]" not in main  # main table: one protocol only
     assert "VAD [" in other and "SparseDrive [" in other and "[vad]" in other
     assert "[sparsedrive_prerelease]" in other  # SparseDrive's collision numbers keep their own protocol
@@ -157,9 +173,121 @@ def test_cli_compare_reads_fps_from_meta(tmp_path, capsys):
     from ddeval.cli import main
 
     run = _hand_run("m", (0.2, 0.4, 0.7, 0.43), (0.0, 0.001, 0.002, 0.001))
-    doc = {"schema": "ddeval.metrics", "model": "m", "meta": {"fps": 12.5}, "planning": {"sparsedrive": run}}
+    doc = {"schema": "ddeval.metrics", "model": "m", "meta": {"fps": 12.5}, "data": NUSC_VAL,
+           "planning": {"sparsedrive": run}}
     path = tmp_path / "metrics.json"
     path.write_text(__import__("json").dumps(doc))
     assert main(["compare", str(path), "--published", "--protocol", "sparsedrive"]) == 0
     out = capsys.readouterr().out
     assert "| m | " in out and "**12.5**" in out and "Published rows under other protocols" in out
+
+
+def test_runs_on_other_data_are_never_ranked_with_published_rows():
+    # a synthetic-mini run with 0.00 collisions and a lower L2 than every published row: nothing of it is marked
+    run = _hand_run("ours", (0.10, 0.20, 0.30, 0.20), (0.0, 0.0, 0.0, 0.0), fps=50.0)
+    md = compare([run], published_rows(("DiffusionDrive", "SparseDrive (released code)", "VAD")),
+                 protocol="sparsedrive")
+    assert md.splitlines()[0] == (
+        "Rows on different data; best / second are marked only among rows on the same data: [A] nuScenes "
+        "v1.0-trainval val, 6019 samples (2 rows); [B] ddeval-synthetic (seed 0, preset mini) v1.0-mini val, "
+        "81 samples (1 row).")
+    rows = _md_rows(md)
+    assert rows["ours"] == ("B", ["0.10", "0.20", "0.30", "0.20", "0.00", "0.00", "0.00", "0.00", "50.0"])
+    # the published rows are still ranked among themselves: DiffusionDrive's L2 1s 0.27 beats 0.30, its FPS is alone
+    dd, sd = rows["DiffusionDrive [1]"], rows["SparseDrive (released code) [2]"]
+    assert dd[0] == sd[0] == "A"
+    assert (dd[1][0], sd[1][0]) == ("**0.27**", "<u>0.30</u>") and dd[1][8] == "8.2"
+    assert (dd[1][6], sd[1][6]) == ("**0.16**", "<u>0.23</u>")  # Col 3s
+    csv_rows = {r["method"]: r for r in _csv(compare([run], published_rows(("DiffusionDrive",)), fmt="csv"))}
+    assert csv_rows["ours"]["data"] == "ddeval-synthetic (seed 0, preset mini) v1.0-mini val, 81 samples"
+    assert csv_rows["DiffusionDrive"]["data"] == "nuScenes v1.0-trainval val, 6019 samples"
+
+
+def test_a_run_on_nuscenes_val_is_ranked_with_the_published_rows():
+    run = _hand_run("ours", (0.20, 0.50, 0.85, 0.52), (0.0001, 0.0002, 0.001, 0.0004), data=NUSC_VAL)
+    md = compare([run], published_rows(("DiffusionDrive",)), protocol="sparsedrive")
+    assert md.splitlines()[0] == "Data: [A] nuScenes v1.0-trainval val, 6019 samples (all rows)."
+    rows = _md_rows(md)
+    assert rows["ours"][1][:4] == ["**0.20**", "**0.50**", "**0.85**", "**0.52**"]
+    assert rows["DiffusionDrive [1]"][1][:4] == ["<u>0.27</u>", "<u>0.54</u>", "<u>0.90</u>", "<u>0.57</u>"]
+    # a part of val (scored < samples) is other data
+    part = dict(NUSC_VAL, scored=3000)
+    md = compare([_hand_run("ours", (0.2, 0.5, 0.85, 0.52), (0, 0, 0, 0), data=part)], published_rows(("VAD",)))
+    assert "[B] nuScenes v1.0-trainval val, 3000 of 6019 samples (1 row)" in md.splitlines()[0]
+
+
+def test_old_metrics_without_data_are_unknown_and_never_ranked():
+    old = [_hand_run(n, (v, v, v, v), (0, 0, 0, 0), data=None) for n, v in (("old1", 0.1), ("old2", 0.2))]
+    new = [_hand_run(n, (v, v, v, v), (0, 0, 0, 0)) for n, v in (("new1", 0.3), ("new2", 0.4))]
+    md = compare(old + new)
+    assert md.splitlines()[0] == (
+        "Rows on different data; best / second are marked only among rows on the same data: [?] unknown data "
+        "(metrics.json without a 'data' block: re-run `ddeval score`) (2 rows, not ranked); [A] ddeval-synthetic "
+        "(seed 0, preset mini) v1.0-mini val, 81 samples (2 rows).")
+    rows = _md_rows(md)
+    assert rows["old1"] == ("?", ["0.10"] * 4 + ["0.00"] * 4) and rows["old2"] == ("?", ["0.20"] * 4 + ["0.00"] * 4)
+    assert rows["new1"][1][0] == "**0.30**" and rows["new2"][1][0] == "<u>0.40</u>"
+    # the same model name on two different data: two rows, never merged
+    same = [_hand_run("m", (0.1,) * 4, (0,) * 4),
+            _hand_run("m", (0.3,) * 4, (0,) * 4, data=dict(SYNTH, synthetic_seed=1))]
+    plain = _csv(compare(same, fmt="csv"))
+    assert [(r["data"].split(" v1.0")[0], r["L2_1s[sparsedrive]"]) for r in plain] == [
+        ("ddeval-synthetic (seed 0, preset mini)", "0.10"), ("ddeval-synthetic (seed 1, preset mini)", "0.30")]
+    assert "**" not in compare(same)  # one row per data: nothing to rank
+
+
+def test_dataroot_origin_from_the_generators_own_files(tmp_path):
+    from ddeval.data.origin import dataroot_origin
+    from ddeval.eval.data_ref import data_block
+    from ddeval.synthetic.tables import category_table
+
+    root = tmp_path / "synthetic"
+    (root / "v1.0-mini").mkdir(parents=True)
+    (root / "v1.0-mini" / "category.json").write_text(json.dumps(category_table()))
+    got = dataroot_origin(str(root), "v1.0-mini")
+    assert (got["dataset"], got["synthetic_seed"]) == ("ddeval-synthetic", None)  # tables only: seed unknown
+    (root / "synthetic_summary.json").write_text(json.dumps({"seed": 7, "preset": "tiny"}))
+    got = dataroot_origin(str(root), "v1.0-mini")
+    assert (got["dataset"], got["synthetic_seed"], got["synthetic_preset"]) == ("ddeval-synthetic", 7, "tiny")
+    real = tmp_path / "real"
+    (real / "v1.0-mini").mkdir(parents=True)
+    (real / "v1.0-mini" / "category.json").write_text(json.dumps(
+        [{"token": "1", "name": "human.pedestrian.adult", "description": "Adult subcategory.", "index": 2}]))
+    assert dataroot_origin(str(real), "v1.0-mini")["dataset"] == "nuScenes"
+    assert dataroot_origin(str(tmp_path / "none"), "v1.0-mini")["dataset"] == "unknown"
+    # a GT cache index written before create-data recorded the dataset: read from its dataroot when it exists
+    block = data_block({"dataroot": str(root), "version": "v1.0-mini"}, "val", 81, 81)
+    assert block == {"dataset": "ddeval-synthetic", "synthetic_seed": 7, "synthetic_preset": "tiny",
+                     "version": "v1.0-mini", "split": "val", "samples": 81, "scored": 81,
+                     "origin_signal": "synthetic_summary.json"}
+    gone = data_block({"dataroot": str(tmp_path / "gone"), "version": "v1.0-mini"}, "val", 81, 80)
+    assert (gone["dataset"], gone["scored"]) == ("unknown", 80)
+
+
+def test_score_writes_the_data_block_and_compare_shows_it(tiny_root, tmp_path, capsys):
+    from ddeval.cli import main
+    from ddeval.data.convert import create_data
+    from ddeval.data.gt_cache import load_gt_cache
+    from ddeval.eval.predictions import make_meta, write_predictions
+
+    infos = str(tmp_path / "infos")
+    create_data(tiny_root, "v1.0-mini", infos, workers=1, progress=False)
+    cache = load_gt_cache(infos, "val")
+    assert cache.meta["source"]["dataset"] == "ddeval-synthetic" and cache.meta["source"]["synthetic_seed"] == 0
+    pred, out = str(tmp_path / "cv.json"), str(tmp_path / "score")
+    results = {t: {"plan": (np.arange(1, 7)[:, None] * cache[t].ego_fut[0]).tolist()} for t in cache.tokens}
+    write_predictions(pred, make_meta("cv", camera=False, command=False, command_source="none"), results)
+    assert main(["score", "--pred", pred, "--gt", infos, "--protocol", "sparsedrive", "--out", out]) == 0
+    doc = json.loads(open(os.path.join(out, "metrics.json")).read())
+    assert doc["data"] == {"dataset": "ddeval-synthetic", "synthetic_seed": 0, "synthetic_preset": "tiny",
+                           "version": "v1.0-mini", "split": "val", "samples": len(cache), "scored": len(cache),
+                           "origin_signal": "synthetic_summary.json"}
+    capsys.readouterr()
+    assert main(["compare", os.path.join(out, "metrics.json"), "--published", "--protocol", "sparsedrive"]) == 0
+    text = capsys.readouterr().out
+    n = sum(r.l2_protocol == r.col_protocol == "sparsedrive" for r in PUBLISHED_PLANNING)
+    assert text.startswith("Rows on different data; best / second are marked only among rows on the same data: "
+                           f"[A] nuScenes v1.0-trainval val, 6019 samples ({n} rows); [B] ddeval-synthetic (seed 0, "
+                           "preset tiny) v1.0-mini val, 10 samples (1 row).\n")
+    line = next(x for x in text.splitlines() if x.startswith("| cv |"))
+    assert line.split(" | ")[1] == "B" and "**" not in line and "<u>" not in line

@@ -37,6 +37,7 @@ from ddeval.argtypes import positive_int
 from ddeval.data import gt_cache as gtc
 from ddeval.data.infos import SceneResult, build_scene
 from ddeval.data.map_vectors import LocationMap
+from ddeval.data.origin import dataroot_origin
 from ddeval.data.preflight import VERSIONS, check_dataroot, check_sample_count
 from ddeval.errors import InputError, OutputExistsError
 
@@ -232,7 +233,8 @@ def _write_outputs(paths: Dict[str, Path], version: str, infos: Dict[str, List[T
             split_meta[split] = {"file": f"{split}.npz", "samples": len(recs), "sha256": sha,
                                  "scenes": summary["scenes"][split]}
         source = {"dataroot": os.path.abspath(summary["dataroot"]), "version": version,
-                  "written_by": _writer(), "splits_rule": "train list of nuscenes.utils.splits, everything else val"}
+                  "written_by": _writer(), "splits_rule": "train list of nuscenes.utils.splits, everything else val",
+                  **dataroot_origin(summary["dataroot"], version)}  # real or synthetic (seed): compare's data
         staged["gt_index"] = stage / gtc.INDEX_NAME
         staged["gt_index"].write_text(json.dumps(gtc.index_json(split_meta, source), indent=1))
         for key, tmp in staged.items():

@@ -9,6 +9,12 @@ protocols in one row (SparseDrive's pre-release collision code).
 
 Units: L2 in m; collision rates in % (ddeval results carry fractions and are multiplied by 100 here).
 
+Tables never mix datasets silently: every row carries its data (:class:`~ddeval.eval.data_ref.DataRef`: dataset --
+real nuScenes or ddeval's synthetic one with its seed --, version, split, samples; runs from metrics.json's ``data``
+block, published rows nuScenes v1.0-trainval val, 6019 samples), shown as a ``data`` marker per row and named in one
+line above the table. Marks are given only among rows on the same data; a row of unknown data (a metrics.json
+without the block) is ranked with no other row.
+
 Markdown and LaTeX mark the best value of each column in bold and the second underlined (lower is better for L2 and
 collision, higher for FPS; values are ranked as displayed, so equal shown values tie). An FPS column appears when a
 run's predictions meta (``meta.fps``) or a published row has one. With ``protocol=NAME`` the main table holds the runs
@@ -25,7 +31,9 @@ import math
 from dataclasses import dataclass
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
+from ddeval.argtypes import non_negative_int
 from ddeval.errors import InputError
+from ddeval.eval.data_ref import DataRef
 from ddeval.eval.published import PUBLISHED_ONLY_PROTOCOLS, PUBLISHED_PLANNING, PublishedRow, known_protocol
 from ddeval.metrics.protocols import PROTOCOLS
 
@@ -45,6 +53,7 @@ class _Row:
     values: Dict[Tuple[str, str], Tuple[float, ...]]  # (quantity, protocol) -> 4 values
     note: str = ""
     fps: Optional[float] = None
+    data: DataRef = DataRef()
 
 
 def _card_json(card: Mapping[str, Any]) -> str:
@@ -87,7 +96,7 @@ def _check_card(name: str, card: Mapping[str, Any], seen: Dict[str, str]) -> str
 
 
 def table_rows(results: Sequence[Any] = (), published: Union[None, str, Sequence[Any]] = None) -> List[_Row]:
-    """The rows of a comparison: published rows first (in the given order), then one row per run name."""
+    """The rows of a comparison: published rows first (in the given order), then one row per run name and data."""
     rows: List[_Row] = []
     if published == "all":
         published = PUBLISHED_PLANNING
@@ -98,15 +107,16 @@ def table_rows(results: Sequence[Any] = (), published: Union[None, str, Sequence
             if not known_protocol(proto):
                 raise InputError(f"compare: published row {r.method!r}", "a known protocol name", repr(proto))
         rows.append(_Row(r.method, "published", r.source, {("L2", r.l2_protocol): r.l2, ("Col", r.col_protocol): r.col},
-                         "" if r.verified else "protocol reported, not verified", r.fps))
+                         "" if r.verified else "protocol reported, not verified", r.fps, r.data))
     seen: Dict[str, str] = {}
-    runs: Dict[str, _Row] = {}
+    runs: Dict[Tuple[str, DataRef], _Row] = {}
     for name, res in _result_items(results):
         card = res["protocol"]
         proto = _check_card(name, card, seen)
         table = res["table"]
         col_key = card.get("reported_col_key", "obj_box_col")
-        row = runs.setdefault(name, _Row(name, "run", "this run", {}))
+        data = DataRef.from_block(res.get("data"))
+        row = runs.setdefault((name, data), _Row(name, "run", "this run", {}, data=data))
         if res.get("fps") is not None:
             row.fps = float(res["fps"])
         for qty, key, scale in (("L2", "L2", 1.0), ("Col", col_key, 100.0)):
@@ -182,21 +192,56 @@ _MARK = {"markdown": {"best": "**{}**", "second": "<u>{}</u>"},
          "latex": {"best": r"\textbf{{{}}}", "second": r"\underline{{{}}}"}}
 
 
+def _rank_groups(rows: Sequence[_Row]) -> List[List[int]]:
+    """Row indices of each set of rows ranked together: the rows on the same known data; every row of unknown data
+    alone."""
+    groups: Dict[Any, List[int]] = {}
+    for i, r in enumerate(rows):
+        groups.setdefault(r.data if r.data.known else ("unknown", i), []).append(i)
+    return list(groups.values())
+
+
+def data_markers(rows: Sequence[_Row]) -> Tuple[List[str], List[Tuple[str, str, int]]]:
+    """(marker of each row, legend [(marker, data label, number of rows)]): A, B, ... per data in order of first
+    appearance; every row of unknown data gets ``?``."""
+    letters: Dict[Any, str] = {}
+    marks = []
+    for r in rows:
+        key = r.data if r.data.known else "?"
+        if key not in letters:
+            letters[key] = "?" if key == "?" else chr(ord("A") + sum(k != "?" for k in letters))
+        marks.append(letters[key])
+    labels = {letters[r.data if r.data.known else "?"]: r.data.label() for r in rows}
+    return marks, [(m, labels[m], marks.count(m)) for m in dict.fromkeys(marks)]
+
+
+def data_line(rows: Sequence[_Row]) -> str:
+    """The line above a table: its data, or, when its rows are on different data, every data group."""
+    _, legend = data_markers(rows)
+    parts = [f"[{m}] {label} ({n} row{'s' * (n != 1)}{', not ranked' if m == '?' else ''})"
+             for m, label, n in legend]
+    if len(legend) == 1 and legend[0][0] != "?":
+        return f"Data: [{legend[0][0]}] {legend[0][1]} (all rows)."
+    return ("Rows on different data; best / second are marked only among rows on the same data: "
+            + "; ".join(parts) + ".")
+
+
 def _cells(rows: Sequence[_Row], groups: Sequence[Tuple[str, str]], digits: int, fmt: str,
            with_fps: bool) -> List[List[str]]:
-    """Formatted cells (group values, then FPS), with best / second marks for Markdown and LaTeX."""
+    """Formatted cells (group values, then FPS), with best / second marks for Markdown and LaTeX (each column
+    ranked within each set of rows on the same data)."""
     values = [[v for g in groups for v in (r.values.get(g) or (None,) * 4)] + ([r.fps] if with_fps else [])
               for r in rows]
     cells = [[_fmt(v, digits if j < 4 * len(groups) else 1) for j, v in enumerate(vals)] for vals in values]
     if fmt in _MARK and rows:
         higher = [False] * (4 * len(groups)) + ([True] if with_fps else [])
         digit_per_col = [digits] * (4 * len(groups)) + ([1] if with_fps else [])
-        columns = [[vals[j] for vals in values] for j in range(len(higher))]
-        for j, col in enumerate(columns):
-            marks = _ranks([col], [higher[j]], digit_per_col[j])
-            for i in range(len(rows)):
-                if marks[i][0]:
-                    cells[i][j] = _MARK[fmt][marks[i][0]].format(cells[i][j])
+        for members in _rank_groups(rows):
+            for j in range(len(higher)):
+                marks = _ranks([[values[i][j] for i in members]], [higher[j]], digit_per_col[j])
+                for i, mark in zip(members, marks):
+                    if mark[0]:
+                        cells[i][j] = _MARK[fmt][mark[0]].format(cells[i][j])
     return cells
 
 
@@ -209,34 +254,39 @@ def _split_published(rows: Sequence[_Row], protocol: str) -> Tuple[List[_Row], L
         else:
             kept = {k: v for k, v in r.values.items() if k[1] == protocol}
             if kept or r.kind == "published":
-                main.append(_Row(r.name, r.kind, r.source, kept, r.note, r.fps))
+                main.append(_Row(r.name, r.kind, r.source, kept, r.note, r.fps, r.data))
     return main, other
 
 
 def _render(rows: Sequence[_Row], fmt: str, digits: int) -> str:
-    """One Markdown / LaTeX table (column groups per protocol, FPS when known, protocol notes, sources)."""
+    """One Markdown / LaTeX table: its data line, then method, data marker, column groups per protocol, FPS when
+    known; then the protocol notes and sources."""
     groups = _groups(rows)
     with_fps = any(r.fps is not None for r in rows)
     cells = _cells(rows, groups, digits, fmt, with_fps)
     sources = list(dict.fromkeys(r.source for r in rows if r.kind == "published"))
     labels = [r.name + (f" [{sources.index(r.source) + 1}]" if r.kind == "published" else "")
               + (" (unverified protocol)" if r.note else "") for r in rows]
+    markers, _ = data_markers(rows)
     notes = _protocol_notes(groups)
     if fmt == "markdown":
-        head = ["method"] + [f"{q} {s} ({UNITS[q]}) [{p}]" for q, p in groups for s in STEPS] + (
+        head = ["method", "data"] + [f"{q} {s} ({UNITS[q]}) [{p}]" for q, p in groups for s in STEPS] + (
             ["FPS"] if with_fps else [])
-        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        lines += ["| " + " | ".join([lab] + [c or "–" for c in cs]) + " |" for lab, cs in zip(labels, cells)]
+        lines = [data_line(rows), "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        lines += ["| " + " | ".join([lab, m] + [c or "–" for c in cs]) + " |"
+                  for lab, m, cs in zip(labels, markers, cells)]
         lines += ["", "Column groups are protocols:"] + [f"- {n}" for n in notes]
         lines += ["", "Sources:"] + [f"[{i + 1}] {s}" for i, s in enumerate(sources)] if sources else []
         return "\n".join(lines) + "\n"
-    spec = "l" + "".join("|cccc" for _ in groups) + ("|c" if with_fps else "")
-    top = " & ".join([""] + [rf"\multicolumn{{4}}{{c}}{{{q} ({_latex_escape(UNITS[q])}), "
-                             rf"\texttt{{{_latex_escape(p)}}}}}" for q, p in groups] + (["FPS"] if with_fps else []))
-    sub = " & ".join(["Method"] + list(STEPS) * len(groups) + ([""] if with_fps else []))
-    body = [" & ".join([_latex_escape(lab)] + [c or "--" for c in cs]) + r" \\" for lab, cs in zip(labels, cells)]
-    lines = [rf"\begin{{tabular}}{{{spec}}}", r"\hline", top + r" \\", sub + r" \\", r"\hline", *body, r"\hline",
-             r"\end{tabular}", "", "% Column groups are protocols:"]
+    spec = "lc" + "".join("|cccc" for _ in groups) + ("|c" if with_fps else "")
+    top = " & ".join(["", ""] + [rf"\multicolumn{{4}}{{c}}{{{q} ({_latex_escape(UNITS[q])}), "
+                                 rf"\texttt{{{_latex_escape(p)}}}}}" for q, p in groups]
+                     + (["FPS"] if with_fps else []))
+    sub = " & ".join(["Method", "Data"] + list(STEPS) * len(groups) + ([""] if with_fps else []))
+    body = [" & ".join([_latex_escape(lab), m] + [c or "--" for c in cs]) + r" \\"
+            for lab, m, cs in zip(labels, markers, cells)]
+    lines = ["% " + data_line(rows), rf"\begin{{tabular}}{{{spec}}}", r"\hline", top + r" \\",
+             sub + r" \\", r"\hline", *body, r"\hline", r"\end{tabular}", "", "% Column groups are protocols:"]
     lines += [f"% {n}" for n in notes] + [f"% [{i + 1}] {s}" for i, s in enumerate(sources)]
     return "\n".join(lines) + "\n"
 
@@ -248,6 +298,8 @@ def compare(results: Sequence[Any] = (), published: Union[None, str, Sequence[An
     Args:
         results: metrics dicts with their protocol card (``PlanningResult.to_dict()``, optionally with ``"name"``),
             ``(name, dict)`` pairs, or ``(name, PlanningResult)`` pairs. One run may appear under several protocols.
+            A dict's ``"data"`` (metrics.json's ``data`` block) says what it was computed on; without it the run is
+            on unknown data and ranked with no other row.
         published: ``"all"``, a sequence of :class:`~ddeval.eval.published.PublishedRow` (see ``published_rows``),
             or None.
         fmt: ``"markdown"``, ``"latex"`` or ``"csv"``.
@@ -257,7 +309,8 @@ def compare(results: Sequence[Any] = (), published: Union[None, str, Sequence[An
             under their own protocol columns; CSV: ``kind`` = ``published (other protocol)``).
 
     Returns:
-        The table as text; Markdown and LaTeX end with the protocol of every column group and the row sources.
+        The table as text; Markdown and LaTeX start with the data line (the data of the rows, or every data group
+        when they differ) and end with the protocol of every column group and the row sources.
 
     Raises:
         InputError: an unknown format, a malformed result, or a card that reuses a protocol name with different
@@ -272,16 +325,17 @@ def compare(results: Sequence[Any] = (), published: Union[None, str, Sequence[An
             raise InputError("compare: protocol", "a known protocol name", repr(protocol))
         rows, other = _split_published(rows, protocol)
     if fmt == "csv":
-        every = rows + [_Row(r.name, "published (other protocol)", r.source, r.values, r.note, r.fps) for r in other]
+        every = rows + [_Row(r.name, "published (other protocol)", r.source, r.values, r.note, r.fps, r.data)
+                        for r in other]
         groups = _groups(every)
         with_fps = any(r.fps is not None for r in every)
         cells = _cells(every, groups, digits, fmt, with_fps)
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
-        w.writerow(["method", "kind", "source"] + [f"{q}_{s}[{p}]" for q, p in groups for s in STEPS]
+        w.writerow(["method", "kind", "source", "data"] + [f"{q}_{s}[{p}]" for q, p in groups for s in STEPS]
                    + (["fps"] if with_fps else []))
         for r, c in zip(every, cells):
-            w.writerow([r.name, r.kind, r.source] + c)
+            w.writerow([r.name, r.kind, r.source, r.data.label()] + c)
         return buf.getvalue()
     text = _render(rows, fmt, digits)
     if other:
@@ -291,7 +345,8 @@ def compare(results: Sequence[Any] = (), published: Union[None, str, Sequence[An
 
 
 def load_metrics_runs(paths: Sequence[str], protocol: Optional[str] = None) -> List[Tuple[str, Mapping[str, Any]]]:
-    """(run name, planning result dict) pairs from `ddeval score` metrics.json files, optionally one protocol."""
+    """(run name, planning result dict) pairs from `ddeval score` metrics.json files, optionally one protocol; each
+    result carries the file's ``data`` block (None in files written before it existed) and ``meta.fps``."""
     runs: List[Tuple[str, Mapping[str, Any]]] = []
     for path in paths:
         try:
@@ -303,9 +358,10 @@ def load_metrics_runs(paths: Sequence[str], protocol: Optional[str] = None) -> L
             raise InputError(path, "schema 'ddeval.metrics' (a `ddeval score` output)",
                              repr(doc.get("schema") if isinstance(doc, dict) else type(doc).__name__))
         fps = (doc.get("meta") or {}).get("fps")
+        extra = {"data": doc.get("data"), **({"fps": fps} if fps is not None else {})}
         for name, result in doc.get("planning", {}).items():
             if protocol is None or name == protocol:
-                runs.append((str(doc.get("model") or path), dict(result, fps=fps) if fps is not None else result))
+                runs.append((str(doc.get("model") or path), dict(result, **extra)))
     if protocol is not None and not runs:
         raise InputError("--protocol", f"a protocol scored in {list(paths)}", repr(protocol),
                          "run `ddeval score --protocol all` or choose one of those scored")
@@ -318,7 +374,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--published", action="store_true", help="add the published rows (with their protocols)")
     p.add_argument("--protocol", default=None, help="only this protocol's columns from the runs")
     p.add_argument("--format", dest="fmt", default="md", choices=["md", "latex", "csv"], help="table format")
-    p.add_argument("--digits", type=int, default=2, help="decimals shown")
+    p.add_argument("--digits", type=non_negative_int, default=2, help="decimals shown")
 
 
 def run(args: argparse.Namespace) -> int:

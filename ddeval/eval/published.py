@@ -7,6 +7,9 @@ names of :data:`ddeval.metrics.protocols.PROTOCOLS` -- or ``sparsedrive_prerelea
 collision code, which no repository contains and ddeval cannot recompute (its L2 is the released ``sparsedrive`` L2).
 ``tests/test_compare.py`` checks that these tables equal the CSV files when the reference folder is present.
 
+Every published row is on the full nuScenes val split (v1.0-trainval, 6019 samples: ``PublishedRow.data``);
+``ddeval compare`` ranks them only against runs on the same data.
+
 Units as published: L2 in metres, collision rates in **percent** (ddeval's own results carry fractions).
 """
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Dict, Optional, Tuple
 
+from ddeval.eval.data_ref import NUSCENES_VAL, DataRef
 from ddeval.metrics.protocols import PROTOCOLS
 
 __all__ = ["PublishedRow", "PerceptionRow", "PUBLISHED_PLANNING", "PUBLISHED_PERCEPTION", "PUBLISHED_ONLY_PROTOCOLS",
@@ -45,6 +49,7 @@ class PublishedRow:
         source: where the numbers were published; protocol_note: the CSV's description of the convention.
         l2_protocol / col_protocol: protocol names (see the module docstring).
         verified: False where the convention is reported but could not be checked against code (OccNet).
+        data: the data the numbers were computed on; every published row: nuScenes v1.0-trainval val (6019 samples).
     """
 
     method: str
@@ -58,6 +63,7 @@ class PublishedRow:
     l2_protocol: str
     col_protocol: str
     verified: bool = True
+    data: DataRef = NUSCENES_VAL
 
 
 @dataclass(frozen=True)

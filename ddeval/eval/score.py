@@ -292,11 +292,16 @@ def format_perception(doc: Dict[str, Any]) -> List[str]:
 
 def metrics_document(pred_path: str, preds: Predictions, cache: GTCache, gt_dir: str,
                      planning: Dict[str, PlanningResult], extra: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
+    """metrics.json; its ``data`` block (dataset, synthetic seed, version, split, samples: ``ddeval.eval.data_ref``)
+    is what `ddeval compare` ranks rows within."""
+    from ddeval.eval.data_ref import data_block
+
+    scored = len([t for t in cache.tokens if t in preds.results])
     doc = {"schema": METRICS_SCHEMA, "schema_version": METRICS_VERSION, "predictions": os.path.abspath(pred_path),
            "model": preds.meta.get("model"), "inputs": preds.meta.get("inputs"), "tasks": preds.tasks,
            "meta": preds.meta,
-           "gt": {"dir": os.path.abspath(gt_dir), "split": cache.split, "samples": len(cache),
-                  "scored": len([t for t in cache.tokens if t in preds.results])},
+           "data": data_block(cache.meta.get("source") or {}, cache.split, len(cache), scored),
+           "gt": {"dir": os.path.abspath(gt_dir), "split": cache.split, "samples": len(cache), "scored": scored},
            "planning": {name: r.to_dict() for name, r in planning.items()}}
     doc.update(extra or {})
     return doc
