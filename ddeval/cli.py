@@ -4,10 +4,11 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import traceback
 from typing import Callable, Dict, Optional, Sequence
 
 from ddeval import __version__
-from ddeval.errors import DdevalError
+from ddeval.errors import DdevalError, one_line, os_error_message
 
 log = logging.getLogger("ddeval")
 
@@ -84,14 +85,35 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 2
     _setup_logging(args.log_level, args.quiet)
     run: Callable[[argparse.Namespace], int] = args._run
+    debug = args.log_level == "DEBUG"
     try:
         return int(run(args))
-    except DdevalError as exc:
-        print(f"ddeval {args.command}: error: {exc}", file=sys.stderr)
-        return exc.exit_code
     except KeyboardInterrupt:
         print(f"ddeval {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BaseException as exc:  # the last line of defence: one line, a traceback only with DEBUG
+        return _report(args.command, exc, debug)
+
+
+def _report(command: str, exc: BaseException, debug: bool) -> int:
+    """Print the one-line message of a failed command (and its traceback with DEBUG); returns the exit status.
+
+    DdevalError (the user's input, raised where it is read) and OSError on a path (an unreadable, missing or
+    wrong-kind file the checks did not catch) exit 2; anything else is a bug in ddeval and exits 1.
+    """
+    if isinstance(exc, SystemExit):
+        raise exc
+    if debug:
+        traceback.print_exception(type(exc), exc, exc.__traceback__, file=sys.stderr)
+    if isinstance(exc, DdevalError):
+        print(f"ddeval {command}: error: {one_line(str(exc))}", file=sys.stderr)
+        return exc.exit_code
+    if isinstance(exc, OSError) and exc.filename is not None:
+        print(f"ddeval {command}: error: {os_error_message(exc)}", file=sys.stderr)
+        return 2
+    print(f"ddeval {command}: internal error (a bug, please report it with --log-level DEBUG output): "
+          f"{type(exc).__name__}: {one_line(str(exc))}", file=sys.stderr)
+    return 1
 
 
 if __name__ == "__main__":

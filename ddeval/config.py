@@ -17,7 +17,9 @@ import dataclasses
 import difflib
 import importlib
 import importlib.util
+import math
 import os
+import traceback
 import typing
 from typing import Any, Dict, Iterable, List
 
@@ -33,21 +35,107 @@ class ConfigError(DdevalError):
 def load_config(path: str, overrides: Iterable[str] = ()) -> Any:
     """Run the config file at `path`, take its `config` object and apply `key=value` overrides."""
     if not os.path.isfile(path):
-        raise ConfigError(f"config file {path}: not found; pass the path of a .py config (see configs/)")
-    spec = importlib.util.spec_from_file_location(f"ddeval_config_{abs(hash(os.path.abspath(path)))}", path)
-    module = importlib.util.module_from_spec(spec)
-    try:
-        spec.loader.exec_module(module)  # type: ignore[union-attr]
-    except TypeError as exc:  # e.g. an unknown keyword argument of a config dataclass
-        raise ConfigError(f"config file {path}: {exc}") from None
+        found = "a directory" if os.path.isdir(path) else "no file (not found)"
+        raise ConfigError(f"config file {path}: expected a .py config file, found {found}; pass the path of a "
+                          f".py config (see configs/)")
+    module = _run_config_file(path)
     if not hasattr(module, "config"):
-        raise ConfigError(f"config file {path}: expected a module-level `config = ...`, found none")
+        raise ConfigError(f"config file {path}: expected a module-level `config = ...`, found none; assign the "
+                          f"config object to the name `config`")
     config = module.config
-    if not dataclasses.is_dataclass(config):
-        raise ConfigError(f"config file {path}: `config` must be a dataclass instance, found {type(config).__name__}")
+    if not dataclasses.is_dataclass(config) or isinstance(config, type):
+        found = f"the class {config.__name__}" if isinstance(config, type) else type(config).__name__
+        raise ConfigError(f"config file {path}: expected `config` to be a dataclass instance, found {found}; "
+                          f"e.g. config = Experiment(model=...)")
     for item in overrides:
         config = apply_override(config, item)
+    validate_config(config)
     return config
+
+
+def _run_config_file(path: str) -> Any:
+    """Execute the config file as a fresh module; whatever goes wrong in it is a :class:`ConfigError` naming the
+    file and the line."""
+    spec = importlib.util.spec_from_file_location(f"ddeval_config_{abs(hash(os.path.abspath(path)))}", path)
+    module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+    try:
+        spec.loader.exec_module(module)  # type: ignore[union-attr]
+    except SyntaxError as exc:
+        raise ConfigError(f"config file {path}: expected valid Python, found a syntax error at line {exc.lineno}: "
+                          f"{exc.msg}; fix the file") from None
+    except ImportError as exc:
+        raise ConfigError(f"config file {path}: expected its imports to resolve, found {type(exc).__name__} at "
+                          f"{_line_in(exc, path)}: {exc}; fix the import, or install the package "
+                          f"(`pip install -e .` makes ddeval_plugins importable)") from None
+    except Exception as exc:  # its own code failed: a TypeError for an unknown config field, a NameError, ...
+        raise ConfigError(f"config file {path}: expected a file that runs, found {type(exc).__name__} at "
+                          f"{_line_in(exc, path)}: {exc}; fix the file") from None
+    return module
+
+
+def _line_in(exc: BaseException, path: str) -> str:
+    """'line N' of the deepest traceback frame in the config file ``path``."""
+    frames = [f for f in traceback.extract_tb(exc.__traceback__)
+              if os.path.abspath(f.filename) == os.path.abspath(path)]
+    return f"line {frames[-1].lineno}" if frames else "import"
+
+
+# ------------------------------------------------------------------------------------------------ value ranges
+def validate_config(config: Any) -> None:
+    """Run the ``validate()`` of every dataclass in the tree; the problems, each prefixed with its key path
+    (``train.iterations: expected a positive integer, found -5``), are one :class:`ConfigError`.
+
+    A config dataclass's ``validate(self) -> List[str]`` returns ``"field: expected ..., found ..."`` lines; the
+    helpers :func:`positive`, :func:`non_negative` and :func:`in_range` build them.
+    """
+    problems = list(_problems(config, ""))
+    if problems:
+        shown = "; ".join(problems[:4]) + (f"; (+{len(problems) - 4} more)" if len(problems) > 4 else "")
+        raise ConfigError(f"{shown}; fix the config file or its --set override")
+
+
+def _problems(node: Any, prefix: str) -> Iterable[str]:
+    if dataclasses.is_dataclass(node) and not isinstance(node, type):
+        check = getattr(node, "validate", None)
+        if callable(check):
+            yield from (prefix + line for line in check())
+        for f in dataclasses.fields(node):
+            yield from _problems(getattr(node, f.name), f"{prefix}{f.name}.")
+    elif isinstance(node, (list, tuple)):
+        for i, item in enumerate(node):
+            yield from _problems(item, f"{prefix}{i}.")
+
+
+def positive(node: Any, *names: str) -> List[str]:
+    """Problems of the fields ``names`` of ``node`` that are not numbers > 0 (integers where the value is an int)."""
+    return [p for name in names for p in _range_problem(node, name, 0, None, low_open=True)]
+
+
+def non_negative(node: Any, *names: str) -> List[str]:
+    """Problems of the fields ``names`` of ``node`` that are not numbers >= 0."""
+    return [p for name in names for p in _range_problem(node, name, 0, None, low_open=False)]
+
+
+def in_range(node: Any, name: str, low: float, high: float, low_open: bool = False) -> List[str]:
+    """The problem of field ``name`` of ``node`` when it lies outside [low, high] (or (low, high])."""
+    return _range_problem(node, name, low, high, low_open)
+
+
+def _range_problem(node: Any, name: str, low: float, high: Any, low_open: bool) -> List[str]:
+    value = getattr(node, name)
+    is_int = isinstance(value, int) and not isinstance(value, bool)
+    if not is_int and not (isinstance(value, float) and math.isfinite(value)):
+        return [f"{name}: expected a finite number, found {value!r}"]
+    ok = (value > low if low_open else value >= low) and (high is None or value <= high)
+    if ok:
+        return []
+    if high is not None:
+        expected = f"a value in {'(' if low_open else '['}{low}, {high}]"
+    elif is_int:
+        expected = "a positive integer" if low_open and low == 0 else f"an integer >= {low}"
+    else:
+        expected = "a positive number" if low_open and low == 0 else f"a number >= {low}"
+    return [f"{name}: expected {expected}, found {value!r}"]
 
 
 def apply_override(config: Any, item: str) -> Any:

@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal, Tuple
+from typing import Any, List, Literal, Tuple
+
+from ddeval.config import in_range, non_negative, positive
 
 
 @dataclass(frozen=True)
@@ -27,6 +29,16 @@ class DataConfig:
     sequences_split_num: int = 2
     dataset: Any = None
 
+    def validate(self) -> List[str]:
+        """Out-of-range values ("field: expected ..., found ...", see :func:`ddeval.config.validate_config`)."""
+        problems = positive(self, "batch_size", "sequences_split_num") + non_negative(self, "num_workers")
+        if len(self.input_size) != 2 or not all(isinstance(v, int) and v > 0 for v in self.input_size):
+            problems.append(f"input_size: expected two positive integers (W, H), found {self.input_size!r}")
+        for name in ("infos_dir", "train_split", "test_split"):
+            if not isinstance(getattr(self, name), str) or not getattr(self, name):
+                problems.append(f"{name}: expected a non-empty string, found {getattr(self, name)!r}")
+        return problems
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -49,11 +61,22 @@ class TrainConfig:
     max_nonfinite_steps: int = 5  # stop after this many skipped (NaN/Inf) steps in a row
     scale_lr_by_batch: bool = True  # lr is given for `base_batch_size` samples per step
     base_batch_size: int = 8
+    # torchrun: DistributedDataParallel looks for parameters without a gradient after each forward (needed when a
+    # model skips a branch on some steps; they then get no update, as on one process); False is faster
+    find_unused_parameters: bool = False
+
+    def validate(self) -> List[str]:
+        """Out-of-range values ("field: expected ..., found ...", see :func:`ddeval.config.validate_config`)."""
+        return (positive(self, "iterations", "lr", "checkpoint_interval", "log_interval", "max_nonfinite_steps",
+                         "base_batch_size")
+                + non_negative(self, "weight_decay", "backbone_lr_mult", "warmup_iters", "seed")
+                + in_range(self, "warmup_ratio", 0.0, 1.0, low_open=True)
+                + in_range(self, "min_lr_ratio", 0.0, 1.0))  # any grad_clip: <= 0 measures without clipping
 
 
 @dataclass(frozen=True)
 class Experiment:
-    """model: a plugin config dataclass with `build() -> ddeval.interfaces.Planner`."""
+    """model: a plugin config dataclass with `build() -> ddeval.interfaces.DrivingModel`."""
 
     model: Any
     name: str = "experiment"

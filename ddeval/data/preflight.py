@@ -21,6 +21,25 @@ VERSIONS = {"v1.0-mini": 404, "v1.0-trainval": 34149}
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
           "scene", "sample", "sample_data", "sample_annotation", "map")
 LOCATIONS = ("boston-seaport", "singapore-hollandvillage", "singapore-onenorth", "singapore-queenstown")
+#: Fields of each table's records that the devkit and the converter read (the nuScenes schema).
+TABLE_FIELDS = {
+    "category": ("token", "name", "description"),
+    "attribute": ("token", "name", "description"),
+    "visibility": ("token", "level", "description"),
+    "instance": ("token", "category_token", "nbr_annotations", "first_annotation_token", "last_annotation_token"),
+    "sensor": ("token", "channel", "modality"),
+    "calibrated_sensor": ("token", "sensor_token", "translation", "rotation", "camera_intrinsic"),
+    "ego_pose": ("token", "translation", "rotation", "timestamp"),
+    "log": ("token", "logfile", "vehicle", "date_captured", "location"),
+    "scene": ("token", "log_token", "nbr_samples", "first_sample_token", "last_sample_token", "name"),
+    "sample": ("token", "timestamp", "scene_token", "prev", "next"),
+    "sample_data": ("token", "sample_token", "ego_pose_token", "calibrated_sensor_token", "timestamp",
+                    "fileformat", "is_key_frame", "filename", "prev", "next"),
+    "sample_annotation": ("token", "sample_token", "instance_token", "visibility_token", "attribute_tokens",
+                          "translation", "size", "rotation", "prev", "next", "num_lidar_pts", "num_radar_pts"),
+    "map": ("token", "log_tokens", "category", "filename"),
+}
+TABLE_FIX = "re-extract the nuScenes metadata archive (v1.0-*/ holds the 13 JSON tables)"
 #: The devkit refuses map expansions whose version string compares below this one.
 MIN_MAP_VERSION = "1.3"
 _MAP_FIX = ("download 'nuScenes-map-expansion-v1.3' from nuscenes.org and unpack it into <dataroot>/maps/ (it adds "
@@ -38,7 +57,8 @@ def check_dataroot(dataroot: str, version: str) -> List[str]:
         raise InputError("--version", f"one of {sorted(VERSIONS)}", repr(version),
                          "v1.0-test has no annotations, so there is nothing to evaluate against")
     if not os.path.isdir(dataroot):
-        raise InputError("--dataroot", "an existing nuScenes folder", f"no folder at {dataroot}",
+        found = f"a file at {dataroot}" if os.path.exists(dataroot) else f"no folder at {dataroot}"
+        raise InputError("--dataroot", "an existing nuScenes folder", found,
                          "pass the folder that holds v1.0-*/, samples/, sweeps/, maps/ and can_bus/")
     versions_here = sorted(d for d in os.listdir(dataroot)
                            if d.startswith("v1.0-") and os.path.isdir(os.path.join(dataroot, d)))
@@ -64,6 +84,54 @@ def check_tables(dataroot: str, version: str, versions_here: Optional[List[str]]
     if missing:
         raise InputError(f"nuScenes tables in {folder}", f"all 13 tables {list(TABLES)}",
                          f"missing {[m + '.json' for m in missing]}", "re-extract the metadata archive")
+    for table in TABLES:
+        check_table_ends(os.path.join(folder, f"{table}.json"))
+
+
+def check_table_ends(path: str) -> None:
+    """A table file starts with '[' and ends with ']' (cheap on 400 MB files: catches truncated files and JSON
+    objects before minutes of devkit loading; the full parse is the devkit's, see :func:`diagnose_tables`)."""
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        head = f.read(256).lstrip()
+        f.seek(max(0, size - 256))
+        tail = f.read().rstrip()
+    if head[:1] == b"[" and tail[-1:] == b"]":
+        return
+    if head[:1] == b"{" and tail[-1:] == b"}":
+        found = "a JSON object"
+    elif not head:
+        found = "an empty file"
+    else:
+        found = f"a file that starts with {head[:12]!r} and ends with {tail[-12:]!r} (truncated or not JSON)"
+    raise InputError(f"table {path}", "a JSON list of records", found, TABLE_FIX)
+
+
+def diagnose_tables(dataroot: str, version: str, exc: BaseException) -> InputError:
+    """The error to report when the devkit fails to load the tables with ``exc``: the first table that does not
+    parse, is not a list of records or lacks a field (see :func:`check_records`), else ``exc`` itself."""
+    from ddeval.fileio import read_json
+
+    folder = os.path.join(dataroot, version)
+    for table in TABLES:
+        path = os.path.join(folder, f"{table}.json")
+        try:
+            check_records(table, read_json(path, "table", TABLE_FIX, expect=list), path)
+        except InputError as err:
+            return err
+    return InputError(f"nuScenes tables in {folder}", "tables the nuScenes devkit loads",
+                      f"{type(exc).__name__}: {exc}", TABLE_FIX)
+
+
+def check_records(table: str, records: List, path: str) -> None:
+    """Every record of ``table`` is a JSON object with the fields of the nuScenes schema (:data:`TABLE_FIELDS`)."""
+    need = TABLE_FIELDS[table]
+    for i, rec in enumerate(records):
+        if not isinstance(rec, dict):
+            raise InputError(f"table {path}, record {i}", "a JSON object", type(rec).__name__, TABLE_FIX)
+        missing = [k for k in need if k not in rec]
+        if missing:
+            raise InputError(f"table {path}, record {i}", f"the fields {list(need)}", f"no {missing}", TABLE_FIX)
 
 
 def check_map_expansion(dataroot: str) -> None:
@@ -104,19 +172,19 @@ def check_can_bus(dataroot: str) -> None:
     """``<dataroot>/can_bus/`` exists (the devkit's NuScenesCanBus needs it)."""
     folder = os.path.join(dataroot, "can_bus")
     if not os.path.isdir(folder):
-        raise InputError("nuScenes CAN bus expansion", f"a folder {folder}", "none",
+        raise InputError("nuScenes CAN bus expansion", f"a folder {folder}",
+                         "a file" if os.path.exists(folder) else "none",
                          "download 'CAN bus expansion' from nuscenes.org and unpack it into the dataroot "
                          "(it creates can_bus/)")
 
 
 def check_map_pngs(dataroot: str, version: str) -> None:
     """Every map PNG named in ``map.json`` exists (the devkit asserts this at load)."""
+    from ddeval.fileio import read_json
+
     path = os.path.join(dataroot, version, "map.json")
-    try:
-        with open(path, "r") as f:
-            records = json.load(f)
-    except ValueError as exc:
-        raise InputError(f"table {path}", "valid JSON", f"{type(exc).__name__}: {exc}", "re-extract it") from None
+    records = read_json(path, "table", TABLE_FIX, expect=list)
+    check_records("map", records, path)
     missing = [r.get("filename", "?") for r in records
                if not os.path.isfile(os.path.join(dataroot, r.get("filename", "")))]
     if missing:

@@ -3,9 +3,12 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 from typing import Any
 
+from ddeval.argtypes import check_input_folder, check_output_file, check_output_folder, positive_int
 from ddeval.config import ConfigError, load_config
+from ddeval.errors import InputError
 
 log = logging.getLogger("ddeval")
 
@@ -16,7 +19,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
                    help="override a config field, e.g. --set train.lr=3e-4 (repeatable)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
                    help="auto: CUDA when available (NCCL under torchrun), else CPU (gloo)")
-    p.add_argument("--threads", type=int, default=None, metavar="N",
+    p.add_argument("--threads", type=positive_int, default=None, metavar="N",
                    help="torch intra-op CPU threads (default: torch's choice, or OMP_NUM_THREADS); 1 is fastest "
                         "for small models on a busy CPU")
 
@@ -53,7 +56,11 @@ def run_train(args: argparse.Namespace) -> int:
     """Load the config (with --set overrides) and train; 0 on success (errors are DdevalErrors)."""
     from ddeval.engine.train import train
 
+    from ddeval.engine.loaders import infos_path
+
+    check_output_folder(args.work_dir, "--work-dir")
     experiment = _load_experiment(args.config, args.set)
+    infos_path(experiment.data.infos_dir, experiment.data.train_split)  # before the work dir is made
     _set_threads(args)
     result = train(experiment, args.work_dir, resume=args.resume, overwrite=args.overwrite, device=args.device,
                    progress=not getattr(args, "quiet", False))
@@ -76,9 +83,17 @@ def add_test_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_test(args: argparse.Namespace) -> int:
     """Load the config (with --set overrides) and write the predictions file; 0 on success."""
+    from ddeval.engine.loaders import infos_path
     from ddeval.engine.test import run_test as _run
 
+    check_output_file(args.out, "--out", args.overwrite)
+    if args.data is not None:
+        check_input_folder(args.data, "--data", "pass the folder `ddeval create-data` wrote (it holds <split>.pkl)")
+    if args.checkpoint is not None and not os.path.exists(args.checkpoint):
+        raise InputError(f"--checkpoint {args.checkpoint}", "a checkpoint file or a training work dir",
+                         "nothing there", "pass WORK_DIR/iter_*.pt (or the work dir) from `ddeval train`")
     experiment = _load_experiment(args.config, args.set)
+    infos_path(args.data or experiment.data.infos_dir, args.split or experiment.data.test_split)
     _set_threads(args)
     summary = _run(experiment, args.out, checkpoint=args.checkpoint, infos_dir=args.data, split=args.split,
                    config_path=args.config, overwrite=args.overwrite, device=args.device,
