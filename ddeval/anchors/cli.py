@@ -10,7 +10,9 @@ from pathlib import Path
 from typing import List
 
 from ddeval.anchors.build import AnchorSet, build_anchors
-from ddeval.anchors.extract import RANGE_M, extract, load_infos
+from ddeval.argtypes import check_output_folder, non_negative_int, positive_float, positive_int
+from ddeval.anchors.extract import RANGE_M, extract
+from ddeval.data.info_file import load_infos
 from ddeval.anchors.io import DEFAULT_K, KINDS, anchor_stem, save_anchors, save_npy
 from ddeval.fileio import sha256_file
 from ddeval.anchors.report import coverage, format_coverage, plot_anchors, write_coverage
@@ -26,14 +28,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "Pickles can run arbitrary code: only pass files from a trusted source")
     parser.add_argument("--kind", choices=KINDS + ("all",), default="all", help="which anchors to cluster")
     parser.add_argument("--out", required=True, help="output folder for the anchor files")
-    parser.add_argument("--k", type=int, default=None,
+    parser.add_argument("--k", type=positive_int, default=None,
                         help=f"clusters per group (default per kind: {DEFAULT_K}); only with a single --kind")
-    parser.add_argument("--seed", type=int, default=0, help="root seed; same seed -> identical anchors")
-    parser.add_argument("--n-init", type=int, default=10, help="k-means restarts per group (best kept)")
-    parser.add_argument("--max-iter", type=int, default=300, help="Lloyd iterations per restart (cap)")
-    parser.add_argument("--breathe", type=int, default=5,
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="root seed; same seed -> identical anchors")
+    parser.add_argument("--n-init", type=positive_int, default=10, help="k-means restarts per group (best kept)")
+    parser.add_argument("--max-iter", type=positive_int, default=300, help="Lloyd iterations per restart (cap)")
+    parser.add_argument("--breathe", type=non_negative_int, default=5,
                         help="breathing-k-means global moves per restart (0 = off; faster on big det sets)")
-    parser.add_argument("--range", type=float, default=RANGE_M, dest="range_m",
+    parser.add_argument("--range", type=positive_float, default=RANGE_M, dest="range_m",
                         help="motion/det: keep boxes with sqrt(x^2+y^2) < this (m), as SparseDrive")
     parser.add_argument("--npy", action="store_true",
                         help="also write SparseDrive-compatible kmeans_<kind>_<K>.npy files")
@@ -49,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
                          "run once per kind, e.g. --kind plan --k 6")
     if args.k is not None and args.k < 1:
         raise InputError("--k", "a positive integer", str(args.k))
+    check_output_folder(args.out, "--out")
     out = Path(args.out)
     for kind in kinds:
         _check_outputs(out, kind, _k(args, kind), args)

@@ -14,8 +14,9 @@ only load info pickles from a trusted source.
 
 Speed: the devkit tables are loaded once in the parent and shared with the worker processes by ``fork`` (or loaded
 once per worker where only ``spawn`` exists); map geometry is built once per location; scenes are converted in
-parallel, each with vectorised box / future / CAN-bus work. Everything is written under a temporary folder inside
-``out_dir`` and renamed into place at the end, so a failed run leaves no partial output.
+parallel, each with vectorised box / future / CAN-bus work. Everything is written under a hidden temporary folder
+next to ``out_dir`` and renamed into place at the end, so a failed or killed run leaves no partial output; bad
+inputs (tables, maps, ``--out``) are :class:`InputError` before the work starts.
 """
 from __future__ import annotations
 
@@ -25,8 +26,6 @@ import logging
 import multiprocessing
 import os
 import pickle
-import shutil
-import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -38,8 +37,11 @@ from ddeval.data import gt_cache as gtc
 from ddeval.data.infos import SceneResult, build_scene
 from ddeval.data.map_vectors import LocationMap
 from ddeval.data.origin import dataroot_origin
-from ddeval.data.preflight import VERSIONS, check_dataroot, check_sample_count
+from ddeval.data.preflight import (
+    TABLE_FIX, TABLES, VERSIONS, check_dataroot, check_records, check_sample_count, diagnose_tables,
+)
 from ddeval.errors import InputError, OutputExistsError
+from ddeval.fileio import staged_folder
 
 log = logging.getLogger(__name__)
 
@@ -77,17 +79,11 @@ def create_data(dataroot: str, version: str, out_dir: str, workers: int = 2, ove
     """
     t0 = time.time()
     paths = output_paths(out_dir)
-    if not overwrite:
-        for p in paths.values():
-            if p.exists():
-                raise OutputExistsError(str(p))
+    check_outputs(out_dir, paths, overwrite)
     if workers < 1:
         raise InputError("--workers", "a positive integer", str(workers))
     warnings = check_dataroot(dataroot, version)
-
-    from nuscenes.nuscenes import NuScenes
-
-    nusc = NuScenes(version=version, dataroot=dataroot, verbose=False)
+    nusc = load_devkit(dataroot, version)
     warnings += check_sample_count(len(nusc.sample), version)
     train_scenes = train_scene_tokens(nusc, version)
     locations = sorted({nusc.get("log", s["log_token"])["location"] for s in nusc.scene})
@@ -125,6 +121,39 @@ def create_data(dataroot: str, version: str, out_dir: str, workers: int = 2, ove
     summary["write_seconds"] = round(time.time() - t_write, 2)
     summary["seconds"] = round(time.time() - t0, 2)
     return summary
+
+
+def check_outputs(out_dir: str | Path, paths: Dict[str, Path], overwrite: bool) -> None:
+    """Before any work: ``out_dir`` is a folder (or absent), no output exists unless ``overwrite``, and none is a
+    folder."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}", "a folder (or a path to create)", "a file",
+                         "pass a folder for train.pkl, val.pkl and gt_cache/")
+    for p in paths.values():
+        if p.is_dir() or (p.parent.exists() and not p.parent.is_dir()):
+            raise InputError(f"--out {out}", f"room for the file {p}", "a folder or file in the way",
+                             "remove it or choose another --out")
+        if p.exists() and not overwrite:
+            raise OutputExistsError(str(p))
+
+
+def load_devkit(dataroot: str, version: str) -> Any:
+    """The devkit's ``NuScenes`` of the dataroot, its tables checked; a table that does not load or lacks a field
+    of the nuScenes schema is one :class:`InputError` naming the file (:func:`ddeval.data.preflight.diagnose_tables`).
+    """
+    from nuscenes.nuscenes import NuScenes
+
+    try:
+        nusc = NuScenes(version=version, dataroot=dataroot, verbose=False)
+    except (ValueError, KeyError, TypeError, IndexError, AttributeError, AssertionError) as exc:
+        raise diagnose_tables(dataroot, version, exc) from exc
+    for table in TABLES:
+        check_records(table, getattr(nusc, table), os.path.join(dataroot, version, f"{table}.json"))
+    if not nusc.sample:
+        raise InputError(f"table {os.path.join(dataroot, version, 'sample.json')}", "at least one sample",
+                         "an empty list", TABLE_FIX)
+    return nusc
 
 
 def train_scene_tokens(nusc, version: str) -> set:
@@ -171,7 +200,13 @@ def _init_worker(dataroot: str, version: str) -> None:
 
 def _scene_job(scene_token: str) -> Tuple[str, SceneResult]:
     assert _STATE is not None
-    return scene_token, build_scene(_STATE.nusc, scene_token, _STATE.map_for, _STATE.canbus)
+    try:
+        return scene_token, build_scene(_STATE.nusc, scene_token, _STATE.map_for, _STATE.canbus)
+    except KeyError as exc:  # the devkit's get() of a token no table holds: the tables do not fit together
+        name = _STATE.nusc.get("scene", scene_token)["name"]
+        raise InputError(f"scene {name} of {os.path.join(_STATE.dataroot, _STATE.nusc.version)}",
+                         "records whose tokens resolve in the other tables", f"a dangling reference {exc}",
+                         TABLE_FIX) from exc
 
 
 def _convert_scenes(nusc, dataroot: str, version: str, locations: Sequence[str], workers: int,
@@ -213,42 +248,27 @@ def _convert_scenes(nusc, dataroot: str, version: str, locations: Sequence[str],
 # ------------------------------------------------------------------------------------------------------ writing
 def _write_outputs(paths: Dict[str, Path], version: str, infos: Dict[str, List[Tuple[int, dict]]],
                    records: Dict[str, List[dict]], summary: Dict[str, Any]) -> None:
-    """Stage every file in a temporary folder next to the outputs, then rename them into place."""
+    """Write every file into a hidden folder next to the output folder, then publish it
+    (:func:`ddeval.fileio.staged_folder`: one rename when the output folder is new or empty; otherwise the files
+    are moved in with the GT cache index, the cache's completion marker, last)."""
     out = paths["train_pkl"].parent
-    created = [d for d in (out, out / "gt_cache") if not d.exists()]
-    (out / "gt_cache").mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=".create-data-tmp-", dir=out))
-    try:
-        staged: Dict[str, Path] = {}
+    index_rel = paths["gt_index"].relative_to(out)
+    with staged_folder(out, "create-data", last=[str(index_rel)]) as stage:
+        (stage / "gt_cache").mkdir()
         for split in SPLITS:
             ordered = [info for _, info in sorted(infos[split], key=lambda e: e[0])]
-            staged[f"{split}_pkl"] = stage / f"{split}.pkl"
-            with open(staged[f"{split}_pkl"], "wb") as f:
+            with open(stage / paths[f"{split}_pkl"].relative_to(out), "wb") as f:
                 pickle.dump({"infos": ordered, "metadata": {"version": version}}, f, protocol=PICKLE_PROTOCOL)
         split_meta = {}
         for split in SPLITS:
             recs = sorted(records[split], key=lambda r: r["timestamp"])
-            staged[f"gt_{split}"] = stage / f"{split}.npz"
-            sha = gtc.write_npz(staged[f"gt_{split}"], gtc.pack_records(recs))
+            sha = gtc.write_npz(stage / paths[f"gt_{split}"].relative_to(out), gtc.pack_records(recs))
             split_meta[split] = {"file": f"{split}.npz", "samples": len(recs), "sha256": sha,
                                  "scenes": summary["scenes"][split]}
         source = {"dataroot": os.path.abspath(summary["dataroot"]), "version": version,
                   "written_by": _writer(), "splits_rule": "train list of nuscenes.utils.splits, everything else val",
                   **dataroot_origin(summary["dataroot"], version)}  # real or synthetic (seed): compare's data
-        staged["gt_index"] = stage / gtc.INDEX_NAME
-        staged["gt_index"].write_text(json.dumps(gtc.index_json(split_meta, source), indent=1))
-        for key, tmp in staged.items():
-            os.replace(tmp, paths[key])
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        for d in reversed(created):  # folders this run created, if still empty
-            try:
-                d.rmdir()
-            except OSError:
-                pass
-        raise
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
+        (stage / index_rel).write_text(json.dumps(gtc.index_json(split_meta, source), indent=1))
 
 
 def _writer() -> str:

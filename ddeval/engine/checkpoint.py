@@ -30,7 +30,7 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple
 import numpy as np
 import torch
 
-from ddeval.fileio import atomic_write, atomic_write_text as write_text
+from ddeval.fileio import atomic_write, atomic_write_text
 from torch import nn
 
 from ddeval.errors import DdevalError, InputError
@@ -69,11 +69,6 @@ def atomic_torch_save(obj: Any, path: str) -> None:
     atomic_write(path, lambda f: torch.save(obj, f))
 
 
-def atomic_write_text(text: str, path: str) -> None:
-    """Write ``text`` (UTF-8) to ``path`` atomically."""
-    write_text(path, text)
-
-
 def load_checkpoint(path: str, map_location: str | torch.device = "cpu") -> Dict[str, Any]:
     """Read a checkpoint with ``torch.load(weights_only=True)`` (never runs pickled code).
 
@@ -81,21 +76,31 @@ def load_checkpoint(path: str, map_location: str | torch.device = "cpu") -> Dict
     :class:`InputError` naming the file.
     """
     if not os.path.isfile(path):
-        raise InputError("checkpoint", "an existing checkpoint file", f"no file at {path}",
+        found = "a directory without iter_*.pt files" if os.path.isdir(path) else f"no file at {path}"
+        raise InputError("checkpoint", "an existing checkpoint file", found,
                          "pass a file written by `ddeval train` (WORK_DIR/iter_*.pt) or its work dir")
     try:
         obj = torch.load(path, map_location=map_location, weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as exc:
-        text = str(exc).strip()
-        detail = [line.strip() for line in text.splitlines() if "WeightsUnpickler error" in line]
-        first = detail[0] if detail else (text.splitlines()[0] if text else type(exc).__name__)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError, UnicodeDecodeError) as exc:
         raise InputError(f"checkpoint {path}", "a torch checkpoint of tensors and plain values "
-                         "(loadable with weights_only=True)", first,
-                         "re-save the weights as a plain state_dict; ddeval never unpickles arbitrary objects"
-                         ) from None
+                         "(loadable with weights_only=True)", _load_failure(exc),
+                         "pass a checkpoint written by `ddeval train`, or re-save the weights as a plain "
+                         "state_dict; ddeval never unpickles arbitrary objects") from None
     if not isinstance(obj, dict):
-        raise InputError(f"checkpoint {path}", "a dict", type(obj).__name__)
+        raise InputError(f"checkpoint {path}", "a dict of tensors (a checkpoint or a state dict)",
+                         type(obj).__name__, "pass a checkpoint written by `ddeval train`")
     return obj
+
+
+def _load_failure(exc: BaseException) -> str:
+    """What ``torch.load`` found, in one short phrase (its messages are paragraphs)."""
+    text = " ".join(str(exc).split())
+    if "WeightsUnpickler error:" in text:
+        reason = text.split("WeightsUnpickler error:", 1)[1].split("Check the documentation", 1)[0].strip()
+        return f"a file that is not a plain torch checkpoint ({reason})"
+    if "zip archive" in text or isinstance(exc, EOFError):
+        return f"a truncated or corrupted file ({text.split('. ', 1)[0] or type(exc).__name__})"
+    return f"{type(exc).__name__}: {text[:160]}"
 
 
 def model_state_from(obj: Mapping[str, Any], path: str) -> Dict[str, torch.Tensor]:
@@ -221,8 +226,8 @@ class WorkDir:
 
     def mark_latest(self, path: str, iteration: int) -> None:
         """Point ``latest.json`` at ``path`` (atomically)."""
-        atomic_write_text(json.dumps({"checkpoint": os.path.basename(path), "iteration": int(iteration)}) + "\n",
-                          self.latest_json)
+        atomic_write_text(self.latest_json,
+                          json.dumps({"checkpoint": os.path.basename(path), "iteration": int(iteration)}) + "\n")
 
     def is_empty(self) -> bool:
         """True when the folder does not exist or holds nothing."""

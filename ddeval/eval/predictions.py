@@ -56,6 +56,7 @@ import numpy as np
 
 from ddeval.errors import InputError
 from ddeval.fileio import atomic_write_json, OutputExistsError
+from ddeval.vocab import COMMANDS, MAP_CLASSES
 
 __all__ = ["SCHEMA", "SCHEMA_VERSION", "TASKS", "MAP_CLASSES", "COMMANDS", "COMMAND_SOURCES", "DETECTION_KEYS",
            "SamplePrediction", "Predictions", "validate_meta", "validate_result", "load_predictions",
@@ -70,8 +71,6 @@ DT = 0.5
 HORIZON = 6
 MOTION_HORIZON = 12
 MAX_BOXES = 500  # nuScenes DetectionConfig.max_boxes_per_sample (detection_cvpr_2019)
-MAP_CLASSES: Tuple[str, ...] = ("ped_crossing", "divider", "boundary")
-COMMANDS: Tuple[str, ...] = ("right", "left", "straight")
 COMMAND_SOURCES: Tuple[str, ...] = ("gt_future", "navigation", "none")
 DETECTION_KEYS: Tuple[str, ...] = ("translation", "size", "rotation", "velocity", "detection_name",
                                    "detection_score", "attribute_name")
@@ -490,6 +489,10 @@ def load_predictions(path: str, expected_tokens: Optional[Iterable[str]] = None,
             data = json.load(f, parse_constant=_reject_constant)
     except FileNotFoundError:
         _fail(source, "an existing predictions file", "no such file")
+    except IsADirectoryError:
+        _fail(source, "a predictions file (JSON)", "a directory")
+    except OSError as exc:
+        _fail(source, "a readable predictions file", exc.strerror or type(exc).__name__)
     except (UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError is a ValueError
         _fail(source, "a JSON predictions file", f"<not JSON: {' '.join(str(exc).split())}>")
     preds = _validate(data, source, expected_tokens, allow_missing)

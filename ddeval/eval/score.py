@@ -19,145 +19,53 @@ import numpy as np
 
 from ddeval.data.gt_cache import EGO_STEPS, GTCache, load_gt_cache
 from ddeval.errors import InputError, OutputExistsError
-from ddeval.fileio import atomic_write_json, atomic_write_text
+from ddeval.argtypes import check_output_folder
+from ddeval.fileio import atomic_write_json, atomic_write_text, staged_folder
 from ddeval.eval.predictions import Predictions, load_predictions
 from ddeval.metrics.map_ap import evaluate_map, map_predictions_from
 from ddeval.metrics.motion import evaluate_motion, motion_gt_from_cache, motion_predictions_from
 from ddeval.metrics.planning import PROTOCOLS, PlanningResult, evaluate_planning
-from ddeval.metrics.protocols import PlanningProtocol, get_protocol, seen_instances, select_obstacles
+from ddeval.metrics.obstacles import cache_obstacles, history_keep, obstacle_lists, past_frames
+from ddeval.metrics.protocols import PlanningProtocol, get_protocol
 
 METRICS_SCHEMA = "ddeval.metrics"
 METRICS_VERSION = 1
 HALF_SECONDS = tuple(f"{0.5 * k:.1f}s" for k in range(1, EGO_STEPS + 1))
 
 
-# ------------------------------------------------------------------------------------------- obstacles per protocol
-def _step_rows(cache: GTCache, i: int) -> List[slice]:
-    """Rows of the cache's ``fut_box*`` arrays of each of the 6 future steps of sample i (empty past the scene
-    end)."""
-    off = cache.arrays["fut_box_offsets"]
-    return [slice(int(off[i * EGO_STEPS + t]), int(off[i * EGO_STEPS + t + 1])) for t in range(EGO_STEPS)]
-
-
-def _step_boxes(cache: GTCache, i: int, exact_heading: bool = False) -> List[tuple]:
-    """(boxes (M, 7), names (M,)) of each of the 6 future steps of sample i: every annotation (GT cache v4),
-    before any protocol's selection; empty past the scene end.
-
-    ``exact_heading``: the yaw column is the cache's exact lidar-frame heading (``fut_box_heading``) instead of
-    SparseDrive's yaw.
-    """
-    a = cache.arrays
-    out = []
-    for rows in _step_rows(cache, i):
-        boxes = a["fut_boxes"][rows]
-        if exact_heading:
-            boxes = boxes.copy()
-            boxes[:, 6] = a["fut_box_heading"][rows]
-        out.append((boxes, a["fut_box_names"][rows]))
-    return out
-
-
-def seen_in_past(cache: GTCache, i: int, protocol: "str | PlanningProtocol") -> np.ndarray:
-    """Instance ids that ``protocol``'s history rule admits for sample i (``stp3``): those of the vehicle / human
-    annotations with visibility bin > 1 in sample i's keyframe and its ``min_past_frames`` earlier keyframes of the
-    same scene (fewer at the start of a scene; such samples are dropped by ``min_past_frames`` anyway)."""
-    card = get_protocol(protocol)
-    a = cache.arrays
-    scene = a["scene_token"][i]
-    first = i
-    while first > max(0, i - card.min_past_frames) and a["scene_token"][first - 1] == scene:
-        first -= 1
-    lo, hi = int(a["agent_offsets"][first]), int(a["agent_offsets"][i + 1])
-    return seen_instances(card, a["agent_names"][lo:hi], a["agent_instance"][lo:hi], a["agent_visibility"][lo:hi])
-
-
-def _agents_moved(cache: GTCache, i: int, keep: np.ndarray) -> List[np.ndarray]:
-    """VAD's obstacles: the current agents `keep` moved along their GT futures (step t where the mask is 1).
-
-    Returns 6 (M_t, 7) arrays (lidar frame): centre and yaw at step t are the GT future centre and the GT future
-    yaw (``agent_fut_yaw``, the future annotation's heading in this lidar frame), size and z the current box's.
-    """
-    a = cache.arrays
-    lo, hi = int(a["agent_offsets"][i]), int(a["agent_offsets"][i + 1])
-    boxes, fut, mask = a["agent_boxes"][lo:hi][keep], a["agent_fut"][lo:hi][keep], a["agent_fut_mask"][lo:hi][keep]
-    yaw = a["agent_fut_yaw"][lo:hi][keep]
-    out = []
-    for t in range(EGO_STEPS):
-        on = mask[:, t] > 0
-        moved = boxes[on].copy()
-        moved[:, :2], moved[:, 6] = fut[on, t], yaw[on, t]
-        out.append(moved)
-    return out
-
-
-def obstacles(cache: GTCache, protocol: str) -> List[List[np.ndarray]]:
-    """N lists of 6 (M, 7) obstacle arrays for `protocol`, from the cache (lidar frame of each sample).
-
-    The cache holds every future annotation with its lidar / radar point counts and instance; the card's rules
-    (:func:`ddeval.metrics.protocols.select_obstacles`: classes, ``obstacle_points``, ``obstacle_history``) pick
-    the obstacles. ``vad`` uses the current agents moved along their GT futures instead.
-
-    BEV-Planner's boxes take the exact lidar-frame heading (``fut_box_heading``): it moves them global -> ego
-    with full quaternions, which the per-sample lidar -> ego map of that heading reproduces exactly.
-    """
-    card = get_protocol(protocol)
-    exact_heading = card.ego_frame
-    a = cache.arrays
-    out = []
-    for i in range(len(cache)):
-        if card.obstacles == "vad_current_agents":
-            lo, hi = int(a["agent_offsets"][i]), int(a["agent_offsets"][i + 1])
-            keep = select_obstacles(card, a["agent_boxes"][lo:hi], a["agent_names"][lo:hi],
-                                    a["agent_num_lidar_pts"][lo:hi], a["agent_num_radar_pts"][lo:hi])
-            out.append(_agents_moved(cache, i, keep))
-            continue
-        rows = _step_rows(cache, i)
-        every = slice(rows[0].start, rows[-1].stop)  # the sample's 6 steps are consecutive rows
-        seen = seen_in_past(cache, i, card) if card.obstacle_history == "seen" else None
-        keep = select_obstacles(card, a["fut_boxes"][every], a["fut_box_names"][every],
-                                a["fut_box_num_lidar_pts"][every], a["fut_box_num_radar_pts"][every],
-                                a["fut_box_instance"][every], seen)
-        out.append([boxes[keep[r.start - every.start:r.stop - every.start]].reshape(-1, 7)
-                    for (boxes, _), r in zip(_step_boxes(cache, i, exact_heading), rows)])
-    return out
-
-
 # ------------------------------------------------------------------------------------------------------ scoring
-def past_frames(cache: GTCache) -> np.ndarray:
-    """(N,) number of earlier keyframes of the same scene before each cache sample (cache order is time order)."""
-    scenes = cache.arrays["scene_token"]
-    out = np.zeros(len(scenes), dtype=np.int64)
-    for i in range(1, len(scenes)):
-        out[i] = out[i - 1] + 1 if scenes[i] == scenes[i - 1] else 0
-    return out
+def obstacles(cache: GTCache, protocol: "str | PlanningProtocol") -> List[List[np.ndarray]]:
+    """N lists of 6 (M, 7) obstacle arrays for `protocol`, from the cache (lidar frame of each sample); see
+    :func:`ddeval.metrics.obstacles.cache_obstacles`."""
+    return obstacle_lists(cache, get_protocol(protocol))
 
 
-def score_planning(preds: Predictions, cache: GTCache, protocols: Sequence[str]) -> Dict[str, PlanningResult]:
-    """Evaluate the predicted plans of the cache's samples (in cache order) under each protocol.
+def score_planning(preds: Predictions, cache: GTCache, cards: Sequence[PlanningProtocol]
+                   ) -> Dict[str, PlanningResult]:
+    """Evaluate the predicted plans of the cache's samples (in cache order) under each protocol card.
 
-    A protocol's `min_past_frames` (ST-P3: 2) drops the samples with fewer earlier keyframes in their scene
-    before evaluation, as the reference's dataset does. ``bevplanner`` gets each sample's LIDAR_TOP calibration and
-    BEV-Planner's own road boundaries (ego frame) from the cache.
+    A card's `min_past_frames` (ST-P3: 2) drops the samples with fewer earlier keyframes in their scene
+    before evaluation, as the reference's dataset does. Ego-frame cards (``bevplanner``) get each sample's LIDAR_TOP
+    calibration and BEV-Planner's own road boundaries (ego frame) from the cache.
     """
     tokens = np.array([t for t in cache.tokens if t in preds.results], dtype=object)
     index = np.array([cache.index_of(t) for t in tokens], dtype=np.int64)
     plans = preds.plans(list(tokens)).astype(np.float32).reshape(-1, EGO_STEPS, 2)
     past = past_frames(cache)[index]
     results = {}
-    for name in protocols:
-        card = get_protocol(name)
-        keep = past >= card.min_past_frames
+    for card in cards:
+        keep = history_keep(card, past)
         rows = index[keep]
-        boxes = obstacles(cache, name)
-        results[name] = evaluate_planning(
+        results[card.name] = evaluate_planning(
             plans[keep], cache.arrays["ego_fut"][rows].astype(np.float32),
-            cache.arrays["ego_fut_mask"][rows].astype(np.float32), [boxes[i] for i in rows], protocol=name,
-            tokens=list(tokens[keep]), commands=cache.arrays["command"][rows], **_frame_args(cache, card, rows))
+            cache.arrays["ego_fut_mask"][rows].astype(np.float32), cache_obstacles(cache, card).take(rows),
+            protocol=card, tokens=list(tokens[keep]), commands=cache.arrays["command"][rows],
+            **_frame_args(cache, card, rows))
     return results
 
 
 def _frame_args(cache: GTCache, card: PlanningProtocol, rows: np.ndarray) -> Dict[str, Any]:
-    """BEV-Planner's extra inputs: each sample's LIDAR_TOP calibration and its own ego-frame road boundaries."""
+    """Ego-frame cards' extra inputs: each sample's LIDAR_TOP calibration and its own ego-frame road boundaries."""
     if not card.ego_frame:
         return {}
     return {"lidar2ego": cache.lidar2ego(rows), "boundaries_frame": "ego",
@@ -319,16 +227,17 @@ def score(pred_path: str, gt_dir: str, protocols: Sequence[str] = ("all",), out_
     ``dataroot`` overrides the nuScenes folder the cache index records (only detection scoring reads it).
     """
     names = list(PROTOCOLS) if "all" in protocols else list(protocols)
-    for name in names:
-        get_protocol(name)
-    if out_dir and os.path.exists(os.path.join(out_dir, "metrics.json")) and not overwrite:
-        raise OutputExistsError(os.path.join(out_dir, "metrics.json"))
+    cards = [get_protocol(name) for name in names]  # resolved once; cards travel from here on
+    if out_dir:
+        check_output_folder(out_dir, "--out")
+        if os.path.exists(os.path.join(out_dir, "metrics.json")) and not overwrite:
+            raise OutputExistsError(os.path.join(out_dir, "metrics.json"))
     cache = load_gt_cache(gt_dir, split)
     preds = load_predictions(pred_path, expected_tokens=cache.tokens, allow_missing=allow_missing)
     if not any(t in preds.results for t in cache.tokens):
         raise InputError(pred_path, f"predictions for the {split} samples of {gt_dir}", "none of them",
                          "score the split the predictions were made for (--split)")
-    planning = score_planning(preds, cache, names) if "planning" in preds.tasks else {}
+    planning = score_planning(preds, cache, cards) if "planning" in preds.tasks else {}
     parts = {"detection": score_detection(preds, cache, dataroot), "map": score_map(preds, cache),
              "motion": score_motion(preds, cache)}
     doc = metrics_document(pred_path, preds, cache, gt_dir, planning, {k: v for k, v in parts.items() if v})
@@ -336,11 +245,11 @@ def score(pred_path: str, gt_dir: str, protocols: Sequence[str] = ("all",), out_
     doc["gt"]["missing"] = len(preds.missing)
     doc["tables"] = {name: format_table(r) for name, r in planning.items()}
     doc["breakdown_tables"] = {name: format_breakdown(r) for name, r in planning.items()}
-    if out_dir:
-        os.makedirs(out_dir, exist_ok=True)
-        for name, r in planning.items():
-            _write_csv(os.path.join(out_dir, f"per_sample_{name}.csv"), r)
-        atomic_write_json(os.path.join(out_dir, "metrics.json"), doc, indent=2, default=float)
+    if out_dir:  # staged next to out_dir, published with metrics.json (what compare reads) last
+        with staged_folder(out_dir, "score", last=["metrics.json"]) as stage:
+            for name, r in planning.items():
+                _write_csv(os.path.join(stage, f"per_sample_{name}.csv"), r)
+            atomic_write_json(os.path.join(stage, "metrics.json"), doc, indent=2, default=float)
     return doc
 
 
