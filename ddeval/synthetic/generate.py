@@ -27,7 +27,8 @@ from ddeval.synthetic.city import LOCATIONS, build_city
 from ddeval.synthetic.map_expansion import city_to_map_json, semantic_prior_mask
 from ddeval.synthetic.scene import SceneSpec, drive_scene
 from ddeval.synthetic.tables import SceneTables, attribute_table, category_table, visibility_table
-from ddeval.argtypes import integer, positive_int
+from ddeval.argtypes import check_output_folder, integer, positive_int
+from ddeval.fileio import atomic_write_json
 from ddeval.errors import InputError, OutputExistsError
 
 log = logging.getLogger(__name__)
@@ -75,6 +76,7 @@ def make_synthetic(out: str, preset: "str | Preset" = "mini", seed: int = 0, ima
     if not (64 <= width <= 4096 and 64 <= height <= 4096):
         raise InputError("--image-size", "W H between 64 and 4096 pixels", f"{width} {height}")
     out = os.path.abspath(out)
+    check_output_folder(out, "--out")
     if os.path.exists(out) and not overwrite:
         raise OutputExistsError(out)
     started = time.time()
@@ -94,8 +96,7 @@ def make_synthetic(out: str, preset: "str | Preset" = "mini", seed: int = 0, ima
     summary.update(path=out, preset=preset if isinstance(preset, str) else "custom", seed=seed,
                    seconds=round(time.time() - started, 1),
                    size_mb=round(_folder_size(out) / 1e6, 1))
-    with open(os.path.join(out, "synthetic_summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
+    atomic_write_json(os.path.join(out, "synthetic_summary.json"), summary, indent=2)
     return summary
 
 
