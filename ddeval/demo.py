@@ -99,9 +99,18 @@ def _cache_is_current(index: str) -> bool:
         return False
 
 
+def _has_data_block(metrics: str) -> bool:
+    """Whether a metrics.json records its data (written by a ddeval that knows it; compare ranks by it)."""
+    try:
+        with open(metrics) as f:
+            return isinstance(json.load(f).get("data"), dict)
+    except (OSError, ValueError):
+        return False
+
+
 def _baseline(name: str, configs: str, infos: str, out: str, quiet: bool) -> str:
     """Predictions and metrics of one baseline (training it first when it has something to learn). Metrics older
-    than the GT cache are recomputed from the existing predictions."""
+    than the GT cache or without a ``data`` block are recomputed from the existing predictions."""
     config = os.path.join(configs, f"{name}.py")
     folder = os.path.join(out, "baselines", name)
     pred = os.path.join(folder, "predictions.json")
@@ -109,7 +118,8 @@ def _baseline(name: str, configs: str, infos: str, out: str, quiet: bool) -> str
     score = ["score", "--pred", pred, "--gt", infos, "--protocol", "all", "--out", os.path.dirname(metrics),
              "--overwrite"]
     if os.path.isfile(metrics):
-        if os.path.getmtime(metrics) < os.path.getmtime(os.path.join(infos, "gt_cache", "index.json")):
+        if os.path.getmtime(metrics) < os.path.getmtime(os.path.join(infos, "gt_cache", "index.json")) or \
+                not _has_data_block(metrics):
             _ddeval(score, quiet)
         return metrics
     test = ["test", config, "--data", infos, "--out", pred, "--overwrite"]

@@ -26,7 +26,9 @@ def test_demo_runs_the_whole_evaluation_path(tiny_root, tmp_path, capsys):
     for name in ("constant_velocity", "gt_oracle", "ego_mlp", "protocol `sparsedrive`", "protocol `vad`"):
         assert name in tables
     oracle = next(line for line in tables.splitlines() if line.startswith("| gt_oracle"))
-    assert oracle.split("|")[2].strip() == "**0.00**"  # the oracle's L2 at 1 s (the best: bold)
+    assert oracle.split("|")[2].strip() == "A"  # all rows on the same data
+    assert oracle.split("|")[3].strip() == "**0.00**"  # the oracle's L2 at 1 s (the best: bold)
+    assert tables.count("Data: [A] ddeval-synthetic (seed 0, preset tiny) v1.0-mini val, 10 samples (all rows).") == 2
     for name in ("constant_velocity", "gt_oracle", "ego_mlp"):
         assert (out / "baselines" / name / "score" / "metrics.json").is_file()
     assert (out / "bev.png").is_file()
@@ -62,6 +64,10 @@ def test_demo_recreates_a_cache_of_another_version_and_rescores(tmp_path, monkey
     demo._baseline("gt_oracle", "configs", str(tmp_path / "infos"), str(tmp_path), True)
     assert [c[0] for c in calls] == ["score"]
     calls.clear()
-    os.utime(metrics, None)  # newer: nothing to do
+    os.utime(metrics, None)  # newer but without the data block that compare ranks by: re-scored
+    demo._baseline("gt_oracle", "configs", str(tmp_path / "infos"), str(tmp_path), True)
+    assert [c[0] for c in calls] == ["score"]
+    calls.clear()
+    metrics.write_text(json.dumps({"data": {"dataset": "ddeval-synthetic"}}))  # newer, with its data: nothing to do
     demo._baseline("gt_oracle", "configs", str(tmp_path / "infos"), str(tmp_path), True)
     assert calls == []
