@@ -18,9 +18,9 @@ RATES = {"pose": 50.0, "ms_imu": 100.0, "steeranglefeedback": 100.0, "zoesensors
          "vehicle_monitor": 2.0}
 
 
-def steering_wheel_angle(curvature: float) -> float:
-    """Steering-wheel angle (rad, positive = left) for a path curvature (1/m), bicycle model."""
-    return float(STEERING_RATIO * np.arctan(WHEELBASE * curvature))
+def steering_wheel_angle(curvature: np.ndarray | float) -> np.ndarray:
+    """Steering-wheel angle (rad, positive = left) for path curvatures (1/m, any shape), bicycle model."""
+    return STEERING_RATIO * np.arctan(WHEELBASE * np.asarray(curvature, np.float64))
 
 
 def can_messages(scene, t_start_us: int, route_xy: np.ndarray) -> Dict[str, object]:
@@ -32,8 +32,8 @@ def can_messages(scene, t_start_us: int, route_xy: np.ndarray) -> Dict[str, obje
     odom = 0.0
     for name, rate in RATES.items():
         times = np.arange(-0.5, scene.duration + 0.5 + 1e-9, 1.0 / rate)
-        make = _MAKERS[name]
-        out[name] = [make(scene, float(t), int(t_start_us + round(t * 1e6))) for t in times]
+        utimes = (t_start_us + np.round(times * 1e6).astype(np.int64)).tolist()
+        out[name] = _MAKERS[name](_EgoSignals.of(scene, times), utimes)
     speeds = np.array([m["vehicle_speed"] for m in out["vehicle_monitor"]]) / 3.6
     for m, v in zip(out["zoe_veh_info"], np.interp(
             [m["utime"] for m in out["zoe_veh_info"]], [m["utime"] for m in out["vehicle_monitor"]], speeds)):
@@ -44,64 +44,69 @@ def can_messages(scene, t_start_us: int, route_xy: np.ndarray) -> Dict[str, obje
     return out
 
 
-def _pose(scene, t: float, utime: int) -> dict:
-    translation, rotation = scene.ego_pose(t)
-    st = scene.ego_state(t)
-    return {"utime": utime, "pos": [float(v) for v in translation], "orientation": [float(v) for v in rotation],
-            "accel": [st["accel"], st["speed"] * st["yaw_rate"], GRAVITY],
-            "rotation_rate": [0.0, 0.0, st["yaw_rate"]], "vel": [st["speed"], 0.0, 0.0]}
+class _EgoSignals:
+    """The ego's motion at N message times, as lists of Python floats (vehicle frame, SI units)."""
+
+    def __init__(self, translation: np.ndarray, rotation: np.ndarray, state: Dict[str, np.ndarray]):
+        speed, accel, yaw_rate = state["speed"], state["accel"], state["yaw_rate"]
+        steer = steering_wheel_angle(state["curvature"])
+        throttle = np.minimum(np.maximum(0.0, accel) / 2.0 * 100.0 + np.where(speed > 0.5, 8.0, 0.0), 100.0)
+        self.translation, self.rotation = translation.tolist(), rotation.tolist()
+        self.speed, self.accel, self.yaw_rate = speed.tolist(), accel.tolist(), yaw_rate.tolist()
+        self.yaw_rate_deg = np.rad2deg(yaw_rate).tolist()
+        self.lateral = (speed * yaw_rate).tolist()  # centripetal acceleration, m/s^2
+        self.steer, self.steer_deg = steer.tolist(), np.rad2deg(steer).tolist()
+        self.throttle = throttle.tolist()  # percent
+        self.brake = np.minimum(np.maximum(0.0, -accel) / 6.0 * 100.0, 100.0).tolist()  # percent
+        self.wheel_rpm = (speed / (2 * np.pi * WHEEL_RADIUS) * 60.0).tolist()
+        self.torque = (40.0 * np.maximum(accel, 0.0)).tolist()
+
+    @staticmethod
+    def of(scene, times: np.ndarray) -> "_EgoSignals":
+        return _EgoSignals(*scene.ego_poses(times), scene.ego_states(times))
 
 
-def _ms_imu(scene, t: float, utime: int) -> dict:
-    _, rotation = scene.ego_pose(t)
-    st = scene.ego_state(t)
-    return {"utime": utime, "linear_accel": [st["accel"], st["speed"] * st["yaw_rate"], GRAVITY],
-            "q": [float(v) for v in rotation], "rotation_rate": [0.0, 0.0, st["yaw_rate"]]}
+def _pose(e: _EgoSignals, utimes: List[int]) -> List[dict]:
+    return [{"utime": u, "pos": e.translation[k], "orientation": e.rotation[k],
+             "accel": [e.accel[k], e.lateral[k], GRAVITY], "rotation_rate": [0.0, 0.0, e.yaw_rate[k]],
+             "vel": [e.speed[k], 0.0, 0.0]} for k, u in enumerate(utimes)]
 
 
-def _steer(scene, t: float, utime: int) -> dict:
-    return {"utime": utime, "value": steering_wheel_angle(scene.ego_state(t)["curvature"])}
+def _ms_imu(e: _EgoSignals, utimes: List[int]) -> List[dict]:
+    return [{"utime": u, "linear_accel": [e.accel[k], e.lateral[k], GRAVITY], "q": e.rotation[k],
+             "rotation_rate": [0.0, 0.0, e.yaw_rate[k]]} for k, u in enumerate(utimes)]
 
 
-def _pedals(st: dict) -> tuple:
-    throttle = max(0.0, st["accel"]) / 2.0 * 100.0 + (8.0 if st["speed"] > 0.5 else 0.0)
-    brake = max(0.0, -st["accel"]) / 6.0 * 100.0
-    return min(throttle, 100.0), min(brake, 100.0)
+def _steer(e: _EgoSignals, utimes: List[int]) -> List[dict]:
+    return [{"utime": u, "value": e.steer[k]} for k, u in enumerate(utimes)]
 
 
-def _zoesensors(scene, t: float, utime: int) -> dict:
-    st = scene.ego_state(t)
-    throttle, brake = _pedals(st)
-    return {"utime": utime, "brake_sensor": brake / 100.0, "steering_sensor": steering_wheel_angle(st["curvature"]),
-            "throttle_sensor": throttle / 100.0}
+def _zoesensors(e: _EgoSignals, utimes: List[int]) -> List[dict]:
+    return [{"utime": u, "brake_sensor": e.brake[k] / 100.0, "steering_sensor": e.steer[k],
+             "throttle_sensor": e.throttle[k] / 100.0} for k, u in enumerate(utimes)]
 
 
-def _zoe_veh_info(scene, t: float, utime: int) -> dict:
-    st = scene.ego_state(t)
-    rpm = st["speed"] / (2 * np.pi * WHEEL_RADIUS) * 60.0
-    steer = np.rad2deg(steering_wheel_angle(st["curvature"]))
-    return {"utime": utime, "FL_wheel_speed": rpm, "FR_wheel_speed": rpm, "RL_wheel_speed": rpm,
-            "RR_wheel_speed": rpm, "left_solar": 0.0, "right_solar": 0.0, "longitudinal_accel": st["accel"],
-            "transversal_accel": st["speed"] * st["yaw_rate"], "meanEffTorque": 40.0 * max(st["accel"], 0.0),
-            "odom": 0.0, "odom_speed": st["speed"] * 3.6, "pedal_cc": _pedals(st)[0], "regen": 0.0,
-            "requestedTorqueAfterProc": 40.0 * max(st["accel"], 0.0), "steer_corrected": steer,
-            "steer_offset_can": 0.0, "steer_raw": steer}
+def _zoe_veh_info(e: _EgoSignals, utimes: List[int]) -> List[dict]:
+    return [{"utime": u, "FL_wheel_speed": e.wheel_rpm[k], "FR_wheel_speed": e.wheel_rpm[k],
+             "RL_wheel_speed": e.wheel_rpm[k], "RR_wheel_speed": e.wheel_rpm[k], "left_solar": 0.0,
+             "right_solar": 0.0, "longitudinal_accel": e.accel[k], "transversal_accel": e.lateral[k],
+             "meanEffTorque": e.torque[k], "odom": 0.0, "odom_speed": e.speed[k] * 3.6, "pedal_cc": e.throttle[k],
+             "regen": 0.0, "requestedTorqueAfterProc": e.torque[k], "steer_corrected": e.steer_deg[k],
+             "steer_offset_can": 0.0, "steer_raw": e.steer_deg[k]} for k, u in enumerate(utimes)]
 
 
-def _vehicle_monitor(scene, t: float, utime: int) -> dict:
-    st = scene.ego_state(t)
-    throttle, brake = _pedals(st)
-    return {"utime": utime, "available_distance": 120, "battery_level": 80, "brake": brake,
-            "brake_switch": 2 if brake > 1.0 else 1, "gear_position": 7 if st["speed"] > 0.05 else 0,
-            "left_signal": 0, "right_signal": 0, "rear_left_rpm": st["speed"] / (2 * np.pi * WHEEL_RADIUS) * 60,
-            "rear_right_rpm": st["speed"] / (2 * np.pi * WHEEL_RADIUS) * 60,
-            "steering": float(np.rad2deg(steering_wheel_angle(st["curvature"]))), "steering_speed": 0.0,
-            "throttle": throttle, "vehicle_speed": st["speed"] * 3.6, "yaw_rate": float(np.rad2deg(st["yaw_rate"]))}
+def _vehicle_monitor(e: _EgoSignals, utimes: List[int]) -> List[dict]:
+    return [{"utime": u, "available_distance": 120, "battery_level": 80, "brake": e.brake[k],
+             "brake_switch": 2 if e.brake[k] > 1.0 else 1, "gear_position": 7 if e.speed[k] > 0.05 else 0,
+             "left_signal": 0, "right_signal": 0, "rear_left_rpm": e.wheel_rpm[k], "rear_right_rpm": e.wheel_rpm[k],
+             "steering": e.steer_deg[k], "steering_speed": 0.0, "throttle": e.throttle[k],
+             "vehicle_speed": e.speed[k] * 3.6, "yaw_rate": e.yaw_rate_deg[k]}
+            for k, u in enumerate(utimes)]
 
 
-_MAKERS: Dict[str, Callable] = {"pose": _pose, "ms_imu": _ms_imu, "steeranglefeedback": _steer,
-                                "zoesensors": _zoesensors, "zoe_veh_info": _zoe_veh_info,
-                                "vehicle_monitor": _vehicle_monitor}
+_MAKERS: Dict[str, Callable[[_EgoSignals, List[int]], List[dict]]] = {
+    "pose": _pose, "ms_imu": _ms_imu, "steeranglefeedback": _steer, "zoesensors": _zoesensors,
+    "zoe_veh_info": _zoe_veh_info, "vehicle_monitor": _vehicle_monitor}
 
 
 def _meta(messages: Dict[str, object]) -> dict:

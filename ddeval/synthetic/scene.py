@@ -48,21 +48,31 @@ class Scene:
 
     def ego_pose(self, t: float) -> Tuple[np.ndarray, np.ndarray]:
         """Rear-axle translation (3,) and rotation [w, x, y, z] of the ego at time t."""
-        xy, yaw, _ = self.traj.at(t)
-        heading = np.array([np.cos(yaw[0]), np.sin(yaw[0])])
-        rear = xy[0] - EGO_CENTER_AHEAD * heading
-        return np.array([rear[0], rear[1], 0.0]), quat_from_yaw(yaw[0])
+        translation, rotation = self.ego_poses(np.array([t]))
+        return translation[0], rotation[0]
+
+    def ego_poses(self, times: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """Rear-axle translations (N, 3) and rotations [w, x, y, z] (N, 4) of the ego at times (N,) s."""
+        xy, yaw, _ = self.traj.track(0, times)
+        rear = xy - EGO_CENTER_AHEAD * np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
+        return np.concatenate([rear, np.zeros((len(rear), 1))], axis=1), quat_from_yaw(yaw)
 
     def ego_state(self, t: float) -> Dict[str, float]:
         """Speed (m/s), acceleration (m/s^2), yaw rate (rad/s) and path curvature (1/m) of the ego at time t."""
-        k = np.clip((t - self.traj.times[0]) / (self.traj.times[1] - self.traj.times[0]), 1, len(self.traj.times) - 2)
-        i = int(round(k))
+        return {key: float(value[0]) for key, value in self.ego_states(np.array([t])).items()}
+
+    def ego_states(self, times: np.ndarray) -> Dict[str, np.ndarray]:
+        """Speed (m/s), acceleration (m/s^2), yaw rate (rad/s) and path curvature (1/m) of the ego, (N,) each, at
+        the simulation steps nearest to times (N,) s (yaw rate from the steps either side)."""
         dt = self.traj.times[1] - self.traj.times[0]
-        yaw = np.unwrap(self.traj.yaw[0, i - 1:i + 2])
-        yaw_rate = float((yaw[2] - yaw[0]) / (2 * dt))
-        speed = float(self.traj.speed[0, i])
-        return {"speed": speed, "accel": float(self.traj.accel[0, i]), "yaw_rate": yaw_rate,
-                "curvature": yaw_rate / speed if speed > 0.3 else 0.0}
+        k = np.clip((np.asarray(times, np.float64) - self.traj.times[0]) / dt, 1, len(self.traj.times) - 2)
+        i = np.round(k).astype(np.int64)
+        yaw = np.unwrap(self.traj.yaw[0, i[:, None] + np.arange(-1, 2)], axis=1)
+        yaw_rate = (yaw[:, 2] - yaw[:, 0]) / (2 * dt)
+        speed = self.traj.speed[0, i]
+        moving = speed > 0.3
+        return {"speed": speed, "accel": self.traj.accel[0, i], "yaw_rate": yaw_rate,
+                "curvature": np.where(moving, yaw_rate / np.where(moving, speed, 1.0), 0.0)}
 
     def objects_at(self, t: float, max_range: float = ANNOTATION_RANGE) -> Cuboids:
         """Every non-ego agent within `max_range` of the ego at time t, as cuboids (box centre z = h / 2)."""
@@ -79,7 +89,7 @@ class Scene:
 
     def keyframe_commands(self) -> List[str]:
         """Driving command of each keyframe from the simulated ego motion (nominal LIDAR_TOP mount, no jitter)."""
-        from ddeval.data.summary import driving_commands
+        from ddeval.data.infos import driving_commands
         from ddeval.synthetic.rig import LIDAR_ROTATION, LIDAR_TRANSLATION
         from ddeval.geometry import transform_matrix
 
@@ -109,6 +119,16 @@ def drive_scene(city: City, spec: SceneSpec, min_share: float = 0.0, attempts: i
 
 def build_scene(city: City, spec: SceneSpec) -> Scene:
     """Place the ego and the traffic, then simulate them over the scene."""
+    agents, signals = draw_agents(city, spec)
+    traj = simulate(agents, 0.5 * (spec.n_keyframes - 1) + 0.5, signals)
+    return Scene(spec, agents, traj, dict(zip(signals.index, signals.offsets.tolist())))
+
+
+def draw_agents(city: City, spec: SceneSpec) -> Tuple[List[Agent], Signals]:
+    """Everything random about a scene, short of simulating it: the ego and its route, the traffic, the lights.
+
+    Agent 0 is the ego; any other kind of agent may be absent from a draw.
+    """
     rng = np.random.default_rng(spec.seed)
     duration = 0.5 * (spec.n_keyframes - 1) + 0.5
     ego = _make_ego(city, spec, rng, duration)
@@ -122,8 +142,7 @@ def build_scene(city: City, spec: SceneSpec) -> Scene:
         agent.id = k
     offsets = {key: float(rng.uniform(0, 60)) for key in city.intersections}
     waits = {1: float(rng.uniform(1.5, 4.0))} if rng.random() < 0.25 else {}  # sometimes a red light to wait at
-    traj = simulate(agents, duration, Signals(offsets, ego.route.stops, waits))
-    return Scene(spec, agents, traj, offsets)
+    return agents, Signals(offsets, ego.route.stops, waits)
 
 
 def _make_ego(city: City, spec: SceneSpec, rng: np.random.Generator, duration: float) -> Agent:
@@ -164,6 +183,8 @@ def _add_vehicles(city: City, agents: List[Agent], rng: np.random.Generator, dur
     ego_xy = agents[0].route.position(agents[0].s0)
     lanes = [p for p in city.paths.values() if p.kind == "lane" and
              np.linalg.norm(p.points.mean(axis=0) - ego_xy) < 180.0]
+    if not lanes:
+        return
     categories = (["vehicle.car"] * 14 + ["vehicle.truck"] * 2
                   + ["vehicle.bus.rigid", "vehicle.motorcycle", "vehicle.construction", "vehicle.trailer"])
     placed: List[np.ndarray] = [agents[k].route.position(agents[k].s0) for k in range(len(agents))]
@@ -201,7 +222,7 @@ def _add_cyclists(city: City, agents: List[Agent], rng: np.random.Generator, dur
     curb_lanes = [p for p in city.paths.values() if p.kind == "lane" and p.lane_index == p.lanes_total - 1
                   and np.linalg.norm(p.points.mean(axis=0) - ego_xy) < 120.0]
     side = -1.0 if city.keep_left else 1.0  # towards the curb
-    for _ in range(int(rng.integers(2, 6))):
+    for _ in range(int(rng.integers(2, 6)) if curb_lanes else 0):
         lane = curb_lanes[int(rng.integers(len(curb_lanes)))]
         if rng.random() < 0.3:  # motorcycles ride in the lane, with the traffic
             v0 = float(rng.uniform(7.0, 11.0))

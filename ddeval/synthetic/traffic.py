@@ -84,22 +84,39 @@ class Trajectories:
 
     def at(self, t: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Linear interpolation of (xy (A, 2), yaw (A,), speed (A,)) at time t (s)."""
-        k = np.clip((t - self.times[0]) / SIM_DT, 0, len(self.times) - 1.000001)
-        i, w = int(k), k - int(k)
-        xy = self.xy[:, i] * (1 - w) + self.xy[:, i + 1] * w
-        dyaw = (self.yaw[:, i + 1] - self.yaw[:, i] + np.pi) % (2 * np.pi) - np.pi
-        return xy, self.yaw[:, i] + w * dyaw, self.speed[:, i] * (1 - w) + self.speed[:, i + 1] * w
+        xy, yaw, speed = self._lerp(slice(None), np.array([t]))
+        return xy[:, 0], yaw[:, 0], speed[:, 0]
+
+    def track(self, agent: int, times: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One agent's (xy (N, 2), yaw (N,), speed (N,)) at times (N,) s, interpolated as `at` does."""
+        xy, yaw, speed = self._lerp(slice(agent, agent + 1), np.asarray(times, np.float64))
+        return xy[0], yaw[0], speed[0]
+
+    def _lerp(self, rows: slice, times: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(xy (R, N, 2), yaw (R, N), speed (R, N)) of agents `rows` at times (N,); yaw along the shorter way."""
+        k = np.clip((times - self.times[0]) / SIM_DT, 0, len(self.times) - 1.000001)
+        i = k.astype(np.int64)
+        w = k - i
+        xy = self.xy[rows][:, i] * (1 - w)[:, None] + self.xy[rows][:, i + 1] * w[:, None]
+        yaw0, yaw1 = self.yaw[rows][:, i], self.yaw[rows][:, i + 1]
+        dyaw = (yaw1 - yaw0 + np.pi) % (2 * np.pi) - np.pi
+        speed = self.speed[rows][:, i] * (1 - w) + self.speed[rows][:, i + 1] * w
+        return xy, yaw0 + w * dyaw, speed
 
 
-def signal_state(t: float, offset: float) -> Tuple[str, str]:
-    """(axis, turn class) that has green at time t for an intersection whose cycle starts at -offset."""
-    total = sum(PHASE_LEN)
-    u = (t + offset) % total
-    for phase, length in zip(CYCLE, PHASE_LEN):
-        if u < length:
-            return phase
-        u -= length
-    return ("", "")
+AXES = ("", "NS", "EW")  # signal axis codes: 0 = nobody, 1 = north-south, 2 = east-west
+TURN_CLASSES = ("", "through", "far", "all")  # movement class codes; 'all' (3) only in the ego's overrides
+_PHASE_ENDS = np.cumsum(PHASE_LEN)  # seconds into the cycle at which each phase ends
+# codes of each phase, plus a last entry for a cycle position that rounds up to the cycle length
+_PHASE_AXIS = np.array([AXES.index(a) for a, _ in CYCLE] + [0])
+_PHASE_CLASS = np.array([TURN_CLASSES.index(c) for _, c in CYCLE] + [0])
+
+
+def signal_phase(t: float, offsets: np.ndarray) -> np.ndarray:
+    """Index (N,) into CYCLE of the phase that has green at time t (s) for intersections whose cycles start at
+    -offsets (N,) s; len(CYCLE) where (t + offset) mod cycle rounds to the cycle length (nobody has green)."""
+    u = (t + offsets) % _PHASE_ENDS[-1]
+    return np.searchsorted(_PHASE_ENDS, u, side="right")
 
 
 class Signals:
@@ -108,10 +125,12 @@ class Signals:
     When the ego is within 60 m of one of its stop lines, that intersection gives the ego's movement green (and
     everyone else red), unless the stop is one where the ego must wait: then it stays red until the ego has stood
     still (queued or at the line) for `wait` seconds. Everybody (vehicles and pedestrians) obeys the same lights.
+    Intersections are numbered in the order of `offsets`; `index[node]` is that number.
     """
 
     def __init__(self, offsets: Dict[Tuple[int, int], float], ego_stops: Sequence[tuple], waits: Dict[int, float]):
-        self.offsets = offsets
+        self.index = {node: k for k, node in enumerate(offsets)}
+        self.offsets = np.array([offsets[node] for node in offsets], dtype=np.float64)
         self.ego_stops = list(ego_stops)
         self.waits = dict(waits)
         self.override: Dict[Tuple[int, int], Tuple[str, str]] = {}
@@ -132,13 +151,40 @@ class Signals:
             # the ego's whole approach gets green, so that whoever queues ahead of the ego can clear
             self.override[node] = (other, "through") if held else (axis, "all")
 
-    def state(self, t: float, node: Tuple[int, int]) -> Tuple[str, str]:
-        return self.override.get(node) or signal_state(t, self.offsets[node])
+    def table(self, t: float) -> Tuple[np.ndarray, np.ndarray]:
+        """(axis code (N,), movement class code (N,)) that has green at each intersection at time t."""
+        phase = signal_phase(t, self.offsets)
+        axis, turn_class = _PHASE_AXIS[phase], _PHASE_CLASS[phase]
+        for node, (a, c) in self.override.items():
+            axis[self.index[node]], turn_class[self.index[node]] = AXES.index(a), TURN_CLASSES.index(c)
+        return axis, turn_class
 
-    def is_green(self, t: float, node: Tuple[int, int], axis: str, turn_class: str) -> bool:
-        """Whether movement (axis, turn class) may go; pedestrians walking parallel to `axis` use 'through'."""
-        state_axis, state_class = self.state(t, node)
-        return state_axis == axis and state_class in (turn_class, "all")
+
+@dataclass
+class StopTable:
+    """Per agent, the stop lines (or crossings) it must obey, padded to K: s (R, K) arc length (inf = padding),
+    node (R, K) intersection number, axis (R, K) and movement class (R, K) codes (AXES, TURN_CLASSES)."""
+
+    s: np.ndarray
+    node: np.ndarray
+    axis: np.ndarray
+    turn_class: np.ndarray
+
+    @staticmethod
+    def of(stops: Sequence[Sequence[tuple]], index: Dict[Tuple[int, int], int]) -> "StopTable":
+        """From per-agent lists of (s, node, axis, turn class); any list may be empty, and so may `stops`."""
+        k = max([len(x) for x in stops] + [1])
+        table = StopTable(np.full((len(stops), k), np.inf), *(np.zeros((len(stops), k), np.int64) for _ in range(3)))
+        for r, agent_stops in enumerate(stops):
+            for j, (stop_s, node, axis, turn_class) in enumerate(agent_stops):
+                table.s[r, j], table.node[r, j] = stop_s, index[node]
+                table.axis[r, j], table.turn_class[r, j] = AXES.index(axis), TURN_CLASSES.index(turn_class)
+        return table
+
+    def green(self, lights: Tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """(R, K) bool: whether each movement may go under `lights` (from Signals.table)."""
+        axis, turn_class = lights[0][self.node], lights[1][self.node]
+        return (axis == self.axis) & ((turn_class == self.turn_class) | (turn_class == TURN_CLASSES.index("all")))
 
 
 def _turn_class(turn: str, keep_left: bool) -> str:
@@ -332,7 +378,10 @@ class RouteBank:
 
 
 def simulate(agents: List[Agent], duration: float, signals: Signals) -> Trajectories:
-    """Run the traffic from -WARMUP to `duration` s; returns every agent's states every SIM_DT."""
+    """Run the traffic from -WARMUP to `duration` s; returns every agent's states every SIM_DT.
+
+    Any kind of agent may be absent (no static objects, pedestrians or other vehicles); agent 0 is the ego.
+    """
     times = np.arange(-WARMUP, duration + SIM_DT / 2, SIM_DT)
     n = len(agents)
     bank = RouteBank(agents)
@@ -340,30 +389,34 @@ def simulate(agents: List[Agent], duration: float, signals: Signals) -> Trajecto
     s = np.array([a.s0 for a in agents], dtype=np.float64)
     v = np.array([a.v0 if a.kind in ("vehicle", "cyclist") else 0.0 for a in agents]) * 0.8
     v0 = np.array([a.v0 for a in agents])
+    kinds = np.array([a.kind for a in agents])
     shape = {"width": np.array([a.wlh[0] for a in agents]), "length": np.array([a.wlh[1] for a in agents]),
-             "kinds": np.array([a.kind for a in agents])}
+             "moving": (kinds != "pedestrian") & (kinds != "static")}
+    shape["reach"] = 0.5 * np.hypot(shape["width"], shape["length"])
     static = np.array([a.route is None for a in agents])
-    drivers = np.flatnonzero(np.isin(shape["kinds"], ("vehicle", "cyclist")) & ~static)
-    walkers = np.flatnonzero((shape["kinds"] == "pedestrian") & ~static)
+    static_rows = np.flatnonzero(static)
+    static_pose = np.array([agents[i].static_pose for i in static_rows], dtype=np.float64).reshape(-1, 3)
+    drivers = np.flatnonzero(np.isin(kinds, ("vehicle", "cyclist")) & ~static)
+    walkers = np.flatnonzero((kinds == "pedestrian") & ~static)
+    stops = StopTable.of([agents[i].route.stops for i in drivers], signals.index)
+    crossings = StopTable.of([[(sw, node, axis, "through") for sw, node, axis in agents[i].waits_at]
+                              for i in walkers], signals.index)
     xy, yaw = np.zeros((n, len(times), 2)), np.zeros((n, len(times)))
     speed, accel = np.zeros((n, len(times))), np.zeros((n, len(times)))
     for k, t in enumerate(times):
         signals.update(t, s[0] + 0.5 * shape["length"][0], v[0])  # agent 0 is the ego
+        lights = signals.table(t)
         pos, head = bank.position(s, everyone), bank.heading(s, everyone)
-        pos[static] = [agents[i].static_pose[:2] for i in np.flatnonzero(static)]
-        head[static] = [agents[i].static_pose[2] for i in np.flatnonzero(static)]
+        pos[static_rows], head[static_rows] = static_pose[:, :2], static_pose[:, 2]  # (S, 2), (S,); S may be 0
         xy[:, k], yaw[:, k], speed[:, k] = pos, head, v
         a = np.zeros(n)
         gap, lead_v = _nearest_obstacles(drivers, bank, s, pos, head, v, shape)
-        for m, i in enumerate(drivers):
-            gap[m], lead_v[m] = _red_light(agents[i].route.stops, s[i], v[i], shape["length"][i], t, signals,
-                                           gap[m], lead_v[m])
+        gap, lead_v = _red_lights(stops, stops.green(lights), s[drivers], v[drivers], shape["length"][drivers],
+                                  gap, lead_v)
         cap = _speed_caps(drivers, bank, s, v0)
         a[drivers] = _idm(v[drivers], cap, gap, lead_v)
-        for i in walkers:
-            waiting = any(s[i] <= sw < s[i] + 0.3 and not signals.is_green(t, node, axis, "through")
-                          for sw, node, axis in agents[i].waits_at)
-            a[i] = np.clip(((0.0 if waiting else v0[i]) - v[i]) / 0.5, -3.0, 1.0)
+        waiting = _waiting(crossings, crossings.green(lights), s[walkers])
+        a[walkers] = np.clip((np.where(waiting, 0.0, v0[walkers]) - v[walkers]) / 0.5, -3.0, 1.0)
         accel[:, k] = a
         v = np.maximum(0.0, v + a * SIM_DT)
         s = s + v * SIM_DT * ~static
@@ -383,40 +436,57 @@ def _nearest_obstacles(rows: np.ndarray, bank: RouteBank, s: np.ndarray, pos: np
     """Gap (m, bumper to bumper) to, and speed of, the nearest obstacle in each agent's path corridor: (R,), (R,).
 
     Oncoming vehicles pass by; everything else in the corridor (ahead, crossing, people, static objects) blocks.
+    Only agents that can reach the corridor (within the look-ahead plus both half sizes) are tested, pairwise;
+    the nearest of equal gaps is the lowest agent index. No obstacle: gap inf, speed 0.
     """
-    width, length, kinds = shape["width"], shape["length"], shape["kinds"]
+    width, length = shape["width"], shape["length"]
+    bound = LOOKAHEAD[-1] + 0.5 * width[rows, None] + shape["reach"][None] + 1.15  # (R, A) metres, + a margin
+    near = np.linalg.norm(pos[None] - pos[rows, None], axis=-1) < bound
+    near[np.arange(len(rows)), rows] = False
+    r, a = np.nonzero(near)  # candidate pairs (P,): driver row, agent
+    me = rows[r]
     ahead_s = s[rows, None] + LOOKAHEAD[None]
-    ahead = bank.position(ahead_s, np.broadcast_to(rows[:, None], ahead_s.shape))  # (R, L, 2)
-    dx = ahead[:, :, None, 0].astype(np.float32) - pos[None, None, :, 0].astype(np.float32)  # (R, L, A)
-    dy = ahead[:, :, None, 1].astype(np.float32) - pos[None, None, :, 1].astype(np.float32)
+    ahead = bank.position(ahead_s, np.broadcast_to(rows[:, None], ahead_s.shape)).astype(np.float32)  # (R, L, 2)
+    pos32 = pos.astype(np.float32)
+    dx = ahead[r, :, 0] - pos32[a, None, 0]  # (P, L)
+    dy = ahead[r, :, 1] - pos32[a, None, 1]
     d2 = dx * dx + dy * dy
-    d2[np.arange(len(rows)), :, rows] = np.inf
-    closest = d2.argmin(axis=1)  # (R, A)
-    lateral = np.sqrt(np.take_along_axis(d2, closest[:, None], axis=1)[:, 0]).astype(np.float64)
-    along = LOOKAHEAD[closest]
-    forward = np.stack([np.cos(head[rows]), np.sin(head[rows])], axis=-1)  # (R, 2)
-    in_front = np.einsum("rad,rd->ra", pos[None] - pos[rows, None], forward) > 0
-    rel = head[None] - head[rows, None]  # (R, A)
-    oncoming = (np.cos(rel) < -0.2) & (kinds != "pedestrian")[None] & (kinds != "static")[None]
-    across = 0.5 * (np.abs(length[None] * np.sin(rel)) + np.abs(width[None] * np.cos(rel)))
-    blocking = (lateral < 0.5 * width[rows, None] + across + 0.15) & in_front & ~oncoming
-    gaps = np.where(blocking, along - 0.5 * (length[rows, None] + length[None]), np.inf)
-    nearest = gaps.argmin(axis=1)
-    gap = gaps[np.arange(len(rows)), nearest]
-    return gap, np.where(np.isfinite(gap), v[nearest], 0.0)
-
-
-def _red_light(stops, s_i: float, v_i: float, length_i: float, t: float, signals: Signals, gap: float,
-               lead_v: float) -> Tuple[float, float]:
-    """The obstacle gap, shortened to the next stop line when its light is red and the agent can still stop."""
-    for stop_s, node, axis, turn_class in stops:
-        to_line = stop_s - (s_i + 0.5 * length_i)
-        if -0.5 < to_line < 60.0:
-            red = not signals.is_green(t, node, axis, turn_class)
-            if red and to_line > v_i**2 / (2 * 5.0) and to_line < gap:
-                return max(to_line, 0.05), 0.0
-            break
+    closest = d2.argmin(axis=1)  # (P,)
+    lateral = np.sqrt(d2[np.arange(len(r)), closest]).astype(np.float64)
+    forward = np.stack([np.cos(head[me]), np.sin(head[me])], axis=-1)  # (P, 2)
+    in_front = np.einsum("pd,pd->p", pos[a] - pos[me], forward) > 0
+    rel = head[a] - head[me]
+    oncoming = (np.cos(rel) < -0.2) & shape["moving"][a]
+    across = 0.5 * (np.abs(length[a] * np.sin(rel)) + np.abs(width[a] * np.cos(rel)))
+    blocking = (lateral < 0.5 * width[me] + across + 0.15) & in_front & ~oncoming
+    hit = np.flatnonzero(blocking)
+    pair_gap = LOOKAHEAD[closest[hit]] - 0.5 * (length[me[hit]] + length[a[hit]])
+    order = np.lexsort((a[hit], pair_gap, r[hit]))  # by driver, then gap, then agent
+    first = order[np.concatenate([[True], np.diff(r[hit][order]) != 0])] if len(order) else order
+    gap, lead_v = np.full(len(rows), np.inf), np.zeros(len(rows))
+    gap[r[hit][first]], lead_v[r[hit][first]] = pair_gap[first], v[a[hit][first]]
     return gap, lead_v
+
+
+def _red_lights(stops: StopTable, green: np.ndarray, s: np.ndarray, v: np.ndarray, length: np.ndarray,
+                gap: np.ndarray, lead_v: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """The obstacle gaps (R,), shortened to the next stop line when its light is red and the agent can still stop.
+
+    The next stop line is the first of an agent's stops whose line lies -0.5..60 m ahead of its front bumper.
+    green: (R, K) from stops.green; s, v, length: (R,) arc length (m), speed (m/s) and length (m) of the agents.
+    """
+    to_line = stops.s - (s + 0.5 * length)[:, None]  # (R, K)
+    window = (-0.5 < to_line) & (to_line < 60.0)
+    rows, first = np.arange(len(s)), window.argmax(axis=1)
+    line = to_line[rows, first]
+    stop = window[rows, first] & ~green[rows, first] & (line > v**2 / (2 * 5.0)) & (line < gap)
+    return np.where(stop, np.maximum(line, 0.05), gap), np.where(stop, 0.0, lead_v)
+
+
+def _waiting(crossings: StopTable, green: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """(W,) bool: pedestrians standing at a crossing (within 0.3 m before it) whose walk light is not green."""
+    at_kerb = (s[:, None] <= crossings.s) & (crossings.s < s[:, None] + 0.3)
+    return (at_kerb & ~green).any(axis=1)
 
 
 def _idm(v: np.ndarray, v0: np.ndarray, gap: np.ndarray, lead_v: np.ndarray) -> np.ndarray:
