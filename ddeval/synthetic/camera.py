@@ -514,6 +514,15 @@ def _draw_boxes(canvas: _Canvas, cuboids: Cuboids, corners: np.ndarray, near: fl
             canvas.draw_face(cam[k, _FACES[f]], normals_c[k, f], col, 0.45 * col, int(k), near, edge_px)
 
 
+def image_draws(rng: np.random.Generator, exposure_jitter: float = 0.05) -> tuple[float, int, int]:
+    """The random numbers of one rendered image: exposure gain (1 +- exposure_jitter) and the offset (row, column,
+    0..63 pixels) of its sensor-noise window. A writer that skips an image draws them all the same, so that every
+    later draw from `rng` is the same with and without images."""
+    gain = 1.0 + (float(rng.uniform(-exposure_jitter, exposure_jitter)) if exposure_jitter > 0 else 0.0)
+    oy, ox = (int(o) for o in rng.integers(0, 64, size=2))
+    return gain, oy, ox
+
+
 def render_camera(
     ground: PreparedGround | MapLayers,
     cuboids: Cuboids | None,
@@ -561,8 +570,7 @@ def render_camera(
             canvas.fill_ground(cam, counts, GROUND_COLOURS["shadows"], ground_near, disjoint=False)
     _draw_boxes(canvas, cuboids, corners, near, max_distance, edge_px)
     rgb = canvas.rgb
-    gain = 1.0 + (float(rng.uniform(-exposure_jitter, exposure_jitter)) if exposure_jitter > 0 else 0.0)
-    oy, ox = (int(o) for o in rng.integers(0, 64, size=2))
+    gain, oy, ox = image_draws(rng, exposure_jitter)
     if noise_std > 0:
         tile = ground.noise_tile(width, height, noise_std)[oy:oy + height, ox:ox + width]
         rgb = cv2.add(rgb, tile, dtype=cv2.CV_8U)

@@ -1,8 +1,9 @@
-"""`ddeval make-synthetic`: write a procedural world as a nuScenes v1.0-mini release (tables, sensors, maps, CAN bus).
+"""`ddeval make-synthetic`: write a procedural world as a nuScenes release (tables, sensors, maps, CAN bus).
 
-Output layout (as nuScenes):
-    DIR/v1.0-mini/*.json           the 13 tables
-    DIR/samples/CAM_*/*.jpg        keyframe images;  DIR/samples/LIDAR_TOP/*.pcd.bin  keyframe lidar (float32 x 5)
+Output layout (as nuScenes; VERSION is v1.0-mini or v1.0-trainval, from the preset):
+    DIR/VERSION/*.json             the 13 tables (streamed to disk scene by scene)
+    DIR/samples/CAM_*/*.jpg        keyframe images (not with images=False: their sample_data records stay)
+    DIR/samples/LIDAR_TOP/*.pcd.bin  keyframe lidar (float32 x 5)
     DIR/sweeps/LIDAR_TOP/*.pcd.bin intermediate lidar sweeps
     DIR/maps/<token>.png           semantic priors;  DIR/maps/expansion/<location>.json  vector maps (v1.3)
     DIR/can_bus/<scene>_<message>.json
@@ -18,47 +19,25 @@ import os
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
-from typing import Dict, List, Tuple
+from functools import lru_cache
+from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 
 
 from ddeval.synthetic import rig as rig_mod
-from ddeval.synthetic.city import LOCATIONS, build_city
+from ddeval.synthetic.city import LOCATIONS, City, build_city
 from ddeval.synthetic.map_expansion import city_to_map_json, semantic_prior_mask
+from ddeval.synthetic.presets import MINI_SCENES, PRESETS, Preset  # noqa: F401  (re-exported)
 from ddeval.synthetic.scene import SceneSpec, drive_scene
-from ddeval.synthetic.tables import SceneTables, attribute_table, category_table, visibility_table
+from ddeval.synthetic.tables import EncodedScene, TableWriter, attribute_table, category_table, visibility_table
 from ddeval.argtypes import check_output_folder, integer, positive_int
 from ddeval.fileio import atomic_write_json
 from ddeval.errors import InputError, OutputExistsError
+from ddeval.vocab import COMMANDS
+from ddeval.synthetic.sensors import RecordOptions
 
 log = logging.getLogger(__name__)
-VERSION = "v1.0-mini"
-
-# The ten scenes of the real v1.0-mini, with their locations and keyframe counts (323 train + 81 val samples).
-MINI_SCENES = (
-    ("scene-0061", "singapore-onenorth", 39), ("scene-0103", "boston-seaport", 40),
-    ("scene-0553", "boston-seaport", 41), ("scene-0655", "boston-seaport", 41),
-    ("scene-0757", "boston-seaport", 41), ("scene-0796", "singapore-queenstown", 40),
-    ("scene-0916", "singapore-queenstown", 41), ("scene-1077", "singapore-hollandvillage", 41),
-    ("scene-1094", "singapore-hollandvillage", 40), ("scene-1100", "singapore-hollandvillage", 40),
-)
+VERSIONS = ("v1.0-mini", "v1.0-trainval")
 TURN_PLANS = (("left", "right"), ("right", "left"))
-
-
-@dataclass(frozen=True)
-class Preset:
-    """Which scenes (name, location, keyframes) and how many lidar sweeps between keyframes."""
-
-    scenes: Tuple[Tuple[str, str, int], ...]
-    sweeps: int
-    min_turn_share: float = 0.0  # re-draw a scene until left and right each cover this share of its keyframes
-
-
-PRESETS: Dict[str, Preset] = {
-    "mini": Preset(MINI_SCENES, sweeps=1, min_turn_share=0.15),
-    # one mini_train and one mini_val scene, small enough for unit tests
-    "tiny": Preset((("scene-0061", "singapore-onenorth", 10), ("scene-0103", "boston-seaport", 10)), sweeps=1),
-}
 
 
 def token(*key) -> str:
@@ -67,11 +46,21 @@ def token(*key) -> str:
 
 
 def make_synthetic(out: str, preset: "str | Preset" = "mini", seed: int = 0, image_size: Tuple[int, int] = (1600, 900),
-                   overwrite: bool = False, workers: int = 2, progress: bool = True) -> Dict:
-    """Generate the dataset into `out`; returns a summary dict (counts, time, command mix)."""
+                   overwrite: bool = False, workers: int = 2, progress: bool = True, images: bool = True,
+                   scenes: Optional[Sequence[str]] = None, version: Optional[str] = None) -> Dict:
+    """Generate the dataset into `out`; returns a summary dict (counts, time, command mix).
+
+    images: False leaves out the camera JPEGs (their sample_data records are still written). scenes: names of the
+    preset's scenes to write (None: all); each is the same as in a run with all scenes. version: the version
+    folder (default: the preset's).
+    """
     if isinstance(preset, str) and preset not in PRESETS:
         raise InputError("--preset", f"one of {sorted(PRESETS)}", repr(preset))
     chosen = PRESETS[preset] if isinstance(preset, str) else preset
+    version = version or chosen.version
+    if version not in VERSIONS:
+        raise InputError("--version", f"one of {', '.join(VERSIONS)}", repr(version))
+    indices = chosen.indices(scenes)
     width, height = image_size
     if not (64 <= width <= 4096 and 64 <= height <= 4096):
         raise InputError("--image-size", "W H between 64 and 4096 pixels", f"{width} {height}")
@@ -83,7 +72,8 @@ def make_synthetic(out: str, preset: "str | Preset" = "mini", seed: int = 0, ima
     tmp = f"{out}.partial-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     try:
-        summary = _generate(tmp, chosen, seed, image_size, workers, progress)
+        options = RecordOptions(tuple(image_size), chosen.sweeps, images)
+        summary = _generate(tmp, version, chosen, indices, seed, options, workers, progress)
         if os.path.exists(out):
             shutil.rmtree(out)
         os.replace(tmp, out)
@@ -92,7 +82,7 @@ def make_synthetic(out: str, preset: "str | Preset" = "mini", seed: int = 0, ima
         raise
     from ddeval.data.summary import dataset_summary
 
-    summary.update(dataset_summary(out, VERSION))  # counted again by the devkit, as a user would
+    summary.update(dataset_summary(out, version))  # counted again by the devkit, as a user would
     summary.update(path=out, preset=preset if isinstance(preset, str) else "custom", seed=seed,
                    seconds=round(time.time() - started, 1),
                    size_mb=round(_folder_size(out) / 1e6, 1))
@@ -100,29 +90,43 @@ def make_synthetic(out: str, preset: "str | Preset" = "mini", seed: int = 0, ima
     return summary
 
 
-def _generate(root: str, preset: Preset, seed: int, image_size, workers: int, progress: bool) -> Dict:
-    folders = ["samples/" + c for c in rig_mod.channels()] + ["sweeps/LIDAR_TOP", "maps/expansion", "can_bus", VERSION]
+def _generate(root: str, version: str, preset: Preset, indices: List[int], seed: int, options: RecordOptions,
+              workers: int, progress: bool) -> Dict:
+    """Write scenes `indices` of `preset` under `root`: maps first, then each scene's files and records as it
+    comes (tables streamed, so memory holds a few scenes at a time), then the small tables."""
+    folders = ["samples/" + c for c in rig_mod.channels()] + ["sweeps/LIDAR_TOP", "maps/expansion", "can_bus", version]
     for sub in folders:
         os.makedirs(os.path.join(root, sub), exist_ok=True)
     map_tokens = _write_maps(root, seed)
-    jobs = [(root, scene_spec(preset, k, seed), k, image_size, preset.sweeps, preset.min_turn_share)
-            for k in range(len(preset.scenes))]
-    results = _run_jobs(jobs, workers, progress)
-    tables = SceneTables.merge(results)
-    tables.map = [{"token": map_tokens[loc], "log_tokens": [lg["token"] for lg in tables.log if lg["location"] == loc],
-                   "category": "semantic_prior", "filename": f"maps/{map_tokens[loc]}.png"} for loc in LOCATIONS]
-    tables.category = category_table()
-    tables.attribute = attribute_table()
-    tables.visibility = visibility_table()
-    tables.sensor = [{"token": token("sensor", c), "channel": c,
-                      "modality": "lidar" if c == rig_mod.LIDAR else "camera"} for c in rig_mod.channels()]
-    tables.finalize_instances()
-    tables.write(os.path.join(root, VERSION))
-    commands = [c for r in results for c in r.commands]
-    return {"scenes": len(results), "samples": len(tables.sample), "sample_annotations": len(tables.sample_annotation),
-            "instances": len(tables.instance), "images": sum(r.n_images for r in results),
-            "command_mix": {name: round(commands.count(name) / max(len(commands), 1), 3)
-                            for name in ("right", "left", "straight")}}
+    jobs = [(root, seed, scene_spec(preset, k, seed), preset.log_slot(k), options, preset.min_turn_share)
+            for k in indices]
+    writer = TableWriter(os.path.join(root, version))
+    commands: List[str] = []
+    n_images = 0
+    try:
+        for scene in _run_jobs(jobs, workers, progress):
+            writer.add(scene)
+            commands += scene.commands
+            n_images += scene.n_images
+    except BaseException:
+        writer.abort()
+        raise
+    writer.close(_small_tables(writer.logs, map_tokens))
+    return {"scenes": writer.counts["scene"], "samples": writer.counts["sample"],
+            "sample_annotations": writer.counts["sample_annotation"], "instances": writer.counts["instance"],
+            "images": n_images,
+            "command_mix": {name: round(commands.count(name) / max(len(commands), 1), 3) for name in COMMANDS}}
+
+
+def _small_tables(logs: List[dict], map_tokens: Dict[str, str]) -> Dict[str, List[dict]]:
+    """The tables that do not grow with the scenes: map (with each location's logs), vocabularies, sensors."""
+    return {
+        "map": [{"token": map_tokens[loc], "log_tokens": [lg["token"] for lg in logs if lg["location"] == loc],
+                 "category": "semantic_prior", "filename": f"maps/{map_tokens[loc]}.png"} for loc in LOCATIONS],
+        "category": category_table(), "attribute": attribute_table(), "visibility": visibility_table(),
+        "sensor": [{"token": token("sensor", c), "channel": c, "modality": "lidar" if c == rig_mod.LIDAR else "camera"}
+                   for c in rig_mod.channels()],
+    }
 
 
 def _write_maps(root: str, seed: int) -> Dict[str, str]:
@@ -138,22 +142,23 @@ def _write_maps(root: str, seed: int) -> Dict[str, str]:
     return tokens
 
 
-def _run_jobs(jobs, workers: int, progress: bool) -> List["SceneTables"]:
+def _run_jobs(jobs, workers: int, progress: bool) -> Iterator[EncodedScene]:
+    """Each job's encoded scene, in job order, as soon as it is done (a pool of `workers` processes)."""
     from tqdm import tqdm
 
-    bar = tqdm(total=sum(j[1].n_keyframes for j in jobs), unit="keyframe", desc="make-synthetic", disable=not progress)
-    results = []
-    if workers <= 1:
-        for job in jobs:
-            results.append(_scene_job(job))
-            bar.update(job[1].n_keyframes)
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for job, result in zip(jobs, pool.map(_scene_job, jobs)):
-                results.append(result)
-                bar.update(job[1].n_keyframes)
-    bar.close()
-    return results
+    bar = tqdm(total=sum(j[2].n_keyframes for j in jobs), unit="keyframe", desc="make-synthetic", disable=not progress)
+    try:
+        if workers <= 1:
+            for job in jobs:
+                yield _scene_job(job)
+                bar.update(job[2].n_keyframes)
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                for job, result in zip(jobs, pool.map(_scene_job, jobs)):
+                    yield result
+                    bar.update(job[2].n_keyframes)
+    finally:
+        bar.close()
 
 
 def scene_spec(preset: Preset, index: int, seed: int) -> SceneSpec:
@@ -167,16 +172,31 @@ def scene_world(preset: "str | Preset", scene_name: str, seed: int = 0):
     preset = PRESETS[preset] if isinstance(preset, str) else preset
     index = [s[0] for s in preset.scenes].index(scene_name)
     spec = scene_spec(preset, index, seed)
-    city = build_city(spec.location, seed)
+    city = _city(spec.location, seed)
     return city, drive_scene(city, spec, preset.min_turn_share)
 
 
-def _scene_job(job) -> "SceneTables":
+@lru_cache(maxsize=8)
+def _city(location: str, seed: int) -> City:
+    """The city of a location and world seed, built once per process."""
+    return build_city(location, seed)
+
+
+@lru_cache(maxsize=8)
+def _ground(location: str, seed: int):
+    """The city's ground prepared for the camera renderer, once per process."""
+    from ddeval.synthetic.camera import prepare_ground
+
+    return prepare_ground(_city(location, seed).layers)
+
+
+def _scene_job(job) -> EncodedScene:
     from ddeval.synthetic.sensors import record_scene
 
-    root, spec, index, image_size, sweeps, min_turn_share = job
-    city = build_city(spec.location, spec.seed // 1000)
-    return record_scene(root, city, drive_scene(city, spec, min_turn_share), index, image_size, sweeps)
+    root, seed, spec, log_slot, options, min_turn_share = job
+    city = _city(spec.location, seed)
+    ground = _ground(spec.location, seed) if options.images else None
+    return record_scene(root, city, drive_scene(city, spec, min_turn_share), log_slot, options, ground).encode()
 
 
 def _folder_size(path: str) -> int:
@@ -187,7 +207,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of `ddeval make-synthetic`."""
     p.add_argument("--out", required=True, help="folder to write the dataset to (a nuScenes dataroot)")
     p.add_argument("--preset", choices=sorted(PRESETS), default="mini",
-                   help="mini: the 10 v1.0-mini scenes, ~40 keyframes each; tiny: 2 short scenes for tests")
+                   help="mini: the 10 v1.0-mini scenes, ~40 keyframes each; trainval: the 850 v1.0-trainval scenes "
+                        "(34,149 keyframes; use with --no-images); tiny: 2 short scenes for tests")
+    p.add_argument("--version", choices=VERSIONS, default=None,
+                   help="version folder and devkit version (default: the preset's, v1.0-mini or v1.0-trainval)")
+    p.add_argument("--no-images", dest="images", action="store_false",
+                   help="leave out the camera JPEGs (every table, sample_data record, lidar file, map and CAN bus "
+                        "file is still written); enough for create-data, kmeans, score and the image-free baselines")
+    p.add_argument("--scenes", nargs="+", metavar="NAME", default=None,
+                   help="write only these scenes of the preset (each as in a full run), e.g. scene-0001 scene-0003")
     p.add_argument("--seed", type=integer, default=0, help="world seed; the same seed gives the same files")
     p.add_argument("--image-size", nargs=2, type=positive_int, metavar=("W", "H"), default=[1600, 900],
                    help="camera image size in pixels (intrinsics are scaled to it)")
@@ -199,6 +227,7 @@ def run(args: argparse.Namespace) -> int:
     from ddeval.data.summary import format_summary
 
     summary = make_synthetic(args.out, args.preset, args.seed, tuple(args.image_size), args.overwrite,
-                             args.workers, progress=not args.quiet)
+                             args.workers, progress=not args.quiet, images=args.images, scenes=args.scenes,
+                             version=args.version)
     print(format_summary(summary))
     return 0

@@ -17,6 +17,8 @@ for every box i; :func:`count_points_in_boxes` computes the right-hand side (vec
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from ddeval.synthetic.primitives import Cuboids
@@ -38,6 +40,8 @@ CLASS_INTENSITY = (
     ("movable_object.trafficcone", 110.0),  # retro-reflective sleeve
 )
 DEFAULT_INTENSITY = 30.0
+#: Elevations (degrees) of the visibility panorama: the cameras' vertical field of view (about +-20 deg), 0.25 deg apart.
+VISIBILITY_ELEVATIONS_DEG = np.arange(-20.0, 20.001, 0.25)
 GROUND_INTENSITY = 8.0
 
 
@@ -160,6 +164,69 @@ def _slab(o_b: np.ndarray, d_b: np.ndarray, half: np.ndarray) -> tuple[np.ndarra
     return tn.max(axis=1), tf.min(axis=1), axis
 
 
+@dataclass
+class BoxTrace:
+    """Rays (R,) traced against boxes (M,): per ray the entry / exit distance of the nearest box it meets (inf if
+    none), that box (-1 if none) and |cos| of its incidence on the face hit; per box its candidate ray ids (None
+    when out of range) and `footprint`, how many rays meet it (whether or not a nearer box hides it)."""
+
+    t_in: np.ndarray
+    t_out: np.ndarray
+    box: np.ndarray
+    face_cos: np.ndarray
+    candidates: list
+    footprint: np.ndarray
+
+
+def _trace_boxes(cuboids: Cuboids, sensor2global: np.ndarray, d_g: np.ndarray, el: np.ndarray, n_azimuth: int,
+                 phase: float, max_range: float) -> BoxTrace:
+    """Exact slab test of every box against its candidate rays; d_g (R, 3) unit ray directions (global frame) of
+    the (ring, azimuth) grid of `beam_directions(n_azimuth, el, phase)`; the sensor frame is z-up."""
+    n_rays, M = len(d_g), len(cuboids)
+    origin = np.asarray(sensor2global, np.float64)[:3, 3]
+    trace = BoxTrace(np.full(n_rays, np.inf), np.full(n_rays, np.inf), np.full(n_rays, -1, np.int64),
+                     np.ones(n_rays), [None] * M, np.zeros(M, np.int64))
+    if M == 0:
+        return trace
+    centre_l, half, rot_l = boxes_in_frame(cuboids, sensor2global)
+    Rz = _rz(np.asarray(cuboids.yaw, np.float64))
+    for k in range(M):
+        ids = _candidate_rays(centre_l[k], half[k], rot_l[k], el, n_azimuth, phase, max_range)
+        if ids is None:
+            continue
+        trace.candidates[k] = ids
+        o_b = (origin - cuboids.center[k]) @ Rz[k]
+        if np.all(np.abs(o_b) <= half[k]):  # the sensor is inside this box: it cannot see it
+            continue
+        d_b = d_g[ids] @ Rz[k]
+        t_in, t_out, axis = _slab(o_b, d_b, half[k])
+        meets = (t_in <= t_out) & (t_in > 0)
+        trace.footprint[k] = int(meets.sum())
+        hit = meets & (t_in < trace.t_in[ids])
+        ids_h = ids[hit]
+        trace.t_in[ids_h], trace.t_out[ids_h], trace.box[ids_h] = t_in[hit], t_out[hit], k
+        trace.face_cos[ids_h] = np.abs(d_b[hit, axis[hit]])
+    return trace
+
+
+def visible_fractions(cuboids: Cuboids, eye2global: np.ndarray, *, az_step_deg: float = 0.25,
+                      elevations_deg: np.ndarray = VISIBILITY_ELEVATIONS_DEG, max_range: float = 80.0) -> np.ndarray:
+    """Visible share (M,) of each box's angular footprint seen from an eye: the rays of a panorama (every
+    `az_step_deg` in azimuth, at `elevations_deg`) that meet the box, and of those, the ones that meet no nearer box.
+
+    eye2global: (4, 4) pose of the eye (its frame z-up; azimuth measured in its x-y plane). Boxes out of
+    `max_range` (metres) or met by no ray get 0. The ground hides nothing (boxes stand on it).
+    """
+    if len(cuboids) == 0:
+        return np.zeros(0)
+    n_azimuth = int(round(360.0 / az_step_deg))
+    el = np.deg2rad(np.asarray(elevations_deg, np.float64))
+    d_g = beam_directions(n_azimuth, elevations_deg).reshape(-1, 3) @ np.asarray(eye2global, np.float64)[:3, :3].T
+    trace = _trace_boxes(cuboids, eye2global, d_g, el, n_azimuth, 0.0, max_range)
+    seen = np.bincount(trace.box[trace.box >= 0], minlength=len(cuboids))
+    return np.where(trace.footprint > 0, seen / np.maximum(trace.footprint, 1), 0.0)
+
+
 def cast_lidar(
     cuboids: Cuboids | None,
     lidar2global: np.ndarray,
@@ -203,28 +270,8 @@ def cast_lidar(
 
     # Boxes: candidate rays per box, exact slab test, nearest entry per ray.
     M = len(cuboids)
-    t_obj = np.full(n_rays, np.inf)
-    t_exit = np.full(n_rays, np.inf)
-    obj = np.full(n_rays, -1, np.int64)
-    face_cos = np.ones(n_rays)
-    candidates = [None] * M
-    if M:
-        centre_l, half, rot_l = boxes_in_frame(cuboids, T)
-        Rz = _rz(np.asarray(cuboids.yaw, np.float64))
-        for k in range(M):
-            ids = _candidate_rays(centre_l[k], half[k], rot_l[k], el, n_azimuth, phase, max_range)
-            if ids is None:
-                continue
-            candidates[k] = ids
-            o_b = (origin - cuboids.center[k]) @ Rz[k]
-            if np.all(np.abs(o_b) <= half[k]):  # the sensor is inside this box: it cannot see it
-                continue
-            d_b = d_g[ids] @ Rz[k]
-            t_in, t_out, axis = _slab(o_b, d_b, half[k])
-            hit = (t_in <= t_out) & (t_in > 0) & (t_in < t_obj[ids])
-            ids_h = ids[hit]
-            t_obj[ids_h], t_exit[ids_h], obj[ids_h] = t_in[hit], t_out[hit], k
-            face_cos[ids_h] = np.abs(d_b[hit, axis[hit]])
+    trace = _trace_boxes(cuboids, T, d_g, el, n_azimuth, phase, max_range)
+    t_obj, t_exit, obj, face_cos, candidates = trace.t_in, trace.t_out, trace.box, trace.face_cos, trace.candidates
 
     is_obj = t_obj < t_ground
     t = np.where(is_obj, t_obj, t_ground)

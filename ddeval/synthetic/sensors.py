@@ -58,17 +58,22 @@ class RecordOptions:
     images: bool = True
 
 
-def record_scene(root: str, city: City, scene: Scene, log: LogSlot, options: RecordOptions) -> SceneTables:
-    """Render and write every sensor file of `scene` under `root`; return its table records."""
+def record_scene(root: str, city: City, scene: Scene, log: LogSlot, options: RecordOptions,
+                 ground: Optional[PreparedGround] = None) -> SceneTables:
+    """Render and write every sensor file of `scene` under `root`; return its table records.
+
+    ground: the city's ground prepared for the camera renderer (prepared here when images are rendered and it is
+    None); log: the log the scene belongs to.
+    """
     spec = scene.spec
     rng = np.random.default_rng([spec.seed, 7])
     out = SceneTables()
-    logfile, start = _log_name(spec.location, log.number)
-    start += timedelta(seconds=SCENE_SPACING * log.slot)
+    logfile, log_start = _log_name(spec.location, log.number)
+    start = log_start + timedelta(seconds=SCENE_SPACING * log.slot)
     t0_us = int(start.timestamp() * 1e6) + int(rng.integers(0, 999_999))
     log_token, scene_token = _token("log", log.first_scene), _token("scene", spec.name)
     out.log.append({"token": log_token, "logfile": logfile, "vehicle": logfile[:4],
-                    "date_captured": start.strftime("%Y-%m-%d"), "location": spec.location})
+                    "date_captured": log_start.strftime("%Y-%m-%d"), "location": spec.location})
     rig = make_rig(options.image_size, rng)
     calib_tokens = {c: _token("calibrated_sensor", spec.name, c) for c in rig}
     for channel, cal in rig.items():
@@ -76,7 +81,9 @@ def record_scene(root: str, city: City, scene: Scene, log: LogSlot, options: Rec
             "token": calib_tokens[channel], "sensor_token": _token("sensor", channel),
             "translation": list(cal.translation), "rotation": list(cal.rotation),
             "camera_intrinsic": cal.intrinsic.tolist() if cal.intrinsic is not None else []})
-    cameras = _Cameras(rig, prepare_ground(city.layers) if options.images else None, options.image_size)
+    if options.images and ground is None:
+        ground = prepare_ground(city.layers)
+    cameras = _Cameras(rig, ground if options.images else None, options.image_size)
     key_times = [0.5 * k + float(rng.normal(0, 0.002)) * (k > 0) for k in range(spec.n_keyframes)]
     sample_tokens = [_token("sample", spec.name, k) for k in range(spec.n_keyframes)]
     chains: Dict[str, List[dict]] = {c: [] for c in rig}

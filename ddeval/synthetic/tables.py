@@ -1,4 +1,5 @@
-"""The 13 nuScenes tables: fixed vocabularies (category, attribute, visibility) and the per-scene record container."""
+"""The 13 nuScenes tables: fixed vocabularies (category, attribute, visibility), the per-scene record container and
+the writer that streams a release's tables to disk scene by scene."""
 from __future__ import annotations
 
 import hashlib
@@ -53,7 +54,7 @@ def visibility_token(fraction: float) -> str:
 
 @dataclass
 class SceneTables:
-    """Records of one scene (or, after `merge`, of all scenes); lists of dicts keyed by the table name."""
+    """Records of one scene; lists of dicts keyed by the table name."""
 
     tables: Dict[str, List[dict]] = field(default_factory=lambda: {n: [] for n in TABLE_NAMES})
     commands: List[str] = field(default_factory=list)  # driving command of each keyframe (for the summary)
@@ -70,16 +71,6 @@ class SceneTables:
         else:
             super().__setattr__(name, value)
 
-    @staticmethod
-    def merge(parts: List["SceneTables"]) -> "SceneTables":
-        out = SceneTables()
-        for part in parts:
-            for name in TABLE_NAMES:
-                out.tables[name].extend(part.tables[name])
-            out.commands.extend(part.commands)
-            out.n_images += part.n_images
-        return out
-
     def finalize_instances(self) -> None:
         """Fill each instance's annotation count and first/last annotation from the annotations' chains."""
         by_instance: Dict[str, List[dict]] = {}
@@ -91,8 +82,67 @@ class SceneTables:
             inst["first_annotation_token"] = next(a["token"] for a in anns if a["prev"] == "")
             inst["last_annotation_token"] = next(a["token"] for a in anns if a["next"] == "")
 
-    def write(self, folder: str) -> None:
+    def encode(self) -> "EncodedScene":
+        """This scene's records as JSON text, one string per record (instances finalized first)."""
+        self.finalize_instances()
+        return EncodedScene({name: [_record_json(r) for r in self.tables[name]] for name in STREAMED_TABLES},
+                            list(self.log), list(self.commands), self.n_images)
+
+
+# Tables with records of every scene (streamed); the others are small and written whole at the end.
+STREAMED_TABLES = ("instance", "calibrated_sensor", "ego_pose", "scene", "sample", "sample_data", "sample_annotation")
+
+
+def _record_json(record: dict) -> str:
+    return json.dumps(record, indent=0)
+
+
+@dataclass
+class EncodedScene:
+    """One scene ready to write: JSON text per record of each streamed table, its log records, the driving command
+    of each keyframe and how many images were written."""
+
+    records: Dict[str, List[str]]
+    logs: List[dict]
+    commands: List[str]
+    n_images: int
+
+
+class TableWriter:
+    """Writes the 13 tables of a release into `folder`, a scene at a time, holding no scene after it is written.
+
+    Each file is the JSON array `json.dump(records, f, indent=0)` would write for the whole table (the same bytes);
+    logs shared by several scenes are written once.
+    """
+
+    def __init__(self, folder: str):
         os.makedirs(folder, exist_ok=True)
-        for name in TABLE_NAMES:
-            with open(os.path.join(folder, f"{name}.json"), "w") as f:
-                json.dump(self.tables[name], f, indent=0)
+        self.folder = folder
+        self.counts = {name: 0 for name in TABLE_NAMES}
+        self.logs: List[dict] = []
+        self._files = {name: open(os.path.join(folder, f"{name}.json"), "w") for name in STREAMED_TABLES}
+
+    def add(self, scene: EncodedScene) -> None:
+        for name, texts in scene.records.items():
+            f = self._files[name]
+            for text in texts:
+                f.write(",\n" if self.counts[name] else "[\n")
+                f.write(text)
+                self.counts[name] += 1
+        known = {log["token"] for log in self.logs}
+        self.logs.extend(log for log in scene.logs if log["token"] not in known)
+
+    def close(self, small: Dict[str, List[dict]]) -> None:
+        """End the streamed tables and write the small ones (`small`: name -> records, plus the collected logs)."""
+        for name, f in self._files.items():
+            f.write("\n]" if self.counts[name] else "[]")
+            f.close()
+        for name, records in {**small, "log": self.logs}.items():
+            with open(os.path.join(self.folder, f"{name}.json"), "w") as f:
+                json.dump(records, f, indent=0)
+            self.counts[name] = len(records)
+
+    def abort(self) -> None:
+        """Close the files without finishing them (the release folder is being thrown away)."""
+        for f in self._files.values():
+            f.close()
