@@ -17,28 +17,10 @@ from typing import Dict, Optional, Sequence, Tuple
 import numpy as np
 
 from ddeval.errors import InputError
+from ddeval.vocab import CATEGORY_TO_CLASS, HUMAN_CLASSES, VEHICLE_CLASSES
 
-#: nuScenes detection classes (SparseDrive / VAD order).
-DETECTION_CLASSES: Tuple[str, ...] = (
-    "car", "truck", "construction_vehicle", "bus", "trailer",
-    "barrier", "motorcycle", "bicycle", "pedestrian", "traffic_cone",
-)
-VEHICLE_CLASSES: Tuple[str, ...] = (
-    "car", "truck", "construction_vehicle", "bus", "trailer", "motorcycle", "bicycle",
-)
-HUMAN_CLASSES: Tuple[str, ...] = ("pedestrian",)
-#: nuScenes category -> detection class, the NameMapping of the devkit / mmdet3d that every reference converter
-#: applies (SparseDrive, VAD, UniAD; BEV-Planner's own table maps the same 14 categories and 'ignore's the rest).
-#: Categories not listed (emergency vehicles, wheelchairs, strollers, personal mobility, animals, debris, ...) keep
-#: their raw name and are in no detection class.
-CATEGORY_TO_CLASS: Dict[str, str] = {
-    "movable_object.barrier": "barrier", "vehicle.bicycle": "bicycle", "vehicle.bus.bendy": "bus",
-    "vehicle.bus.rigid": "bus", "vehicle.car": "car", "vehicle.construction": "construction_vehicle",
-    "vehicle.motorcycle": "motorcycle", "human.pedestrian.adult": "pedestrian",
-    "human.pedestrian.child": "pedestrian", "human.pedestrian.construction_worker": "pedestrian",
-    "human.pedestrian.police_officer": "pedestrian", "movable_object.trafficcone": "traffic_cone",
-    "vehicle.trailer": "trailer", "vehicle.truck": "truck",
-}
+#: Card fields that document a protocol but change no number (no code path reads them).
+METADATA_FIELDS: Tuple[str, ...] = ("name", "version", "reference", "dt", "obj_col_meaning", "notes")
 #: ``obstacle_points`` rules: which per-box point counts an obstacle needs.
 POINT_RULES: Tuple[str, ...] = ("none", "lidar", "lidar+radar")
 
@@ -62,16 +44,23 @@ class PlanningProtocol:
         collision_test: "box_polygon" (ego box vs obstacle boxes, shapely ``intersects``) or "grid_footprint".
         ego_length / ego_width: ego box in metres.
         forward_offset: metres the footprint centre is moved forward from the waypoint.
-        offset_along_yaw: the offset follows the trajectory yaw (SparseDrive) instead of the grid's forward axis.
-        yaw_rule: "sparsedrive_central_diff", "none" (axis aligned) or "bevplanner_segment".
+        offset_along_yaw: the offset follows the ego heading (SparseDrive's box centre moves along the trajectory
+            yaw; BEV-Planner's rotated footprint carries its offset with it) instead of the frame's forward axis.
+        yaw_rule: heading of the ego box / footprint: "sparsedrive_central_diff" (:func:`ddeval.metrics.
+            planning_geometry.sparsedrive_yaw`), "none" (axis aligned, straight ahead) or "bevplanner_segment"
+            (the segment from the previous waypoint, 0 below 1 m).
         grid_bound: grid half-extent in metres (grid covers [-bound, bound]).
         grid_res: cell size in metres.
-        grid_axes: how the lidar-frame (x right, y forward) maps onto (row, col) of the protocol's grid, e.g.
-            "row=+y,col=-x" (ST-P3: row forward, col left).
+        grid_axes: how the protocol frame (the lidar frame, x right, y forward; BEV-Planner: its ego axes, x
+            forward, y left, see ``lidar_to_grid_frame``) maps onto (row, col) of the grid, e.g. "row=+y,col=-x"
+            (ST-P3: row forward, col left); read by the labels, the footprint and the point check.
         label_rounding: vertex rule of the obstacle rasteriser: "round" (``np.round((v + bound) / res)``) or
             "trunc" (``int((v - bx) / res)``).
-        point_lookup: formula of the centre-point check (``obj_col``): "stp3", "vad_bug" or "bevplanner".
-        footprint_rows: "stp3" (row = trunc(fwd/res + r)) or "vad" (row = trunc(H - (fwd/res + r))).
+        point_lookup: formula of the centre-point check (``obj_col``): "stp3" (trunc((v - bx)/res) on the grid
+            axes), "vad_bug" (the same with -bx/2 in place of -bx) or "bevplanner" (the "stp3" formula; named apart
+            because it has no one-cell offset against its truncating labels).
+        footprint_rows: "stp3" (row = trunc(s fwd/res + r), s the row sign) or "vad" (row = trunc(H - (fwd/res +
+            r)), VAD's mirrored rows).
         obj_col_meaning: what ``obj_col`` counts under this card.
         obstacles: the obstacle class / source rule, see :func:`select_obstacles`: "all" (any annotation),
             "vehicle+human" (ST-P3: nuScenes category containing "vehicle" or "human"), "vehicle" (the 7 vehicle
@@ -87,7 +76,25 @@ class PlanningProtocol:
             boundaries only (not to trajectories): the lidar's position in a reference grid whose origin is the ego
             (rear axle) while its trajectories are lidar displacements (BEV-Planner: 0.985793 m). Used with the
             nominal calibration only; ``evaluate_planning(lidar2ego=...)`` replaces it by each sample's own.
-        reported_col_key: which counter the published "Col." column is.
+        reported_col_key: which counter the published "Col." column is (read by ``ddeval score``'s tables).
+        min_past_frames: keyframes of the same scene a sample needs before it (ST-P3: 2); applied by ``ddeval
+            score`` (:func:`ddeval.metrics.obstacles.history_keep`), which alone sees the scene history.
+        accumulator: how per-sample values become the dataset numbers. "float32_per_step": per-step float32
+            accumulators summed over the samples in order and divided by N, the table taken from those per-step
+            values (SparseDrive, ST-P3, UniAD); "per_sample": each sample's own summary up to t (ADE of the first
+            k steps, mean or max of its flags), averaged over samples as Python floats (VAD, BEV-Planner).
+        prefix_mean: how an avg-up-to-t column is taken from per-step values: "float64" (numpy mean of the
+            float32 values, SparseDrive) or "float32" (torch ``value[:k].mean()`` in float32: ST-P3's three
+            metric instances, UniAD's ``planning_evaluation_strategy="stp3"``).
+        l2_masked: the squared step error is multiplied by the GT mask before the square root (SparseDrive,
+            UniAD: masked steps give L2 = 0 and still count).
+        col_convention_overrides: (counter, convention) pairs for counters whose published convention is not
+            ``col_convention`` (BEV-Planner: ``obj_col_plus`` is averaged over the steps, not maxed).
+        notes: free text (history of the card's versions).
+
+    Fields read by no code path, kept as documentation: ``name``, ``version``, ``reference``, ``dt``,
+    ``obj_col_meaning``, ``notes`` (:data:`METADATA_FIELDS`). Every other field changes a number or a table, and
+    the code reads it (``tests/test_metrics_cards.py`` checks both).
     """
 
     name: str
@@ -119,7 +126,11 @@ class PlanningProtocol:
     lidar_to_grid_frame: str = "identity"
     obstacle_forward_shift: float = 0.0
     reported_col_key: str = "obj_box_col"
-    min_past_frames: int = 0  # keyframes of the same scene a sample needs before it (applied by ddeval score)
+    min_past_frames: int = 0
+    accumulator: str = "float32_per_step"
+    prefix_mean: str = "float64"
+    l2_masked: bool = False
+    col_convention_overrides: Tuple[Tuple[str, str], ...] = ()
     notes: str = ""
 
     @property
@@ -137,6 +148,7 @@ class PlanningProtocol:
         """JSON-serialisable card."""
         d = dataclasses.asdict(self)
         d["report_steps"] = list(self.report_steps)
+        d["col_convention_overrides"] = [list(p) for p in self.col_convention_overrides]
         d["grid_size"] = self.grid_size if self.collision_test == "grid_footprint" else None
         return d
 
@@ -152,7 +164,7 @@ PROTOCOLS: Dict[str, PlanningProtocol] = {
         grid_bound=float("nan"), grid_res=float("nan"), grid_axes="n/a", label_rounding="n/a",
         point_lookup="n/a", footprint_rows="n/a",
         obj_col_meaning="GT trajectory's own box collision rate (not a prediction metric)",
-        obstacles="all", obstacle_points="lidar",
+        obstacles="all", obstacle_points="lidar", l2_masked=True,
         notes="DiffusionDrive's released nuScenes evaluation; Col. = obj_box_col",
     ),
     "stp3": PlanningProtocol(
@@ -160,6 +172,7 @@ PROTOCOLS: Dict[str, PlanningProtocol] = {
         reference="OpenDriveLab/ST-P3@6b11e13: stp3/metrics.py (PlanningMetric), evaluate.py; "
                   "= E2E-AD/AD-MLP@4b93ba0 deps/stp3/stp3/planning_metrics.py, evaluate_for_mlp.py",
         grid_axes="row=+y,col=-x", obstacles="vehicle+human", obstacle_history="seen", min_past_frames=2,
+        prefix_mean="float32",
         notes="AD-MLP gives identical numbers; the 3-past/present-frames rule (4819 of 6019 val samples) is "
               "min_past_frames=2: ddeval score applies it from the GT cache; evaluate_planning callers pass "
               "only those samples. 1.1 (GT cache v4): obstacles are every future box (no lidar-point filter; 1.0 "
@@ -173,7 +186,7 @@ PROTOCOLS: Dict[str, PlanningProtocol] = {
                   "(compute_planner_metric_stp3), datasets/nuscenes_vad_dataset.py (evaluate)",
         grid_axes="row=-y,col=+x", footprint_rows="vad", point_lookup="vad_bug",
         obj_col_meaning="centre point check with VAD's -bx/2 bug (reads a cell ~25 m away): meaningless",
-        obstacles="vad_current_agents", obstacle_points="lidar",
+        obstacles="vad_current_agents", obstacle_points="lidar", accumulator="per_sample",
         notes="1.1: the current agents need >= 1 lidar point (the test set's use_valid_flag=False mask; 1.0 kept "
               "agents without points) and a detection class name (wheelchairs, strollers and personal-mobility "
               "riders were counted as pedestrians in 1.0)",
@@ -183,7 +196,8 @@ PROTOCOLS: Dict[str, PlanningProtocol] = {
         reference="OpenDriveLab/UniAD@main: uniad/dense_heads/planning_head_plugin/planning_metrics.py, "
                   "datasets/nuscenes_e2e_dataset.py (evaluate, planning_evaluation_strategy='uniad')",
         l2_convention="at_t", col_convention="at_t", sample_rule="all", grid_axes="row=+y,col=+x",
-        obstacles="vehicle", obstacle_points="none", masked_step_occupancy="ignore_frame",
+        obstacles="vehicle", obstacle_points="none", masked_step_occupancy="ignore_frame", l2_masked=True,
+        prefix_mean="float32",
         notes="1.1 (GT cache v4): every future vehicle box counts, with or without points "
               "(occ_filter_by_valid_flag=False); 1.0 kept boxes with >= 1 lidar point",
     ),
@@ -193,7 +207,9 @@ PROTOCOLS: Dict[str, PlanningProtocol] = {
                   "planner_head/naive_planner.py, datasets/pipelines/loading.py (LoadFutBoxInfo, LoadVectorMap), "
                   "datasets/vector_map.py",
         col_convention="any_up_to_t", forward_offset=0.5 + 0.985793, yaw_rule="bevplanner_segment",
-        grid_res=0.1, grid_axes="row=-x,col=+y", label_rounding="trunc", point_lookup="bevplanner",
+        offset_along_yaw=True, grid_res=0.1, grid_axes="row=+y,col=+x", label_rounding="trunc",
+        point_lookup="bevplanner", accumulator="per_sample",
+        col_convention_overrides=(("obj_col_plus", "avg_up_to_t"),),
         obstacles="vehicle", obstacle_points="lidar+radar",
         lidar_to_grid_frame="ego_axes: per sample with lidar2ego (R, t): waypoints (pred and GT) "
                             "p_e = (R[:2,:2]^T)^-1 p (lidar displacements, no translation); boxes centre R c + t, "
@@ -275,10 +291,13 @@ def select_obstacles(protocol: "str | PlanningProtocol", boxes: np.ndarray, name
     lidar = _counts(num_lidar_pts, m, "num_lidar_pts")
     radar = _counts(num_radar_pts, m, "num_radar_pts")
     ids = _counts(instances, m, "instances")
-    if card.obstacle_points not in POINT_RULES or card.obstacle_history not in ("none", "seen"):
-        raise ValueError(f"protocol {card.name!r} has unknown obstacle rules {card.obstacle_points!r} / "
-                         f"{card.obstacle_history!r}")
-    keep = _class_rule(card, boxes, [str(n) for n in names])
+    if card.obstacle_points not in POINT_RULES:
+        raise InputError(f"planning protocol card {card.name!r}: obstacle_points", f"one of {list(POINT_RULES)}",
+                         repr(card.obstacle_points))
+    if card.obstacle_history not in ("none", "seen"):
+        raise InputError(f"planning protocol card {card.name!r}: obstacle_history", '"none" or "seen"',
+                         repr(card.obstacle_history))
+    keep = class_rule(card, boxes, names)
     if card.obstacle_points == "lidar" and lidar is not None:
         keep &= lidar > 0
     if card.obstacle_points == "lidar+radar" and (lidar is not None or radar is not None):
@@ -295,22 +314,25 @@ def select_obstacles(protocol: "str | PlanningProtocol", boxes: np.ndarray, name
     return keep
 
 
-def _class_rule(card: PlanningProtocol, boxes: np.ndarray, names: Sequence[str]) -> np.ndarray:
-    """(M,) bool: the card's class (and, for ``vad``, range) rule on one frame's boxes."""
-    short = np.array([detection_class(n) for n in names], dtype=object)
+def class_rule(card: PlanningProtocol, boxes: np.ndarray, names: Sequence[str]) -> np.ndarray:
+    """(M,) bool: the card's ``obstacles`` class (and, for ``vad_current_agents``, range) rule on boxes (M, 7)
+    with names (M,); each distinct name is classified once."""
+    uniq, inverse = np.unique(np.asarray(names, dtype=str).reshape(-1), return_inverse=True)
+    short = np.array([detection_class(str(n)) for n in uniq], dtype=object)
     rule = card.obstacles
     if rule == "all":
         return np.ones(len(boxes), dtype=bool)
     if rule == "vehicle+human":
-        return np.array([_is_stp3_obstacle(n) for n in names], dtype=bool).reshape(-1)
+        return np.array([_is_stp3_obstacle(str(n)) for n in uniq], dtype=bool)[inverse].reshape(-1)
     if rule == "vehicle":
-        return np.isin(short, VEHICLE_CLASSES)
+        return np.isin(short, VEHICLE_CLASSES)[inverse].reshape(-1)
     if rule == "vad_current_agents":
         # CustomObjectRangeFilter (strict inequalities, mmdet3d in_range_bev) with |x| < 15 m, |y| < 30 m,
         # CustomObjectNameFilter (a detection class), then the vehicle + human category indices only.
         in_range = (boxes[:, 0] > -15.0) & (boxes[:, 0] < 15.0) & (boxes[:, 1] > -30.0) & (boxes[:, 1] < 30.0)
-        return in_range & np.isin(short, VEHICLE_CLASSES + HUMAN_CLASSES)
-    raise ValueError(f"protocol {card.name!r} has an unknown obstacle rule {rule!r}")
+        return in_range & np.isin(short, VEHICLE_CLASSES + HUMAN_CLASSES)[inverse].reshape(-1)
+    raise InputError(f"planning protocol card {card.name!r}: obstacles",
+                     '"all", "vehicle+human", "vehicle" or "vad_current_agents"', repr(rule))
 
 
 def seen_instances(protocol: "str | PlanningProtocol", names: Sequence[str], instances: np.ndarray,
@@ -335,5 +357,5 @@ def seen_instances(protocol: "str | PlanningProtocol", names: Sequence[str], ins
         raise InputError("seen_instances", "instance ids and visibility bins of the past annotations", "None")
     ids = _counts(instances, k, "instances")
     vis = _counts(visibility, k, "visibility")
-    keep = _class_rule(card, np.zeros((k, 7)), [str(n) for n in names]) & (vis != 1)
+    keep = class_rule(card, np.zeros((k, 7)), names) & (vis != 1)
     return np.unique(ids[keep]).astype(np.int64)
