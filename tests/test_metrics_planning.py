@@ -216,9 +216,9 @@ def test_inputs_not_modified_torch_and_shape_errors():
     evaluate_planning(pred, gt, torch.ones(2, T), empty_boxes(2), protocol="sparsedrive")
     evaluate_planning(pred, gt, torch.ones(2, T), empty_boxes(2), protocol="uniad")
     assert torch.equal(pred, p0) and torch.equal(gt, g0)
-    with pytest.raises(ValueError, match=r"expected \(N, 6, 2\), received \(2, 5, 2\)"):
+    with pytest.raises(InputError, match=r"expected \(N, 6, 2\), found \(2, 5, 2\)"):
         evaluate_planning(pred[:, :5], gt[:, :5], torch.ones(2, 5), empty_boxes(2))
-    with pytest.raises(ValueError, match="unknown planning protocol"):
+    with pytest.raises(InputError, match="planning protocol: expected one of"):
         evaluate_planning(pred, gt, torch.ones(2, T), empty_boxes(2), protocol="nope")
 
 

@@ -118,8 +118,9 @@ def evaluate_planning(pred_traj: Any, gt_traj: Any, gt_mask: Any, future_boxes: 
         A :class:`PlanningResult`. N = 0 (or every sample skipped) gives ``num_samples = 0`` and NaN rates.
 
     Raises:
-        ValueError: on a shape mismatch (the message gives the expected and received shapes) or unknown protocol.
-        InputError: a bad ``lidar2ego`` (shape, non-finite, not rigid) or ``boundaries_frame``.
+        InputError: a shape mismatch (the message gives the expected and received shapes), an unknown protocol,
+            a card value this code does not implement, a bad ``lidar2ego`` (shape, non-finite, not rigid) or
+            ``boundaries_frame``.
     """
     card = get_protocol(protocol)
     pred, gt = _as_tensor(pred_traj), _as_tensor(gt_traj)

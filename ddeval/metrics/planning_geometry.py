@@ -28,7 +28,7 @@ def card_error(card: PlanningProtocol, field: str, expected: str) -> InputError:
 def check_input(cond: bool, what: str, expected: str, received: Any) -> None:
     """Raise the bad-input error of ``evaluate_planning`` unless ``cond``."""
     if not cond:
-        raise ValueError(f"evaluate_planning: {what}: expected {expected}, received {received}")
+        raise InputError(f"evaluate_planning: {what}", expected, str(received))
 
 
 class FlatBoxes(NamedTuple):

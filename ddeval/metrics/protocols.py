@@ -236,7 +236,8 @@ def get_protocol(protocol: "str | PlanningProtocol") -> PlanningProtocol:
     if isinstance(protocol, PlanningProtocol):
         return protocol
     if protocol not in PROTOCOLS:
-        raise ValueError(f"unknown planning protocol {protocol!r}; expected one of {sorted(PROTOCOLS)}")
+        raise InputError("planning protocol", f"one of {sorted(PROTOCOLS)} or a PlanningProtocol card",
+                         repr(protocol))
     return PROTOCOLS[protocol]
 
 
