@@ -27,6 +27,7 @@ def atomic_write(path: PathLike, write: Callable[[Any], None], overwrite: bool =
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
     try:
+        os.chmod(tmp, 0o666 & ~_umask())  # the mode open() would give, not mkstemp's 0600
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
@@ -37,6 +38,13 @@ def atomic_write(path: PathLike, write: Callable[[Any], None], overwrite: bool =
             os.unlink(tmp)
         raise
     return path
+
+
+def _umask() -> int:
+    """The process's umask (read by setting it and setting it back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write_text(path: PathLike, text: str, overwrite: bool = True) -> Path:
@@ -72,9 +80,7 @@ def staged_folder(out: PathLike, tag: str, last: Sequence[str] = ()) -> Iterator
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.{tag}-tmp-", dir=str(out.parent)))
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(stage, 0o777 & ~umask)  # mkdtemp's 0700 would become the published folder's mode
+    os.chmod(stage, 0o777 & ~_umask())  # mkdtemp's 0700 would become the published folder's mode
     try:
         yield stage
         publish_folder(stage, out, last)
