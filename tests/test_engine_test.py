@@ -1,4 +1,5 @@
-"""`ddeval test`: baselines over infos made by create_data -> predictions files; strict checkpoints; 2 processes."""
+"""`ddeval test`: baselines over infos made by create_data -> predictions files; strict checkpoints; 2 processes;
+the one inference call per batch and its checks."""
 from __future__ import annotations
 
 import json
@@ -6,14 +7,18 @@ import os
 
 import numpy as np
 import pytest
+import torch
 from engine_utils import CONST_VEL, EGO_MLP, GT_ORACLE, ddeval_cmd, engine_infos, run, torch_threads
 
 from ddeval.data.info_file import load_infos
 from ddeval.cli import main
 from ddeval.config import load_config
 from ddeval.fileio import sha256_file
+from ddeval.engine.test import infer_batch
 from ddeval.engine.train import train
+from ddeval.errors import InputError
 from ddeval.eval.predictions import load_predictions
+from ddeval.interfaces import Detections, DrivingModel, PlanOutput, Prediction
 
 
 @pytest.fixture(scope="module")
@@ -91,3 +96,31 @@ def test_two_processes_write_the_same_predictions(infos, mlp_run, tmp_path):
     assert a["meta"]["world_size"] == 1 and b["meta"]["world_size"] == 2
     assert {k: v for k, v in a["meta"].items() if k != "world_size"} == \
            {k: v for k, v in b["meta"].items() if k != "world_size"}
+
+
+class _DetectionOnly(DrivingModel):
+    """Claims detection and map but fills only detection."""
+
+    tasks = ("detection", "map")
+
+    def infer(self, batch):
+        return Prediction(detection=[Detections(torch.zeros(1, 9), torch.ones(1), ["car"]) for _ in batch["token"]])
+
+
+class _OldStyle(DrivingModel):
+    """Returns a bare PlanOutput from forward, as models did before the Prediction contract."""
+
+    def forward(self, batch):
+        return PlanOutput(torch.zeros(len(batch["token"]), 6, 2))
+
+
+def test_one_inference_call_must_fill_every_task():
+    batch = {"token": ["a", "b"]}
+    assert len(infer_batch(_DetectionOnly().eval(), batch, ("detection",)).detection) == 2
+    missing_map = "task 'map' needs its Prediction field for each of the 2 samples, received none"
+    with pytest.raises(InputError, match=missing_map):
+        infer_batch(_DetectionOnly().eval(), batch, ("detection", "map"))
+    with pytest.raises(InputError, match="expected a ddeval.interfaces.Prediction .*found PlanOutput"):
+        infer_batch(_OldStyle().eval(), batch, ("planning",))
+    with pytest.raises(ValueError, match=r"expected boxes \(2, 9\) and scores \(2,\) for 2 names"):
+        Detections(torch.zeros(1, 9), torch.ones(1), ["car", "bus"])

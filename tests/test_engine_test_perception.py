@@ -70,7 +70,7 @@ def test_untrained_tiny_stage1_test_then_score(infos, tmp_path, capsys):
 
 def test_gt_boxes_through_the_conversion_score_as_the_gt(infos, tiny_nusc, tmp_path):
     """The decoded layout [x, y, z, w(along heading), l, h, yaw, vx, vy, vz] of `predict`, fed with the GT, goes
-    through `SparsePerception.predictions` + `perception_results` and the devkit scores it as the GT itself."""
+    through `SparsePerception.infer` + `perception_results` and the devkit scores it as the GT itself."""
     from nuscenes.eval.detection.constants import DETECTION_NAMES
 
     recs, _ = load_infos(os.path.join(infos, "val.pkl"))
@@ -95,10 +95,10 @@ def test_gt_boxes_through_the_conversion_score_as_the_gt(infos, tiny_nusc, tmp_p
     assert sum(len(d["boxes_3d"]) for d in decoded) > 0
     model = load_config(TINY, [f"data.infos_dir={infos}"]).model.build()
     model.predict = lambda batch: decoded  # the GT in place of the network's output
-    outs = model.predictions({})
-    assert all(set(o) == {"detection", "map"} for o in outs)
+    pred = model.infer({})
+    assert pred.plan is None and len(pred.detection) == len(pred.map) == len(recs)
     tokens = [r["token"] for r in recs]
-    res = perception_results(outs, tokens, {r["token"]: r for r in recs}, _detection_class_range())
+    res = perception_results(pred, tokens, {r["token"]: r for r in recs}, _detection_class_range())
 
     want = evaluate_detection(tiny_nusc, ground_truth_submission(tiny_nusc, tokens), sample_tokens=tokens)
     pred = str(tmp_path / "gt.json")

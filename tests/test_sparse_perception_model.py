@@ -53,15 +53,15 @@ def test_det_head_matches_reference_op_loop_over_two_frames():
             out = head(fmaps, _metas(proj, wh))
             expected = _run_decoder(ref.layers, ref.instance_bank, ref.anchor_encoder, fmaps, proj, wh,
                                     ref.fc_before, ref.fc_after)
-            assert len(out["prediction"]) == 3
-            for got_a, got_c, got_q, (a, c, q) in zip(out["prediction"], out["classification"], out["quality"],
+            assert len(out.prediction) == 3
+            for got_a, got_c, got_q, (a, c, q) in zip(out.prediction, out.classification, out.quality,
                                                        expected):
                 torch.testing.assert_close(got_a, a)
                 torch.testing.assert_close(got_c, c)
                 torch.testing.assert_close(got_q, q)
             assert head.instance_bank.cached_feature.shape == (1, 2, 16)
     assert bool(head.instance_bank.mask.all())  # dt = 0 s: history used
-    assert out["instance_feature"].shape == (1, 6, 16) and out["anchor_embed"].shape == (1, 6, 16)
+    assert out.instance_feature.shape == (1, 6, 16) and out.anchor_embed.shape == (1, 6, 16)
 
 
 def test_det_head_temporal_rules_and_instance_ids():
@@ -70,18 +70,18 @@ def test_det_head_temporal_rules_and_instance_ids():
     fmaps, proj, wh = _tiny_inputs(16)
     with torch.no_grad():
         first = head(fmaps, _metas(proj, wh, 0.0))
-        ids1 = first["instance_id"]
+        ids1 = first.instance_id
         assert (ids1 >= 0).all() and len(set(ids1[0].tolist())) == 6  # every instance gets a new id
         kept = set(head.instance_bank.instance_id[0, :2].tolist())
         second = head(fmaps, _metas(proj, wh, 0.5))
         assert bool(head.instance_bank.mask.all())
-        torch.testing.assert_close(second["time_interval"], torch.tensor([0.5]))
-        assert set(second["instance_id"][0, :2].tolist()) == kept  # cached instances keep their ids
-        assert int(second["instance_id"][0, 2:].min()) >= 6  # the others get fresh ones
+        torch.testing.assert_close(second.time_interval, torch.tensor([0.5]))
+        assert set(second.instance_id[0, :2].tolist()) == kept  # cached instances keep their ids
+        assert int(second.instance_id[0, 2:].min()) >= 6  # the others get fresh ones
         third = head(fmaps, _metas(proj, wh, 5.0))  # |dt| > 2 s: a sequence break
         assert not bool(head.instance_bank.mask.any())
-        torch.testing.assert_close(third["time_interval"], torch.tensor([0.5]))  # the default interval
-        assert int(third["instance_id"].min()) >= 6 + 4  # no id carried across the break
+        torch.testing.assert_close(third.time_interval, torch.tensor([0.5]))  # the default interval
+        assert int(third.instance_id.min()) >= 6 + 4  # no id carried across the break
 
 
 def test_map_head_loss_all_layers():
@@ -91,7 +91,7 @@ def test_map_head_loss_all_layers():
                           fix_height=(0.0,)).train()
     fmaps, proj, wh = _tiny_inputs(16)
     out = head(fmaps, _metas(proj, wh))
-    assert out["prediction"][-1].shape == (1, 5, 40) and out["quality"] == [None, None]
+    assert out.prediction[-1].shape == (1, 5, 40) and out.quality == [None, None]
     gt = torch.stack([torch.full((20,), 1.0), torch.linspace(-5, 5, 20)], -1)
     perms = torch.stack([gt, gt.flip(0)] + [torch.full_like(gt, 1e5)] * 36)[None]
     losses = head.loss(out, [torch.tensor([1])], [perms])
@@ -166,8 +166,11 @@ def test_tiny_config_predict_and_no_plan():
         res = model.predict(_fake_batch(w=352, h=128))
         assert res[0]["boxes_3d"].shape == (60, 10) and res[0]["vectors"].shape == (10, 20, 2)
         assert res[0]["instance_ids"].shape == (60,) and res[0]["token"] == "t"
-        with pytest.raises(TypeError, match="no planning head.*predict"):
-            model(_fake_batch(w=352, h=128))
+        pred = model(_fake_batch(w=352, h=128))  # eval mode: one Prediction per call; stage 1 has no plan
+        assert pred.plan is None and len(pred.detection) == len(pred.map) == 1
+        assert pred.detection[0].boxes.shape == (60, 9) and pred.map[0].points.shape == (10, 20, 2)
+        with pytest.raises(TypeError, match="no plan"):
+            model.plan(_fake_batch(w=352, h=128))
         with pytest.raises(InputError, match="projection_mat"):
             model.predict({"img": torch.zeros(1, 6, 3, 64, 128)})
 

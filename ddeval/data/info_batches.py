@@ -1,7 +1,7 @@
 """Image-free batches straight from the info records: ego status, command, ego history and the GT ego future.
 
 This is what the sensor-free planners (constant velocity, GT oracle, ego-status MLP) read; it never opens an image.
-Fields and frames are listed in `ddeval.interfaces.BATCH_FIELDS`.
+Fields, shapes and frames are those of `ddeval.interfaces.BATCH_FIELDS` (the camera loader uses the same names).
 """
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from ddeval.data.info_file import require_fields
 from ddeval.data.targets import lidar2global
 from ddeval.geometry import apply_transform
 
@@ -20,8 +21,8 @@ HISTORY_STEPS = 2
 def ego_history(infos: Sequence[dict], steps: int = HISTORY_STEPS) -> Dict[str, np.ndarray]:
     """Past lidar-origin positions of every sample in its own lidar frame.
 
-    infos: time-sorted records. Returns hist (N, steps, 2) ordered oldest first (-1.0 s, -0.5 s) and mask (N, steps);
-    positions before the scene start are masked (and zero).
+    infos: time-sorted records. Returns ``ego_hist_trajs`` (N, steps, 2) metres, oldest first (-1.0 s, -0.5 s), and
+    ``ego_hist_masks`` (N, steps); positions before the scene start are masked (and zero).
     """
     n = len(infos)
     poses = [lidar2global(i) for i in infos]
@@ -35,7 +36,12 @@ def ego_history(infos: Sequence[dict], steps: int = HISTORY_STEPS) -> Dict[str, 
                 break
             hist[k, steps - j] = apply_transform(to_current, poses[p][:3, 3])[:2]
             mask[k, steps - j] = 1.0
-    return {"ego_hist": hist, "ego_hist_mask": mask}
+    return {"ego_hist_trajs": hist, "ego_hist_masks": mask}
+
+
+#: The info fields the items are made of (the history from the poses of the same scene's earlier records).
+FIELDS = ("token", "scene_token", "gt_ego_fut_trajs", "gt_ego_fut_cmd", "gt_ego_fut_masks", "ego_status",
+          "lidar2ego_translation", "lidar2ego_rotation", "ego2global_translation", "ego2global_rotation")
 
 
 class InfoBatches(Dataset):
@@ -43,12 +49,15 @@ class InfoBatches(Dataset):
 
     def __init__(self, infos: Sequence[dict]):
         self.infos = list(infos)
+        require_fields(self.infos, FIELDS, "the info batches (loader 'infos')")
         fut = np.stack([np.asarray(i["gt_ego_fut_trajs"], np.float64) for i in self.infos]).reshape(-1, 6, 2)
+        cmd = np.stack([np.asarray(i["gt_ego_fut_cmd"], np.float64) for i in self.infos]).reshape(-1, 3)
         self.arrays = {
             "ego_status": np.stack([np.asarray(i["ego_status"], np.float64) for i in self.infos]).reshape(-1, 10),
-            "command": np.array([int(np.argmax(i["gt_ego_fut_cmd"])) for i in self.infos], dtype=np.int64),
-            "gt_ego_fut": np.cumsum(fut, axis=1),
-            "gt_ego_fut_mask": np.stack([np.asarray(i["gt_ego_fut_masks"], np.float64) for i in self.infos]),
+            "command": np.argmax(cmd, axis=1).astype(np.int64),
+            "ego_fut_cmd": cmd,
+            "ego_fut_trajs": np.cumsum(fut, axis=1),  # stored per-step displacements -> absolute waypoints
+            "ego_fut_masks": np.stack([np.asarray(i["gt_ego_fut_masks"], np.float64) for i in self.infos]),
             **ego_history(self.infos),
         }
 

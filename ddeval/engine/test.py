@@ -7,13 +7,13 @@ oracle) run without one. Under torchrun every rank takes a contiguous block of w
 results and writes the file; batches never cross a scene boundary and ``model.reset()`` clears temporal state at
 every scene start, so the file is the same for any number of processes.
 
-What runs depends on ``model.tasks`` (default ``("planning",)``): with "planning", ``model(batch)`` -> PlanOutput ->
-``plan`` (+ candidates, scores, command); with any other task, ``model.predictions(batch)`` (the
-:class:`ddeval.interfaces.Planner` contract, lidar frame) -> ``detection`` (converted to nuScenes submission boxes,
+One call per batch: ``model(batch)`` in eval mode (the :class:`ddeval.interfaces.DrivingModel` contract) returns a
+:class:`ddeval.interfaces.Prediction` with a field for each of ``model.tasks`` (default ``("planning",)``):
+``plan`` -> ``plan`` (+ candidates, scores, command); ``detection`` (lidar frame) -> nuScenes submission boxes,
 global frame, with the info record's lidar2ego / ego2global poses by
 :func:`ddeval.metrics.detection.lidar_boxes_to_submission`, SparseDrive's class-range filter and attribute rule,
-at most 500 boxes by score) and ``map``. ``meta.tasks`` records the model's tasks, so a perception-only model
-(stage 1) writes a file without plans.
+at most 500 boxes by score; ``map`` -> the map polylines. ``meta.tasks`` records the model's tasks, so a
+perception-only model (stage 1) writes a file without plans.
 
 ``meta`` (beyond the required fields): ``config`` = the config file's path, ``config_resolved`` = the resolved
 config (``config_to_dict``), ``checkpoint`` (absolute path) and ``checkpoint_sha256``, ``checkpoint_iteration``,
@@ -39,6 +39,7 @@ from ddeval.engine import checkpoint as ck
 from ddeval.engine import distributed as D
 from ddeval.engine.loaders import Source, build_source, infer_loader, scene_batches, to_device
 from ddeval.errors import InputError, OutputExistsError
+from ddeval.interfaces import Detections, PlanOutput, Prediction
 
 log = logging.getLogger("ddeval")
 
@@ -79,7 +80,7 @@ def _diff(a: Dict[str, Any], b: Dict[str, Any]) -> str:
     return ", ".join(f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in keys[:6])
 
 
-def sample_results(out: Any, batch: Dict[str, Any], uses_command: bool) -> Dict[str, Dict[str, Any]]:
+def sample_results(out: PlanOutput, batch: Mapping[str, Any], uses_command: bool) -> Dict[str, Dict[str, Any]]:
     """Per-token result dicts from a PlanOutput: plan (T, 2), optional candidates (M, T, 2), scores (M,), command."""
     plan = out.plan.detach().float().cpu().numpy().astype(np.float64)
     cands = None if out.candidates is None else out.candidates.detach().float().cpu().numpy().astype(np.float64)
@@ -114,31 +115,33 @@ def _numpy(value: Any) -> np.ndarray:
     return np.asarray(value, dtype=np.float64)
 
 
-def perception_results(outs: List[Dict[str, Any]], tokens: List[str], infos: Mapping[str, Mapping[str, Any]],
+def perception_results(pred: Prediction, tokens: List[str], infos: Mapping[str, Mapping[str, Any]],
                        class_range: Optional[Mapping[str, float]] = None) -> Dict[str, Dict[str, Any]]:
-    """``model.predictions(batch)`` (lidar frame) -> per-token result fields ``detection`` (submission boxes,
-    global frame, by the info's poses) and ``map`` (lidar frame, numpy points)."""
+    """A Prediction's ``detection`` (lidar frame) and ``map`` -> per-token result fields ``detection`` (submission
+    boxes, global frame, by the info's poses) and ``map`` (lidar frame, numpy points)."""
+    results: Dict[str, Dict[str, Any]] = {str(t): {} for t in tokens}
+    if pred.detection is not None:
+        for token, det in zip(tokens, pred.detection):
+            results[str(token)]["detection"] = _submission_boxes(det, infos[token], class_range)
+    if pred.map is not None:
+        for token, mp in zip(tokens, pred.map):
+            results[str(token)]["map"] = [{"label": str(label), "points": pts, "score": float(score)}
+                                          for label, pts, score in zip(mp.labels, _numpy(mp.points),
+                                                                       _numpy(mp.scores))]
+    return results
+
+
+def _submission_boxes(det: Detections, info: Mapping[str, Any],
+                      class_range: Optional[Mapping[str, float]]) -> List[Dict[str, Any]]:
+    """One sample's lidar-frame boxes -> at most MAX_BOXES submission boxes (global frame), best first."""
     from ddeval.eval.predictions import MAX_BOXES
     from ddeval.metrics.detection import lidar_boxes_to_submission
 
-    if len(outs) != len(tokens):
-        raise InputError("model.predictions(batch)", f"one result per sample ({len(tokens)})", f"{len(outs)}")
-    results: Dict[str, Dict[str, Any]] = {}
-    for token, out in zip(tokens, outs):
-        r: Dict[str, Any] = {}
-        det = out.get("detection")
-        if det is not None:
-            info = infos[token]
-            boxes, scores = _numpy(det["boxes"]).reshape(-1, 9), _numpy(det["scores"]).reshape(-1)
-            sub = lidar_boxes_to_submission(boxes, scores, list(det["names"]), info["lidar2ego_translation"],
-                                            info["lidar2ego_rotation"], info["ego2global_translation"],
-                                            info["ego2global_rotation"], class_range=class_range)
-            r["detection"] = sorted(sub, key=lambda b: -b["detection_score"])[:MAX_BOXES]
-        if out.get("map") is not None:
-            r["map"] = [{"label": str(e["label"]), "points": _numpy(e["points"]), "score": float(e["score"])}
-                        for e in out["map"]]
-        results[str(token)] = r
-    return results
+    boxes, scores = _numpy(det.boxes).reshape(-1, 9), _numpy(det.scores).reshape(-1)
+    sub = lidar_boxes_to_submission(boxes, scores, list(det.names), info["lidar2ego_translation"],
+                                    info["lidar2ego_rotation"], info["ego2global_translation"],
+                                    info["ego2global_rotation"], class_range=class_range)
+    return sorted(sub, key=lambda b: -b["detection_score"])[:MAX_BOXES]
 
 
 def _detection_class_range() -> Dict[str, float]:
@@ -168,17 +171,28 @@ def predict(model: Any, source: Source, batches: List[List[int]], ctx: D.DistCon
             if scene_of[indices[0]] != current_scene:  # batches never cross scenes (scene_batches)
                 current_scene = scene_of[indices[0]]
                 model.reset()
-            dev = to_device(batch, ctx.device)
             tokens = [str(t) for t in batch["token"]]
-            part: Dict[str, Dict[str, Any]] = {t: {} for t in tokens}
+            pred = infer_batch(model, to_device(batch, ctx.device), tasks)
+            part = perception_results(pred, tokens, infos, class_range) if perception else {t: {} for t in tokens}
             if "planning" in tasks:
-                for t, r in sample_results(model(dev), batch, uses_command).items():
-                    part[t].update(r)
-            if perception:
-                for t, r in perception_results(model.predictions(dev), tokens, infos, class_range).items():
+                for t, r in sample_results(pred.plan, batch, uses_command).items():
                     part[t].update(r)
             results.update(part)
     return results
+
+
+def infer_batch(model: Any, batch: Mapping[str, Any], tasks: Tuple[str, ...]) -> Prediction:
+    """``model(batch)`` in eval mode, checked: a Prediction with the field of every task for every sample."""
+    name = type(model).__name__
+    pred = model(batch)
+    if not isinstance(pred, Prediction):
+        raise InputError(f"{name}(batch) in eval mode", "a ddeval.interfaces.Prediction (DrivingModel.infer)",
+                         type(pred).__name__, "derive the model from ddeval.interfaces.DrivingModel")
+    try:
+        pred.check(tasks, len(batch["token"]), f"{name}(batch)")
+    except ValueError as exc:
+        raise InputError(f"{name}(batch)", f"a Prediction for tasks {list(tasks)}", str(exc)) from None
+    return pred
 
 
 def make_test_meta(experiment: Any, model: Any, info: Dict[str, Any], config_path: Optional[str], split: str,

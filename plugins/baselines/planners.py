@@ -1,13 +1,14 @@
-"""Sensor-free planners. Outputs are absolute lidar-origin waypoints in the current LIDAR_TOP frame (x right,
-y forward, metres), `horizon` steps of `dt` seconds."""
+"""Sensor-free planners (`DrivingModel`s that implement `plan`). Outputs are absolute lidar-origin waypoints in the
+current LIDAR_TOP frame (x right, y forward, metres), `horizon` steps of `dt` seconds; batch fields as in
+`ddeval.interfaces.BATCH_FIELDS`."""
 from __future__ import annotations
 
-from typing import Dict
+from typing import Any, Dict, Mapping
 
 import torch
 from torch import nn
 
-from ddeval.interfaces import InputSpec, Planner, PlanOutput
+from ddeval.interfaces import DrivingModel, InputSpec, PlanOutput
 
 # ego_status layout (SparseDrive): accel (0:3), rotation rate (3:6), velocity (6:9), steering (9), vehicle frame
 SPEED, YAW_RATE = 6, 5
@@ -17,7 +18,7 @@ def _steps(horizon: int, dt: float, like: torch.Tensor) -> torch.Tensor:
     return torch.arange(1, horizon + 1, dtype=like.dtype, device=like.device) * dt  # (T,) seconds
 
 
-class ConstantVelocity(Planner):
+class ConstantVelocity(DrivingModel):
     """Keep the current velocity: from the CAN bus speed (optionally with its yaw rate, on a circle) or from the
     last 0.5 s of the ego's own past positions."""
 
@@ -28,10 +29,11 @@ class ConstantVelocity(Planner):
         self.source, self.use_yaw_rate, self.horizon, self.dt = source, use_yaw_rate, horizon, dt
         self.inputs = InputSpec(ego_status=source == "ego_status", ego_history=source == "history")
 
-    def forward(self, batch: Dict[str, object]) -> PlanOutput:
+    def plan(self, batch: Mapping[str, Any]) -> PlanOutput:
+        """(B, horizon, 2) waypoints from `ego_status` (B, 10) or `ego_hist_trajs` (B, 2, 2) / `ego_hist_masks`."""
         if self.source == "history":
-            hist = batch["ego_hist"]  # (B, 2, 2), last = 0.5 s ago
-            velocity = -hist[:, -1] / self.dt * batch["ego_hist_mask"][:, -1:]  # (B, 2); no history -> standing
+            hist = batch["ego_hist_trajs"]  # (B, 2, 2), last = 0.5 s ago
+            velocity = -hist[:, -1] / self.dt * batch["ego_hist_masks"][:, -1:]  # (B, 2); no history -> standing
             t = _steps(self.horizon, self.dt, velocity)
             return PlanOutput(velocity[:, None, :] * t[None, :, None])
         status = batch["ego_status"]
@@ -48,14 +50,15 @@ class ConstantVelocity(Planner):
         return PlanOutput(torch.stack([-left, ahead], dim=-1))  # lidar x = -left, y = ahead
 
 
-class GTOracle(Planner):
+class GTOracle(DrivingModel):
     """The ground-truth future itself (steps past the scene end repeat the last known waypoint): a floor, not a
     result; its collision rate is that of the logged drive."""
 
     inputs = InputSpec(gt_future=True)
 
-    def forward(self, batch: Dict[str, object]) -> PlanOutput:
-        fut, mask = batch["gt_ego_fut"], batch["gt_ego_fut_mask"]
+    def plan(self, batch: Mapping[str, Any]) -> PlanOutput:
+        """(B, 6, 2): `ego_fut_trajs` where `ego_fut_masks` is set, else the last valid waypoint."""
+        fut, mask = batch["ego_fut_trajs"], batch["ego_fut_masks"]
         return PlanOutput(fut * mask[..., None] + _last_valid(fut, mask) * (1 - mask[..., None]))
 
 
@@ -66,7 +69,7 @@ def _last_valid(fut: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return last[:, None, :].expand_as(fut)
 
 
-class EgoMLP(Planner):
+class EgoMLP(DrivingModel):
     """AD-MLP-style planner: an MLP from the ego status and the command (and optionally the ego history) to the 6
     per-step displacements, summed into waypoints; trained with an L1 loss on the valid GT waypoints."""
 
@@ -82,18 +85,21 @@ class EgoMLP(Planner):
             d = hidden
         self.mlp = nn.Sequential(*blocks, nn.Linear(d, horizon * 2))
 
-    def _features(self, batch: Dict[str, object]) -> torch.Tensor:
+    def _features(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        """(B, 13 or 17): ego status, command one-hot, and the masked history flattened."""
         parts = [batch["ego_status"], nn.functional.one_hot(batch["command"], 3).to(batch["ego_status"].dtype)]
         if self.use_history:
-            parts.append((batch["ego_hist"] * batch["ego_hist_mask"][..., None]).flatten(1))
+            parts.append((batch["ego_hist_trajs"] * batch["ego_hist_masks"][..., None]).flatten(1))
         return torch.cat(parts, dim=1)
 
-    def forward(self, batch: Dict[str, object]) -> PlanOutput:
+    def plan(self, batch: Mapping[str, Any]) -> PlanOutput:
+        """(B, horizon, 2): the cumulative sum of the MLP's per-step displacements."""
         steps = self.mlp(self._features(batch)).view(-1, self.horizon, 2)
         return PlanOutput(torch.cumsum(steps, dim=1))
 
-    def loss(self, batch: Dict[str, object]) -> Dict[str, torch.Tensor]:
-        plan = self.forward(batch).plan
-        mask = batch["gt_ego_fut_mask"][..., None]
-        l1 = ((plan - batch["gt_ego_fut"]).abs() * mask).sum() / mask.sum().clamp(min=1.0) / 2
+    def loss(self, batch: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
+        """{"loss_plan_l1"}: L1 over the valid GT waypoints (`ego_fut_trajs` / `ego_fut_masks`), per coordinate."""
+        plan = self.plan(batch).plan
+        mask = batch["ego_fut_masks"][..., None]
+        l1 = ((plan - batch["ego_fut_trajs"]).abs() * mask).sum() / mask.sum().clamp(min=1.0) / 2
         return {"loss_plan_l1": l1}

@@ -5,11 +5,11 @@ from .decode import decode_detections, decode_map, to_nuscenes_boxes
 from .decoder_layers import DECODER_OPS, DecoderLayers, sparse4d_operation_order, validate_operation_order
 from .deformable import DeformableFeatureAggregation, aggregate, project_points
 from .depth import DenseDepthNet
-from .head import Sparse4DHead, build_det_head, build_map_head
+from .head import HeadOutput, Sparse4DHead, build_det_head, build_map_head
 from .instance_bank import InstanceBank, project_box_anchors, project_point_anchors
 from .keypoints import BoxKeyPointsGenerator, PointKeyPointsGenerator
 from .layer_builders import det_layer_builders, map_layer_builders
-from .model import SparsePerception
+from .model import PerceptionOutput, SparsePerception
 from .losses import detection_loss, gaussian_focal_loss, map_loss, sigmoid_focal_loss
 from .neck import FPN, GridMask
 from .resnet import ResNet, load_torchvision_weights
@@ -27,8 +27,10 @@ __all__ = [
     "DenseDepthNet",
     "FPN",
     "GridMask",
+    "HeadOutput",
     "InstanceBank",
     "MultiheadAttention",
+    "PerceptionOutput",
     "PointAnchorEncoder",
     "PointKeyPointsGenerator",
     "PointRefinement",

@@ -7,6 +7,7 @@ Temporal state (the instance bank's cache) lives in the bank and carries over be
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Any, Dict, List, Literal, Mapping, Optional, Sequence
 
 import numpy as np
@@ -25,7 +26,31 @@ from .losses import detection_loss, map_loss
 from .targets import BoxTarget, PolylineTarget
 
 Task = Literal["det", "map"]
-HeadOutput = Dict[str, Any]
+
+
+@dataclass
+class HeadOutput:
+    """What `Sparse4DHead.forward` returns for one frame of B samples (A instances, D channels, C classes), lidar
+    frame, metres; the per-layer lists have one entry per `refine` (decoder layer), the last is the final one.
+
+    Attributes:
+        classification: per layer (B, A, C) class logits.
+        prediction: per layer (B, A, S) anchor states: det S = 11 [x, y, z, log w, log l, log h, sin yaw, cos yaw,
+            vx, vy, vz]; map S = 40, the 20 (x, y) points of the polyline, flattened.
+        quality: per layer (B, A, 2) centerness / yawness logits (det), None where the layer has none (map).
+        instance_feature: (B, A, D) the last layer's instance features (stage 2's instance queries).
+        anchor_embed: (B, A, D) the embedding of the last layer's input anchors (stage 2's positional embeds).
+        time_interval: (B,) float seconds since the cached frame (the default interval when there is none).
+        instance_id: (B, A) int64 tracking ids, eval mode only (None in training).
+    """
+
+    classification: List[torch.Tensor] = field(default_factory=list)
+    prediction: List[torch.Tensor] = field(default_factory=list)
+    quality: List[Optional[torch.Tensor]] = field(default_factory=list)
+    instance_feature: Optional[torch.Tensor] = None
+    anchor_embed: Optional[torch.Tensor] = None
+    time_interval: Optional[torch.Tensor] = None
+    instance_id: Optional[torch.Tensor] = None
 
 
 class Sparse4DHead(nn.Module):
@@ -90,10 +115,8 @@ class Sparse4DHead(nn.Module):
                 `timestamp` (B,) float64 s, `T_global` / `T_global_inv` (B, 4, 4) lidar <-> global.
 
         Returns:
-            dict with per-layer lists `classification` [(B, A, C)], `prediction` [(B, A, S)] (det: 11-d states,
-            map: flat 2 x 20 points, metres), `quality` [(B, A, 2) or None]; `instance_feature` (B, A, D) and
-            `anchor_embed` (B, A, D) of the last layer (stage 2's inputs), `time_interval` (B,) s, and in eval
-            mode `instance_id` (B, A) long.
+            a `HeadOutput` (per-layer classification / prediction / quality, the last layer's instance features and
+            anchor embeds, the time interval, and instance ids in eval mode).
         """
         proj, wh = metas["projection_mat"], metas["image_wh"]
         b = proj.shape[0]
@@ -103,7 +126,7 @@ class Sparse4DHead(nn.Module):
         feat, anchor, temp_feat, temp_anchor, dt = bank.get(b, timestamp, T_global, T_global_inv)
         embed = self.anchor_encoder(anchor)
         temp_embed = self.anchor_encoder(temp_anchor) if temp_anchor is not None else None
-        out: HeadOutput = {"classification": [], "prediction": [], "quality": [], "time_interval": dt}
+        out = HeadOutput(time_interval=dt)
         last = len(self.layers) - 1
         cls = None
         for i, (op, layer) in enumerate(zip(self.layers.operation_order, self.layers)):
@@ -117,20 +140,20 @@ class Sparse4DHead(nn.Module):
                 feat = layer(feat, anchor, embed, feature_maps, proj, wh)
             else:  # refine
                 anchor, cls, quality = layer(feat, anchor, embed, dt)
-                out["prediction"].append(anchor)
-                out["classification"].append(cls)
-                out["quality"].append(quality)
-                n = len(out["prediction"])
+                out.prediction.append(anchor)
+                out.classification.append(cls)
+                out.quality.append(quality)
+                n = len(out.prediction)
                 if n == self.num_single_frame_decoder:
                     feat, anchor = bank.update(feat, anchor, cls)
                 if i != last:
                     embed = self.anchor_encoder(anchor)
                 if n > self.num_single_frame_decoder and temp_embed is not None:
                     temp_embed = embed[:, :bank.num_temp_instances]
-        out["instance_feature"], out["anchor_embed"] = feat, embed
+        out.instance_feature, out.anchor_embed = feat, embed
         bank.cache(feat, anchor, cls, timestamp, T_global)
         if not self.training:
-            out["instance_id"] = bank.get_instance_id(cls, self.score_threshold)
+            out.instance_id = bank.get_instance_id(cls, self.score_threshold)
         return out
 
     def loss(self, output: HeadOutput, gt_labels: Sequence[torch.Tensor],
@@ -147,8 +170,7 @@ class Sparse4DHead(nn.Module):
             {"loss_{task}_{name}_{layer}": scalar}; det names cls, box, cns, yns; map names cls, line.
         """
         losses: Dict[str, torch.Tensor] = {}
-        for i, (cls, pred, quality) in enumerate(zip(output["classification"], output["prediction"],
-                                                     output["quality"])):
+        for i, (cls, pred, quality) in enumerate(zip(output.classification, output.prediction, output.quality)):
             if self.task == "det":
                 cls_t, reg_t, reg_w, _ = self.target.sample(cls, pred[..., :BOX_TARGET_DIMS], gt_labels, gt_targets)
                 parts = detection_loss(cls, pred, quality, cls_t, reg_t, reg_w, **self.loss_kwargs)
@@ -164,9 +186,9 @@ class Sparse4DHead(nn.Module):
         """Last-layer results per sample (lidar frame): det `decode_detections` fields (boxes_3d (n, 10)
         [x, y, z, w, l, h, yaw, vx, vy, vz], scores_3d, labels_3d, cls_scores, instance_ids), map `decode_map`
         fields (vectors (n, 20, 2), scores, labels)."""
-        cls, pred = output["classification"][-1], output["prediction"][-1]
+        cls, pred = output.classification[-1], output.prediction[-1]
         if self.task == "det":
-            return decode_detections(cls, pred, output["quality"][-1], output.get("instance_id"), self.num_output)
+            return decode_detections(cls, pred, output.quality[-1], output.instance_id, self.num_output)
         return decode_map(cls, pred, min(self.num_output, cls.shape[1] * cls.shape[2]))
 
 

@@ -1,34 +1,48 @@
 """Stage 1 of SparseDrive / DiffusionDrive: sparse perception (3-D detection + online map + dense depth).
 
-`SparsePerception` is a `ddeval.interfaces.Planner` so that the engine can train it (`loss(batch)`) and
-checkpoint it, but it has **no planning head**: stage 1 does not plan. `forward(batch)` therefore raises a
-`TypeError` that points to `predict(batch)` (decoded detections and map polylines, lidar frame) and
-`perceive(batch)` (raw head outputs, what stage 2 consumes). A planner built on top (stage 2) overrides `forward`
-(and `tasks`).
-
-Its `tasks` are ("detection", "map") (("detection",) without a map head), so `ddeval test` calls
-`predictions(batch)` (the `Planner` contract: lidar-frame boxes [x, y, z, l, w, h, yaw, vx, vy] + names and map
-polylines) and writes a predictions file without plans that `ddeval score` scores for detection and map.
+`SparsePerception` is a `ddeval.interfaces.DrivingModel` with tasks ("detection", "map") (("detection",) without a
+map head) and **no planning head**: stage 1 does not plan. In training mode `model(batch)` is `loss(batch)`; in
+eval mode it is `infer(batch)`, one `Prediction` per frame with `detection` (lidar-frame boxes
+[x, y, z, l, w, h, yaw, vx, vy] + names) and `map` (polylines), which `ddeval test` writes to a predictions file
+without plans and `ddeval score` scores for detection and map. `perceive(batch)` gives the raw, typed outputs
+(`PerceptionOutput`: feature maps and the heads' `HeadOutput`s), what a stage-2 model consumes in the same call;
+`predict(batch)` the decoded per-sample dicts.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Dict, List, Mapping, Optional
 
 import torch
 
 from ddeval.errors import InputError
-from ddeval.interfaces import InputSpec, Planner, PlanOutput
+from ddeval.interfaces import Detections, DrivingModel, InputSpec, MapPolylines, Prediction
+from ddeval.vocab import DETECTION_CLASSES, MAP_CLASSES
 
-from .decode import DET_CLASSES, MAP_CLASSES
 from .depth import DenseDepthNet
-from .head import Sparse4DHead
+from .head import HeadOutput, Sparse4DHead
 from .neck import FPN, GridMask
 from .resnet import ResNet
+
 
 META_KEYS = ("projection_mat", "image_wh", "timestamp", "T_global", "T_global_inv")
 
 
-class SparsePerception(Planner):
+@dataclass
+class PerceptionOutput:
+    """`SparsePerception.perceive` for one frame of B samples.
+
+    Attributes:
+        feature_maps: FPN levels (B, N_cam, D, H / s, W / s), s = 4, 8, 16, 32.
+        det: the detection head's `HeadOutput` (A = detection anchors).
+        map: the map head's `HeadOutput`, None without a map head.
+    """
+
+    feature_maps: List[torch.Tensor]
+    det: HeadOutput
+    map: Optional[HeadOutput] = None
+
+class SparsePerception(DrivingModel):
     """Backbone + FPN (+ GridMask in training) + dense depth branch + detection head + map head.
 
     Batch fields read (ddeval.data.dataset, collated): `img` (B, N_cam, 3, H, W) normalised RGB,
@@ -90,31 +104,27 @@ class SparsePerception(Planner):
                              f"missing {missing}", "train / test with DataConfig(loader='images')")
         return {k: batch[k] for k in META_KEYS}
 
-    def perceive(self, batch: Mapping[str, Any]) -> Dict[str, Any]:
-        """Run the network on one frame per sample.
-
-        Returns:
-            {"feature_maps": FPN levels, "det": det HeadOutput, "map": map HeadOutput or None}.
-        """
+    def perceive(self, batch: Mapping[str, Any]) -> PerceptionOutput:
+        """Run the network on one frame per sample: FPN levels and both heads' outputs (temporal banks advance)."""
         feature_maps = self.extract_feat(batch["img"])
         metas = self.metas(batch)
         det = self.det_head(feature_maps, metas)
         mp = self.map_head(feature_maps, metas) if self.map_head is not None else None
-        return {"feature_maps": feature_maps, "det": det, "map": mp}
+        return PerceptionOutput(feature_maps, det, mp)
 
     def loss(self, batch: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
         """Stage-1 losses, all to be summed: det (every layer: cls, box, cns, yns), map (every layer: cls, line)
         and depth (`loss_depth`, weight 0.2 inside `DenseDepthNet`)."""
         out = self.perceive(batch)
-        losses = self.det_head.loss(out["det"], batch["gt_labels_3d"], batch["gt_bboxes_3d"])
+        losses = self.det_head.loss(out.det, batch["gt_labels_3d"], batch["gt_bboxes_3d"])
         if self.map_head is not None:
-            losses.update(self.map_head.loss(out["map"], batch["gt_map_labels"], batch["gt_map_pts"]))
+            losses.update(self.map_head.loss(out.map, batch["gt_map_labels"], batch["gt_map_pts"]))
         if self.depth_net is not None:
             if "gt_depth" not in batch:
                 raise InputError("batch['gt_depth']", "train-mode depth targets (DatasetConfig.with_depth)",
                                  "no such field", "build the dataset with train=True, with_depth=True")
             n = len(self.depth_net.depth_layers)
-            preds = self.depth_net(out["feature_maps"][:n], batch.get("focal"))
+            preds = self.depth_net(out.feature_maps[:n], batch.get("focal"))
             losses["loss_depth"] = self.depth_net.loss(preds, batch["gt_depth"][:n])
         return losses
 
@@ -124,8 +134,8 @@ class SparsePerception(Planner):
         vz], `scores_3d`, `labels_3d`, `cls_scores`, `instance_ids` (det, top 300), and `vectors` (m, 20, 2),
         `map_scores`, `map_labels` (map, top 100). Call in eval mode for instance ids."""
         out = self.perceive(batch)
-        dets = self.det_head.decode(out["det"])
-        maps = self.map_head.decode(out["map"]) if self.map_head is not None else [{} for _ in dets]
+        dets = self.det_head.decode(out.det)
+        maps = self.map_head.decode(out.map) if self.map_head is not None else [{} for _ in dets]
         tokens = batch.get("token", [None] * len(dets))
         results = []
         for token, d, m in zip(tokens, dets, maps):
@@ -136,32 +146,21 @@ class SparsePerception(Planner):
         return results
 
     @torch.no_grad()
-    def predictions(self, batch: Mapping[str, Any]) -> List[Dict[str, Any]]:
-        """`predict` in the `Planner.predictions` form: per sample "detection" {"boxes" (n, 9), "scores", "names"}
-        and "map" [{"label", "points", "score"}], lidar frame.
+    def infer(self, batch: Mapping[str, Any]) -> Prediction:
+        """One frame per sample -> `Prediction(detection=B Detections, map=B MapPolylines or None)`, lidar frame.
 
         The decoded box's index 3 (the anchor's W) is the extent along the heading, i.e. nuScenes l, and index 4 is
         nuScenes w, which is exactly the [x, y, z, l, w, h, yaw, vx, vy] layout of the GT boxes and of
         `lidar_boxes_to_submission`: the first 9 columns pass through unchanged (vz is dropped).
         """
-        out = []
-        for r in self.predict(batch):
-            labels = r["labels_3d"].tolist()
-            res: Dict[str, Any] = {"detection": {"boxes": r["boxes_3d"][:, :9].double(), "scores": r["scores_3d"],
-                                                 "names": [DET_CLASSES[int(k)] for k in labels]}}
-            if "vectors" in r:
-                res["map"] = [{"label": MAP_CLASSES[int(k)], "points": pts, "score": float(s)}
-                              for pts, s, k in zip(r["vectors"].double(), r["map_scores"].tolist(),
-                                                   r["map_labels"].tolist())]
-            out.append(res)
-        return out
-
-    def forward(self, batch: Mapping[str, Any]) -> PlanOutput:
-        """Stage 1 has no planning head, so there is no plan to return: raises TypeError. Use `predict(batch)`
-        (decoded detections + map) or `perceive(batch)` (raw outputs); plans come from a stage-2 model."""
-        raise TypeError("SparsePerception is the stage-1 perception model and has no planning head: "
-                        "`model(batch)` / `ddeval test` cannot make a plan from it. Use model.predict(batch) for "
-                        "detections and map polylines, or a stage-2 config (SparseDrive / DiffusionDrive) for plans.")
+        decoded = self.predict(batch)
+        detection = [Detections(r["boxes_3d"][:, :9].double(), r["scores_3d"],
+                                [DETECTION_CLASSES[int(k)] for k in r["labels_3d"].tolist()]) for r in decoded]
+        maps = None
+        if self.map_head is not None:
+            maps = [MapPolylines(r["vectors"].double(), r["map_scores"],
+                                 [MAP_CLASSES[int(k)] for k in r["map_labels"].tolist()]) for r in decoded]
+        return Prediction(detection=detection, map=maps)
 
     def num_parameters(self, trainable_only: bool = False) -> Dict[str, int]:
         """Parameter counts per part and in total."""
