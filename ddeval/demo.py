@@ -15,7 +15,9 @@ import os
 import shlex
 from typing import List
 
-from ddeval.argtypes import integer, positive_int
+from ddeval.argtypes import check_output_folder, integer, positive_int
+from ddeval.errors import InputError
+from ddeval.fileio import atomic_write_json, atomic_write_text
 from ddeval.data.summary import dataset_summary, format_summary
 
 log = logging.getLogger(__name__)
@@ -62,8 +64,7 @@ def run_demo(data: str, preset: str, out: str, seed: int, workers: int, progress
     os.makedirs(out, exist_ok=True)
     summary = dataset_summary(data, "v1.0-mini")
     print("\n" + format_summary(summary))
-    with open(os.path.join(out, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
+    atomic_write_json(os.path.join(out, "summary.json"), summary, indent=2)
     _previews(data, out)
     infos = os.path.join(out, "infos")
     index = os.path.join(infos, "gt_cache", "index.json")
@@ -81,8 +82,7 @@ def run_demo(data: str, preset: str, out: str, seed: int, workers: int, progress
 
         tables.append(f"### protocol `{protocol}`\n\n" + compare(load_metrics_runs(metrics, protocol)))
     text = "\n".join(tables)
-    with open(os.path.join(out, "tables.md"), "w") as f:
-        f.write(text)
+    atomic_write_text(os.path.join(out, "tables.md"), text)
     print("\n" + text)
     print(f"wrote {os.path.join(out, 'tables.md')}")
     return 0
@@ -144,5 +144,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output_folder(args.out, "--out")
+    if os.path.exists(args.data) and not os.path.isdir(os.path.join(args.data, "v1.0-mini")):
+        found = "a folder without v1.0-mini/" if os.path.isdir(args.data) else "a file"
+        raise InputError(f"--data {args.data}", "a nuScenes dataroot with v1.0-mini/, or a path where the demo "
+                         "generates the synthetic one", found, "pass another --data, or an absent path")
     return run_demo(args.data, args.preset, args.out, args.seed, args.workers, progress=not args.quiet,
                     configs=args.configs)

@@ -80,6 +80,12 @@ def _pickle(path: Path, obj: object) -> None:
         pickle.dump(obj, f)
 
 
+def _bare_infos(folder: Path, split: str) -> None:
+    """An info pickle whose one record has the identity fields but none of the GT (a test-split pickle)."""
+    folder.mkdir()
+    _pickle(folder / f"{split}.pkl", {"infos": [{"token": "a", "timestamp": 1, "scene_token": "s"}], "metadata": {}})
+
+
 def _file(rel: str, text: str = "hello") -> Callable[[Env], None]:
     return lambda env: _write(env.tmp / rel, text)
 
@@ -186,6 +192,9 @@ TRAIN = [
     Case("work-dir-is-file", TRE, ("--work-dir", "a file at"), _file("out"), absent=(), unchanged=("{tmp}/out",)),
     Case("infos-dir-missing", TRE.replace("{infos}", "{tmp}/nope"), ("nope", "train.pkl")),
     Case("train-split-missing", TRE + " --set data.train_split=nope", ("nope.pkl", "info files")),
+    Case("infos-without-fields", TRE.replace("{infos}", "{tmp}/bare"), ("info 0 (token a)", "missing ['gt_ego_fut"),
+         lambda env: _bare_infos(env.tmp / "bare", "train"),
+         absent=("{tmp}/out/latest.json",)),  # the work dir holds config.json: resumable, no checkpoint
 ]
 
 TE = "test {ego} --data {infos} --checkpoint {tmp}/ckpt.pt --out {tmp}/out --device cpu"
@@ -209,6 +218,8 @@ TEST = [
     Case("data-missing", TEC.replace("{infos}", "{tmp}/nope"), ("--data", "nope", "nothing there")),
     Case("split-missing", TEC + " --split nope", ("split 'nope'", "nope.pkl")),
     Case("infos-truncated", TEC, ("val.pkl", "does not unpickle"), lambda env: _truncate(env.infos / "val.pkl")),
+    Case("infos-without-fields", TEC.replace("{infos}", "{tmp}/bare"), ("info 0 (token a)", "missing ['gt_ego_fut"),
+         lambda env: _bare_infos(env.tmp / "bare", "val")),
 ]
 
 SC = "score --pred {pred} --gt {infos} --out {tmp}/out"
@@ -249,8 +260,18 @@ MAKE_SYNTHETIC = [
     Case("preset-unknown", MS.replace("tiny", "huge"), ("--preset", "invalid choice")),
 ]
 
+DM = "demo --preset tiny --data {tmp}/data --out {tmp}/out --workers 1"
+DEMO = [
+    Case("data-is-file", DM, ("--data", "found a file"), _file("data"), unchanged=("{tmp}/data",)),
+    Case("data-not-a-dataroot", DM, ("--data", "a folder without v1.0-mini/"), _file("data/photo.jpg"),
+         absent=("{tmp}/out", "{tmp}/data/v1.0-mini"), unchanged=("{tmp}/data/photo.jpg",)),
+    Case("out-is-file", DM, ("--out", "a file at"), _file("out"), absent=("{tmp}/data",), unchanged=("{tmp}/out",)),
+    Case("workers-zero", DM.replace("--workers 1", "--workers 0"), ("--workers", "positive integer")),
+    Case("seed-not-integer", DM + " --seed abc", ("--seed", "expected an integer")),
+]
+
 TABLE: Dict[str, List[Case]] = {"create-data": CREATE_DATA, "kmeans": KMEANS, "train": TRAIN, "test": TEST,
-                                "score": SCORE, "compare": COMPARE, "make-synthetic": MAKE_SYNTHETIC}
+                                "score": SCORE, "compare": COMPARE, "make-synthetic": MAKE_SYNTHETIC, "demo": DEMO}
 CASES = [pytest.param(command, case, id=f"{command}:{case.id}") for command, cases in TABLE.items()
          for case in cases]
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import pickle
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Tuple
+from typing import Any, Dict, List, Mapping, Sequence, Tuple
 
 from ddeval.errors import InputError
 
@@ -54,3 +54,15 @@ def _unpickle(path: Path) -> Any:
             IndexError, KeyError, UnicodeDecodeError) as exc:
         raise InputError(f"infos file {path}", "a pickle written by `ddeval create-data`",
                          f"a file that does not unpickle ({type(exc).__name__}: {exc})", INFOS_FIX) from None
+
+
+def require_fields(infos: Sequence[Mapping[str, Any]], fields: Sequence[str], purpose: str) -> None:
+    """Raise one :class:`InputError` naming the first info record (index and token) that lacks one of ``fields``
+    that ``purpose`` (e.g. "the ego-status batches of `ddeval train`") reads; an empty list is an error too."""
+    if len(infos) == 0:
+        raise InputError(f"infos for {purpose}", "at least one info record", "an empty 'infos' list", INFOS_FIX)
+    for i, info in enumerate(infos):
+        missing = [f for f in fields if f not in info]
+        if missing:
+            raise InputError(f"info {i} (token {info.get('token')}) for {purpose}", f"fields {list(fields)}",
+                             f"missing {missing}", INFOS_FIX)
