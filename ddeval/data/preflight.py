@@ -102,8 +102,10 @@ def check_table_ends(path: str) -> None:
         found = "a JSON object"
     elif not head:
         found = "an empty file"
+    elif head[:1] == b"[":
+        found = f"a truncated file (a list that ends at byte {size} without its closing ']')"
     else:
-        found = f"a file that starts with {head[:12]!r} and ends with {tail[-12:]!r} (truncated or not JSON)"
+        found = f"a file that is not a JSON list (it starts with {head[:12].decode('utf-8', 'replace')!r})"
     raise InputError(f"table {path}", "a JSON list of records", found, TABLE_FIX)
 
 
