@@ -1,5 +1,5 @@
 """Helpers of the engine tests: infos made once per session by `create_data` on the tiny dataset, CLI subprocesses,
-killing a training run mid-way."""
+killing a training run mid-way, and small models with awkward gradients (with config files that subprocesses load)."""
 from __future__ import annotations
 
 import contextlib
@@ -10,9 +10,14 @@ import signal
 import subprocess
 import sys
 import time
-from typing import Dict, Iterator, List, Optional
+from dataclasses import dataclass
+from typing import Any, Dict, Iterator, List, Mapping, Optional
 
 import torch
+from ddeval_plugins.baselines.planners import EgoMLP
+from torch import nn
+
+from ddeval.interfaces import PlanOutput
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EGO_MLP = os.path.join(ROOT, "configs", "baselines", "ego_mlp.py")
@@ -114,3 +119,67 @@ def kill_mid_run(cmd: List[str], wd: str, at_least: int) -> int:
         proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL, f"run ended before the kill: {proc.returncode}"
     return last_logged_iter(wd)
+
+
+class BranchSkipMLP(EgoMLP):
+    """A small ego MLP with a second head `extra` that only even-numbered calls (2, 4, ...) use: on the odd ones
+    `extra` takes no part in the loss, so its gradient is None on every process alike."""
+
+    def __init__(self) -> None:
+        super().__init__(hidden=16, layers=2, use_history=False)
+        self.extra = nn.Linear(13, 12)
+        self.calls = 0
+
+    def plan(self, batch: Mapping[str, Any]) -> PlanOutput:
+        self.calls += 1
+        plan = super().plan(batch).plan
+        if self.calls % 2 == 0:
+            plan = plan + 0.1 * self.extra(self._features(batch)).view(-1, 6, 2)
+        return PlanOutput(plan)
+
+
+@dataclass(frozen=True)
+class BranchSkipConfig:
+    def build(self) -> BranchSkipMLP:
+        return BranchSkipMLP()
+
+
+class RankNaNMLP(EgoMLP):
+    """A small ego MLP whose loss is nan on the chosen calls (counted from 1) on one rank only."""
+
+    def __init__(self, bad: tuple, rank: int) -> None:
+        super().__init__(hidden=16, layers=2, use_history=False)
+        self.bad, self.rank, self.calls = set(bad), rank, 0
+
+    def loss(self, batch: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
+        self.calls += 1
+        out = super().loss(batch)
+        rank = torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
+        if self.calls in self.bad and rank == self.rank:
+            out["loss_plan_l1"] = out["loss_plan_l1"] * float("nan")
+        return out
+
+
+@dataclass(frozen=True)
+class RankNaNConfig:
+    bad: tuple = ()
+    rank: int = 0
+
+    def build(self) -> RankNaNMLP:
+        return RankNaNMLP(self.bad, self.rank)
+
+
+def model_config_file(folder: str, infos_dir: str, model: str, **train: Any) -> str:
+    """A config file in ``folder`` whose model is the expression ``model`` over this module's names (e.g.
+    ``"BranchSkipConfig()"``), on the ``train_valid`` split of ``infos_dir`` with a global batch of 4."""
+    settings = {"iterations": 6, "lr": 1e-2, "weight_decay": 0.1, "warmup_iters": 0, "grad_clip": 10.0,
+                "log_interval": 1, "checkpoint_interval": 1, "base_batch_size": 4, **train}
+    path = os.path.join(folder, "model_config.py")
+    with open(path, "w") as f:
+        f.write(f"import sys\nsys.path.insert(0, {os.path.dirname(os.path.abspath(__file__))!r})\n"
+                "from ddeval.experiment import DataConfig, Experiment, TrainConfig\n"
+                "from engine_utils import *  # noqa: F401,F403\n"
+                f"config = Experiment(name='engine_test_model', model={model},\n"
+                f"    data=DataConfig(infos_dir={infos_dir!r}, train_split='train_valid', batch_size=4),\n"
+                f"    train=TrainConfig(**{settings!r}))\n")
+    return path

@@ -1,4 +1,5 @@
-"""`ddeval train`: NaN guard, work-dir rules, checkpoint contents, exact resume after SIGKILL, 2 processes == 1."""
+"""`ddeval train`: NaN guard, work-dir rules, checkpoint contents, exact resume after SIGKILL, 2 processes == 1
+(DistributedDataParallel: also with a parameter that gets no gradient on some steps, and a NaN on one rank only)."""
 from __future__ import annotations
 
 import dataclasses
@@ -9,8 +10,8 @@ from dataclasses import dataclass
 import pytest
 import torch
 from ddeval_plugins.baselines.planners import EgoMLP
-from engine_utils import (EGO_MLP, GT_ORACLE, ddeval_cmd, engine_infos, final_weights, kill_mid_run, run,
-                          torch_threads)
+from engine_utils import (EGO_MLP, GT_ORACLE, ddeval_cmd, engine_infos, final_weights, kill_mid_run, model_config_file,
+                          run, torch_threads)
 
 from ddeval.config import ConfigError, load_config
 from ddeval.engine import checkpoint as ck
@@ -154,3 +155,61 @@ def test_two_processes_match_one_process(infos, tmp_path):
     a, b = final_weights(one), final_weights(two)
     assert all(torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-6) for k in a)
     assert torch.load(os.path.join(two, "iter_0000012.pt"), weights_only=True)["world_size"] == 2
+
+
+def _optimizer_steps(work_dir, iteration, name):
+    """AdamW's step count of parameter ``name`` in the checkpoint of ``iteration`` (0 when it has no state)."""
+    obj = torch.load(ck.WorkDir(work_dir).checkpoint(iteration), weights_only=True)["optimizer"]
+    ids = {n: i for g in obj["param_groups"] for n, i in zip(g["param_names"], g["params"])}
+    return int(obj["state"].get(ids[name], {}).get("step", 0))
+
+
+def _records(wd, event, key):
+    return [r[key] for r in read_jsonl(os.path.join(wd, "log.jsonl"), event)]
+
+
+def test_a_parameter_without_gradient_trains_the_same_on_two_processes(infos, tmp_path):
+    """`extra` is used on even iterations only. Under DDP (find_unused_parameters) it keeps grad None on the odd
+    ones on both processes, so AdamW gives it no update there (no momentum step, no weight decay), exactly as one
+    process does; before DDP the hand-made average filled in zeros and decayed it on 2 processes only."""
+    cfg = model_config_file(str(tmp_path), infos, "BranchSkipConfig()", find_unused_parameters=True)
+    one, two = str(tmp_path / "one"), str(tmp_path / "two")
+    run(ddeval_cmd("train", cfg, "--work-dir", one, "--device", "cpu"))
+    run(ddeval_cmd("train", cfg, "--work-dir", two, "--device", "cpu", nproc=2), timeout=240)
+    for wd in (one, two):
+        steps = [_optimizer_steps(wd, it, "extra.weight") for it in range(1, 7)]
+        assert steps == [0, 1, 1, 2, 2, 3]  # updated on iterations 2, 4, 6 only
+        assert [_optimizer_steps(wd, it, "mlp.0.weight") for it in range(1, 7)] == [1, 2, 3, 4, 5, 6]
+        w2, w3 = final_weights(wd, 2)["extra.weight"], final_weights(wd, 3)["extra.weight"]
+        assert torch.equal(w2, w3)  # iteration 3 skipped the branch: not even weight decay moved it
+    assert _records(two, "train", "loss") == pytest.approx(_records(one, "train", "loss"), rel=1e-5, abs=1e-6)
+    assert _records(two, "train", "grad_norm") == pytest.approx(_records(one, "train", "grad_norm"), rel=1e-5)
+    a, b = final_weights(one), final_weights(two)
+    assert a.keys() == b.keys() and all(torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-6) for k in a)
+
+
+def test_a_parameter_without_gradient_needs_find_unused_parameters(infos, tmp_path):
+    cfg = model_config_file(str(tmp_path), infos, "BranchSkipConfig()", iterations=3)
+    proc = run(ddeval_cmd("train", cfg, "--work-dir", str(tmp_path / "w"), "--device", "cpu", nproc=2),
+               timeout=240, check=False)
+    assert proc.returncode != 0 and "--set train.find_unused_parameters=True" in proc.stdout + proc.stderr
+
+
+def test_a_nan_on_one_rank_skips_the_step_on_every_rank(infos, tmp_path):
+    """A nan loss on rank 1 only (iteration 2): both processes skip the step (no backward, no update), and the
+    run then goes on as one process whose own loss was nan at iteration 2."""
+    one_dir, two_dir = tmp_path / "one", tmp_path / "two"
+    one_dir.mkdir()
+    two_dir.mkdir()
+    cfg1 = model_config_file(str(one_dir), infos, "RankNaNConfig(bad=(2,), rank=0)", iterations=4)
+    cfg2 = model_config_file(str(two_dir), infos, "RankNaNConfig(bad=(2,), rank=1)", iterations=4)
+    one, two = str(one_dir / "w"), str(two_dir / "w")
+    run(ddeval_cmd("train", cfg1, "--work-dir", one, "--device", "cpu"))
+    run(ddeval_cmd("train", cfg2, "--work-dir", two, "--device", "cpu", nproc=2), timeout=240)
+    for wd in (one, two):
+        assert _records(wd, "nonfinite", "iter") == [2] and _records(wd, "train", "iter") == [1, 3, 4]
+        w1, w2 = final_weights(wd, 1), final_weights(wd, 2)
+        assert all(torch.equal(w1[k], w2[k]) for k in w1)
+    assert _records(two, "train", "loss") == pytest.approx(_records(one, "train", "loss"), rel=1e-5, abs=1e-6)
+    a, b = final_weights(one), final_weights(two)
+    assert all(torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-6) for k in a)

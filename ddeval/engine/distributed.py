@@ -1,32 +1,34 @@
-"""torch.distributed for ddeval: init from torchrun's environment (gloo on CPU, NCCL on CUDA), gradient and loss
-reduction, object gathering, the global-batch split and the lr scaling rule.
+"""torch.distributed for ddeval: init from torchrun's environment (gloo on CPU, NCCL on CUDA), the
+DistributedDataParallel wrapper, loss reduction, rank agreement, object gathering, the global-batch split and the
+lr scaling rule.
 
-One process (no ``WORLD_SIZE`` or ``WORLD_SIZE=1``) needs no process group: every helper then is a no-op, so the
-same code runs under ``ddeval train`` and ``torchrun --nproc_per_node N -m ddeval train``.
+One process (no ``WORLD_SIZE`` or ``WORLD_SIZE=1``) needs no process group: every helper then is a no-op (and
+:func:`wrap_model` returns the module itself), so the same code runs under ``ddeval train`` and
+``torchrun --nproc_per_node N -m ddeval train``.
 
 Batch convention: ``data.batch_size`` is the **global** batch (all processes together, SparseDrive's
 ``samples_per_gpu * GPUs``); each of the W processes runs ``batch_size / W`` of the batch slots of the sequence
-sampler, so a config trains the same way on any number of processes. Gradients are averaged over processes
-(each process's loss is the mean over its own slots).
+sampler, so a config trains the same way on any number of processes. Gradients are averaged over processes by
+DDP during backward (each process's loss is the mean over its own slots). A parameter that no process used on a
+step keeps ``grad = None`` (AdamW then leaves it alone, as on one process); one that some processes used gets the
+average with zeros from the others, which is its gradient over the whole batch.
 """
 from __future__ import annotations
 
 import datetime
+import inspect
 import logging
 import os
 from dataclasses import dataclass
-from typing import Any, List, Sequence
+from typing import Any, List
 
 import torch
 import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
 
 from ddeval.errors import InputError
 
 log = logging.getLogger("ddeval")
-
-#: Gradients are all-reduced in flat buckets of at most this many elements (fp32: 100 MB).
-BUCKET_NUMEL = 25 * 1024 * 1024
-
 
 @dataclass(frozen=True)
 class DistContext:
@@ -132,41 +134,39 @@ def mean_over_ranks(values: torch.Tensor, ctx: DistContext) -> torch.Tensor:
     return out
 
 
-def average_gradients(params: Sequence[torch.Tensor], ctx: DistContext) -> None:
-    """Average ``p.grad`` over processes, in flat buckets, in the given order (the same on every rank).
+def all_true(flag: bool, ctx: DistContext) -> bool:
+    """True only when ``flag`` is true on every process (the same answer on all ranks; ``flag`` on one)."""
+    if not ctx.distributed:
+        return bool(flag)
+    t = torch.tensor([1 if flag else 0], dtype=torch.int32, device=ctx.device if ctx.backend == "nccl" else "cpu")
+    dist.all_reduce(t, op=dist.ReduceOp.MIN)
+    return bool(t.item())
 
-    A parameter without a gradient on this rank takes part with zeros (it then holds the averaged tensor), so the
-    ranks never disagree on the collective calls.
+
+def wrap_model(module: torch.nn.Module, ctx: DistContext, find_unused_parameters: bool = False) -> torch.nn.Module:
+    """``module`` inside :class:`~torch.nn.parallel.DistributedDataParallel` on several processes (itself on one).
+
+    Rank 0's parameters and buffers are the start on every rank (:func:`broadcast_module`, then DDP's own check of
+    the shapes). Buffers are not re-broadcast before every forward (``broadcast_buffers=False``, as mmdet's
+    trainers set it): BatchNorm statistics stay per process. ``find_unused_parameters``: look for parameters that
+    get no gradient on a step (``train.find_unused_parameters``). The module must be on ``ctx.device``.
     """
     if not ctx.distributed:
-        return
-    for p in params:
-        if p.grad is None:
-            p.grad = torch.zeros_like(p)
-    bucket: List[torch.Tensor] = []
-    size = 0
-    for p in params:
-        bucket.append(p.grad)
-        size += p.grad.numel()
-        if size >= BUCKET_NUMEL:
-            _reduce_bucket(bucket, ctx)
-            bucket, size = [], 0
-    if bucket:
-        _reduce_bucket(bucket, ctx)
+        return module
+    broadcast_module(module, ctx)
+    kwargs: dict = {"find_unused_parameters": bool(find_unused_parameters)}
+    if "forward_sync_buffers" in inspect.signature(DistributedDataParallel.__init__).parameters:
+        kwargs["forward_sync_buffers"] = False  # torch >= 2.13 (broadcast_buffers is deprecated there)
+    else:
+        kwargs["broadcast_buffers"] = False
+    if ctx.device.type == "cuda":
+        kwargs.update(device_ids=[ctx.device.index], output_device=ctx.device.index)
+    return DistributedDataParallel(module, **kwargs)
 
 
-def _reduce_bucket(grads: List[torch.Tensor], ctx: DistContext) -> None:
-    by_dtype: dict = {}
-    for g in grads:
-        by_dtype.setdefault(g.dtype, []).append(g)
-    for same in by_dtype.values():
-        flat = torch.cat([g.reshape(-1) for g in same])
-        dist.all_reduce(flat, op=dist.ReduceOp.SUM)
-        flat /= ctx.world_size
-        offset = 0
-        for g in same:
-            g.copy_(flat[offset:offset + g.numel()].view_as(g))
-            offset += g.numel()
+def unwrap_model(model: torch.nn.Module) -> torch.nn.Module:
+    """The module inside a DDP wrapper (the model itself otherwise): its state_dict keys are the checkpoint's."""
+    return model.module if isinstance(model, DistributedDataParallel) else model
 
 
 def broadcast_module(module: torch.nn.Module, ctx: DistContext) -> None:

@@ -1,12 +1,15 @@
 """``ddeval train``: the iteration-based training loop (AdamW, warm-up + cosine, clipping, AMP on CUDA, NaN guard,
 atomic resumable checkpoints, torch.distributed).
 
-One iteration: set the lr of iteration ``it``; ``model.loss(batch)`` under autocast (CUDA + ``train.amp``); the
-total loss is the sum of the entries whose name contains ``"loss"`` (the others are only logged); the losses are
-averaged over processes; if any is nan / inf the step is skipped on every process (no backward), logged, and the
-run stops with :class:`NonFiniteLossError` after ``train.max_nonfinite_steps`` skips in a row; else backward,
-gradients averaged over processes, unscaled, clipped to ``train.grad_clip`` (a non-finite norm skips the step
-too), optimiser step. Checkpoints every ``train.checkpoint_interval`` iterations and at the end
+One iteration: set the lr of iteration ``it``; ``model(batch)`` in training mode (the module's ``__call__``, i.e.
+``DrivingModel.loss`` through :class:`~torch.nn.parallel.DistributedDataParallel` under torchrun) under autocast
+(CUDA + ``train.amp``); the total loss is the sum of the entries whose name contains ``"loss"`` (the others are
+only logged); the losses are averaged over processes; if any is nan / inf the step is skipped on every process
+(no backward), logged, and the run stops with :class:`NonFiniteLossError` after ``train.max_nonfinite_steps``
+skips in a row; else backward (DDP averages the gradients over processes; a parameter no process used keeps
+``grad = None`` and AdamW leaves it alone, as on one process), unscaled, clipped to ``train.grad_clip`` (a
+non-finite norm on any process skips the step on all), optimiser step. Checkpoints hold the unwrapped module's
+``state_dict``. Checkpoints every ``train.checkpoint_interval`` iterations and at the end
 (:mod:`ddeval.engine.checkpoint`); ``resume=True`` continues from the latest one exactly: same weights, optimiser,
 loss scale, RNG streams, sampler position and skip counter, so the final weights are bit-identical to those of an
 uninterrupted run (deterministic mode, same hardware and process count).
@@ -39,7 +42,7 @@ log = logging.getLogger("ddeval")
 
 #: Config keys that may change between a run and its resume (bookkeeping); anything else is refused.
 RESUME_MAY_CHANGE = ("train.checkpoint_interval", "train.log_interval", "train.max_nonfinite_steps",
-                     "data.num_workers", "data.infos_dir", "train.iterations")
+                     "data.num_workers", "data.infos_dir", "train.iterations", "train.find_unused_parameters")
 
 
 class NonFiniteLossError(DdevalError):
@@ -116,17 +119,17 @@ class Trainer:
         self.dir = ck.WorkDir(work_dir)
         self.config_dict = config_to_dict(experiment)
         seed_everything(self.cfg.seed)
-        self.model = experiment.model.build().to(ctx.device)
-        if not getattr(self.model, "trainable", True) or not hasattr(self.model, "loss"):
-            raise ConfigError(f"model {type(self.model).__name__} has nothing to train (no loss); evaluate it "
+        self.module = experiment.model.build().to(ctx.device)  # what checkpoints hold; self.model may wrap it
+        if not getattr(self.module, "trainable", True) or not hasattr(self.module, "loss"):
+            raise ConfigError(f"model {type(self.module).__name__} has nothing to train (no loss); evaluate it "
                               "with `ddeval test` directly")
-        D.broadcast_module(self.model, ctx)
-        seed_everything(self.cfg.seed + ctx.rank)
         self.global_batch = int(experiment.data.batch_size)
         self.local_batch = D.local_batch_size(self.global_batch, ctx.world_size)
         self.lr = D.scaled_lr(self.cfg.lr, self.global_batch, self.cfg.base_batch_size, self.cfg.scale_lr_by_batch)
-        self.optimizer = build_optimizer(self.model, self.lr, self.cfg.weight_decay, self.cfg.backbone_lr_mult)
+        self.optimizer = build_optimizer(self.module, self.lr, self.cfg.weight_decay, self.cfg.backbone_lr_mult)
         self.params = trainable_parameters(self.optimizer)
+        self.model = D.wrap_model(self.module, ctx, self.cfg.find_unused_parameters)
+        seed_everything(self.cfg.seed + ctx.rank)
         schedule = Schedule(self.cfg.iterations, self.cfg.warmup_iters, self.cfg.warmup_ratio, self.cfg.min_lr_ratio)
         self.scheduler = WarmupCosineLR(self.optimizer, self.lr, schedule)
         self.use_amp = bool(self.cfg.amp) and ctx.device.type == "cuda"
@@ -144,11 +147,11 @@ class Trainer:
         """The checkpoint dict at the current iteration (see :mod:`ddeval.engine.checkpoint`)."""
         return {
             "format": ck.FORMAT, "format_version": ck.FORMAT_VERSION, "iteration": self.iteration,
-            "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "model": self.module.state_dict(), "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(), "scaler": self.scaler.state_dict(), "rng": rng,
             "sampler": self.sampler.state_at(self.iteration), "nonfinite_streak": self.streak,
             "skipped": self.skipped, "world_size": self.ctx.world_size, "global_batch": self.global_batch,
-            "config": json.dumps(self.config_dict, sort_keys=True), "anchors": ck.anchor_metadata(self.model),
+            "config": json.dumps(self.config_dict, sort_keys=True), "anchors": ck.anchor_metadata(self.module),
             "torch_version": str(torch.__version__), "ddeval_version": __version__, "created": time.time(),
         }
 
@@ -169,7 +172,7 @@ class Trainer:
         obj = ck.load_checkpoint(path, map_location="cpu")
         ck.check_format(obj, path)
         self._check_config(json.loads(obj["config"]), path)
-        ck.load_model_strict(self.model, obj["model"], f"checkpoint {path}")
+        ck.load_model_strict(self.module, obj["model"], f"checkpoint {path}")
         self.optimizer.load_state_dict(obj["optimizer"])
         if obj["scaler"] and self.scaler.is_enabled():
             self.scaler.load_state_dict(obj["scaler"])
@@ -216,28 +219,40 @@ class Trainer:
         lrs = self.scheduler.apply(self.iteration)
         self.optimizer.zero_grad(set_to_none=True)
         with self.autocast():
-            losses = self.model.loss(batch)
-        total, names, values = total_loss(losses, type(self.model).__name__)
-        reduced = D.mean_over_ranks(values, self.ctx).tolist()
+            losses = self._losses(batch)
+        total, names, values = total_loss(losses, type(self.module).__name__)
+        reduced = D.mean_over_ranks(values, self.ctx).tolist()  # non-finite anywhere -> non-finite everywhere
         logged = dict(zip(["loss"] + names, reduced))
         out: Dict[str, Any] = {"status": "ok", "losses": logged, "grad_norm": float("nan"), "lr": lrs}
         if not all(np.isfinite(reduced)):
-            return self._skip(out)
-        self.scaler.scale(total).backward()
-        D.average_gradients(self.params, self.ctx)
+            return self._skip(out)  # no backward on any rank: DDP's reducer then expects none
+        self.scaler.scale(total).backward()  # DDP all-reduces the gradients here
         self.scaler.unscale_(self.optimizer)
         norm = float(clip_gradients(self.params, self.cfg.grad_clip))
         out["grad_norm"] = norm
-        if not np.isfinite(norm) and not self.scaler.is_enabled():
+        finite = D.all_true(bool(np.isfinite(norm)), self.ctx)  # the gradients agree; the decision must too
+        if not finite and not self.scaler.is_enabled():
             return self._skip(out)
         self.scaler.step(self.optimizer)  # an fp16 overflow is skipped by the scaler, which lowers the scale
         self.scaler.update()
-        if not np.isfinite(norm):
+        if not finite:
             out["status"] = "overflow"
             self.jsonl.write({"event": "overflow", "iter": self.iteration + 1, "scale": self.scaler.get_scale()})
             return out
         self.streak = 0
         return out
+
+    def _losses(self, batch: Dict[str, Any]) -> Dict[str, torch.Tensor]:
+        """``model(batch)`` in training mode (through DDP); DDP's error about parameters without a gradient becomes
+        an InputError that names the config switch."""
+        try:
+            return self.model(batch)
+        except RuntimeError as exc:
+            if "find_unused_parameters" not in str(exc):
+                raise
+            raise InputError("train.find_unused_parameters",
+                             "True for a model in which some parameters get no gradient on a step", "False",
+                             "--set train.find_unused_parameters=True (or use every parameter in every loss)") from exc
 
     def _skip(self, out: Dict[str, Any]) -> Dict[str, Any]:
         self.optimizer.zero_grad(set_to_none=True)
