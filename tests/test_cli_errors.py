@@ -12,7 +12,7 @@ from typing import Callable, Dict, List, Optional, Tuple
 
 import pytest
 import torch
-from engine_utils import CONST_VEL, EGO_MLP, engine_infos
+from engine_utils import CONST_VEL, EGO_MLP, ROOT, engine_infos
 
 from ddeval.cli import main
 from ddeval.data.preflight import LOCATIONS
@@ -184,6 +184,9 @@ TRAIN = [
          ("train.iterations: expected a positive integer, found -5",)),
     Case("batch-size-zero", TRE + " --set data.batch_size=0", ("data.batch_size: expected a positive integer",)),
     Case("lr-zero", TRE + " --set train.lr=0", ("train.lr: expected a positive number, found 0.0",)),
+    Case("model-size-zero", TRE + " --set model.hidden=0", ("model.hidden: expected a positive integer, found 0",)),
+    Case("model-count-negative", TRE.replace("{ego}", os.path.join(ROOT, "configs", "tiny_stage1.py"))
+         + " --set model.num_det_anchors=-3", ("model.num_det_anchors: expected a positive integer, found -3",)),
     Case("warmup-ratio-above-one", TRE + " --set train.warmup_ratio=1.5", ("train.warmup_ratio", "(0.0, 1.0]")),
     Case("set-wrong-type", TRE + " --set train.iterations=abc", ("--set train.iterations", "expected int")),
     Case("set-unknown-key", TRE + " --set train.iteratons=5", ("iteratons", "did you mean 'iterations'")),
@@ -231,6 +234,8 @@ SCORE = [
     Case("gt-missing", SC.replace("--gt {infos}", "--gt {tmp}/nope"), ("GT cache", "index.json")),
     Case("gt-index-truncated", SC, ("index.json", "valid JSON"),
          lambda env: _truncate(env.infos / "gt_cache" / "index.json")),
+    Case("gt-index-a-list", SC, ("index.json", "a JSON object", "a JSON list"),
+         lambda env: _write(env.infos / "gt_cache" / "index.json", "[]")),
     Case("gt-npz-corrupt", SC, ("val.npz", "SHA-256"), lambda env: _truncate(env.infos / "gt_cache" / "val.npz")),
     Case("split-missing", SC + " --split nope", ("a split 'nope'", "splits ['train', 'val']")),
     Case("protocol-unknown", SC + " --protocol nope", ("--protocol", "invalid choice")),

@@ -73,7 +73,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -82,7 +81,7 @@ from typing import Any, Dict, List, Mapping, Sequence, Union
 import numpy as np
 
 from ddeval.errors import InputError
-from ddeval.fileio import sha256_file
+from ddeval.fileio import read_json, sha256_file
 from ddeval.geometry import pose_matrix
 from ddeval.vocab import AGENT_STEPS, COMMANDS, DT_S, EGO_STEPS, MAP_CLASSES
 
@@ -356,12 +355,13 @@ def load_gt_cache(path_or_dir: Union[str, Path], split: str = "val", verify: boo
         raise InputError("GT cache", f"a folder with gt_cache/{INDEX_NAME} (written by `ddeval create-data`)",
                          f"nothing at {path}" if not path.exists() else f"no {INDEX_NAME} under {path}",
                          "run `ddeval create-data --dataroot D --version V --out DIR` and pass DIR")
-    try:
-        meta = json.loads(index_path.read_text())
-    except (ValueError, OSError) as exc:
-        raise InputError(f"GT cache index {index_path}", "valid JSON", f"{type(exc).__name__}: {exc}", _FIX) from None
+    meta = read_json(index_path, "GT cache index", _FIX, expect=dict)
     _check_version(meta, index_path)
     splits = meta.get("splits", {})
+    if not isinstance(splits, dict) or not all(isinstance(v, dict) and isinstance(v.get("file"), str)
+                                               for v in splits.values()):
+        raise InputError(f"GT cache {index_path}", "'splits' as {name: {'file': ..., 'samples': ..., 'sha256': ...}}",
+                         f"{type(splits).__name__} {str(splits)[:80]}", _FIX)
     if split not in splits:
         raise InputError(f"GT cache {index_path}", f"a split {split!r}", f"splits {sorted(splits)}",
                          "pass one of those as split")

@@ -2,8 +2,9 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import List, Literal
 
+from ddeval.config import positive
 from ddeval_plugins.baselines.planners import ConstantVelocity, EgoMLP, GTOracle
 
 
@@ -14,6 +15,9 @@ class ConstantVelocityConfig:
     horizon: int = 6
     dt: float = 0.5
 
+    def validate(self) -> List[str]:
+        return positive(self, "horizon", "dt")
+
     def build(self) -> ConstantVelocity:
         return ConstantVelocity(self.source, self.use_yaw_rate, self.horizon, self.dt)
 
@@ -22,6 +26,9 @@ class ConstantVelocityConfig:
 class GTOracleConfig:
     horizon: int = 6
     dt: float = 0.5
+
+    def validate(self) -> List[str]:
+        return positive(self, "horizon", "dt")
 
     def build(self) -> GTOracle:
         return GTOracle()
@@ -34,6 +41,9 @@ class EgoMLPConfig:
     use_history: bool = True
     horizon: int = 6
     dt: float = 0.5
+
+    def validate(self) -> List[str]:
+        return positive(self, "hidden", "layers", "horizon", "dt")
 
     def build(self) -> EgoMLP:
         return EgoMLP(self.hidden, self.layers, self.use_history, self.horizon, self.dt)

@@ -6,11 +6,12 @@ Defaults are SparseDrive-S stage 1 (spec/model.md §1): ResNet-50, FPN 256, 6 de
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
 from ddeval.anchors.io import expected_shape, load_anchors
+from ddeval.config import in_range, non_negative, positive
 
 from .depth import DenseDepthNet
 from .head import build_det_head, build_map_head
@@ -111,6 +112,25 @@ class SparsePerceptionConfig:
     depth_loss_weight: float = 0.2
     grid_mask_prob: float = 0.7
     anchor_seed: int = 0
+
+    def validate(self) -> List[str]:
+        """Out-of-range values ("field: expected ..., found ...", see :func:`ddeval.config.validate_config`)."""
+        problems = positive(self, "embed_dims", "num_groups", "num_levels", "num_cams", "num_decoder",
+                            "num_det_anchors", "num_det_classes", "det_num_output", "num_map_anchors",
+                            "map_num_sample", "num_map_classes", "num_depth_layers")
+        problems += non_negative(self, "num_single_frame_decoder", "num_det_temp_instances", "num_map_temp_instances",
+                                 "det_learnable_pts", "map_learnable_pts", "depth_loss_weight", "anchor_seed")
+        problems += in_range(self, "dropout", 0.0, 1.0) + in_range(self, "attn_drop", 0.0, 1.0)
+        if self.depth not in (18, 34, 50):
+            problems.append(f"depth: expected one of 18, 34, 50, found {self.depth!r}")
+        if sum(self.det_encoder_dims) != self.embed_dims:
+            problems.append(f"det_encoder_dims: expected dims summing to embed_dims {self.embed_dims}, found "
+                            f"{tuple(self.det_encoder_dims)}")
+        for name, cap in (("num_single_frame_decoder", "num_decoder"), ("num_det_temp_instances", "num_det_anchors"),
+                          ("det_num_output", "num_det_anchors")):
+            if getattr(self, name) > getattr(self, cap):
+                problems.append(f"{name}: expected at most {cap} ({getattr(self, cap)}), found {getattr(self, name)}")
+        return problems
 
     def build(self) -> SparsePerception:
         det_anchors, det_meta = _anchors(self.det_anchors, "det", self.num_det_anchors,
