@@ -29,7 +29,7 @@ from ddeval.synthetic.map_expansion import city_to_map_json, semantic_prior_mask
 from ddeval.synthetic.presets import MINI_SCENES, PRESETS, Preset  # noqa: F401  (re-exported)
 from ddeval.synthetic.scene import SceneSpec, drive_scene
 from ddeval.synthetic.tables import EncodedScene, TableWriter, attribute_table, category_table, visibility_table
-from ddeval.argtypes import check_output_folder, integer, positive_int
+from ddeval.argtypes import check_output_folder, integer, non_negative_int, positive_int
 from ddeval.fileio import atomic_write_json
 from ddeval.errors import InputError, OutputExistsError
 from ddeval.vocab import COMMANDS
@@ -47,12 +47,13 @@ def token(*key) -> str:
 
 def make_synthetic(out: str, preset: "str | Preset" = "mini", seed: int = 0, image_size: Tuple[int, int] = (1600, 900),
                    overwrite: bool = False, workers: int = 2, progress: bool = True, images: bool = True,
-                   scenes: Optional[Sequence[str]] = None, version: Optional[str] = None) -> Dict:
+                   scenes: Optional[Sequence[str]] = None, version: Optional[str] = None,
+                   sweeps: Optional[int] = None) -> Dict:
     """Generate the dataset into `out`; returns a summary dict (counts, time, command mix).
 
     images: False leaves out the camera JPEGs (their sample_data records are still written). scenes: names of the
     preset's scenes to write (None: all); each is the same as in a run with all scenes. version: the version
-    folder (default: the preset's).
+    folder (default: the preset's). sweeps: lidar sweeps between keyframes (default: the preset's).
     """
     if isinstance(preset, str) and preset not in PRESETS:
         raise InputError("--preset", f"one of {sorted(PRESETS)}", repr(preset))
@@ -61,6 +62,8 @@ def make_synthetic(out: str, preset: "str | Preset" = "mini", seed: int = 0, ima
     if version not in VERSIONS:
         raise InputError("--version", f"one of {', '.join(VERSIONS)}", repr(version))
     indices = chosen.indices(scenes)
+    if sweeps is not None and sweeps < 0:
+        raise InputError("--sweeps", "an integer >= 0", repr(sweeps))
     width, height = image_size
     if not (64 <= width <= 4096 and 64 <= height <= 4096):
         raise InputError("--image-size", "W H between 64 and 4096 pixels", f"{width} {height}")
@@ -72,7 +75,7 @@ def make_synthetic(out: str, preset: "str | Preset" = "mini", seed: int = 0, ima
     tmp = f"{out}.partial-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     try:
-        options = RecordOptions(tuple(image_size), chosen.sweeps, images)
+        options = RecordOptions(tuple(image_size), chosen.sweeps if sweeps is None else sweeps, images)
         summary = _generate(tmp, version, chosen, indices, seed, options, workers, progress)
         if os.path.exists(out):
             shutil.rmtree(out)
@@ -134,9 +137,9 @@ def _write_maps(root: str, seed: int) -> Dict[str, str]:
 
     tokens = {}
     for location in LOCATIONS:
-        city = build_city(location, seed)
+        city = _city(location, seed)
         with open(os.path.join(root, "maps", "expansion", f"{location}.json"), "w") as f:
-            json.dump(city_to_map_json(city), f)
+            f.write(json.dumps(city_to_map_json(city)))  # dumps: the C encoder (dump streams in Python)
         tokens[location] = token("map", location, seed)
         cv2.imwrite(os.path.join(root, "maps", f"{tokens[location]}.png"), semantic_prior_mask(city))
     return tokens
@@ -214,6 +217,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-images", dest="images", action="store_false",
                    help="leave out the camera JPEGs (every table, sample_data record, lidar file, map and CAN bus "
                         "file is still written); enough for create-data, kmeans, score and the image-free baselines")
+    p.add_argument("--sweeps", type=non_negative_int, default=None,
+                   help="LIDAR_TOP sweeps between keyframes (default 1); 0 halves the lidar time and disk (no ddeval "
+                        "command reads sweep files; infos then list the earlier keyframes as sweeps)")
     p.add_argument("--scenes", nargs="+", metavar="NAME", default=None,
                    help="write only these scenes of the preset (each as in a full run), e.g. scene-0001 scene-0003")
     p.add_argument("--seed", type=integer, default=0, help="world seed; the same seed gives the same files")
@@ -228,6 +234,6 @@ def run(args: argparse.Namespace) -> int:
 
     summary = make_synthetic(args.out, args.preset, args.seed, tuple(args.image_size), args.overwrite,
                              args.workers, progress=not args.quiet, images=args.images, scenes=args.scenes,
-                             version=args.version)
+                             version=args.version, sweeps=args.sweeps)
     print(format_summary(summary))
     return 0

@@ -40,8 +40,8 @@ CLASS_INTENSITY = (
     ("movable_object.trafficcone", 110.0),  # retro-reflective sleeve
 )
 DEFAULT_INTENSITY = 30.0
-#: Elevations (degrees) of the visibility panorama: the cameras' vertical field of view (about +-20 deg), 0.25 deg apart.
-VISIBILITY_ELEVATIONS_DEG = np.arange(-20.0, 20.001, 0.25)
+#: Elevations (degrees) of the visibility panorama: the cameras' vertical field of view (about +-20 deg), 0.5 deg apart.
+VISIBILITY_ELEVATIONS_DEG = np.arange(-20.0, 20.001, 0.5)
 GROUND_INTENSITY = 8.0
 
 
@@ -115,6 +115,9 @@ def _class_intensity(categories) -> np.ndarray:
     return np.array(out, np.float64)
 
 
+_CORNER_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
+
+
 def _candidate_rays(centre_l: np.ndarray, half: np.ndarray, rot_l: np.ndarray, el: np.ndarray,
                     n_azimuth: int, phase: float, max_range: float) -> np.ndarray | None:
     """Ray ids (ring * n_azimuth + azimuth index) that may hit one box; None when the box is out of range.
@@ -122,8 +125,7 @@ def _candidate_rays(centre_l: np.ndarray, half: np.ndarray, rot_l: np.ndarray, e
     Conservative angular window of the box seen from the lidar origin: azimuth from the bounding circle of its
     footprint, elevation from its z range and the range of horizontal distances (all in the lidar frame).
     """
-    corners = centre_l + (np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-                          * half) @ rot_l.T  # (8, 3)
+    corners = centre_l + (_CORNER_SIGNS * half) @ rot_l.T  # (8, 3)
     dist = float(np.hypot(centre_l[0], centre_l[1]))
     rad = float(np.max(np.hypot(corners[:, 0] - centre_l[0], corners[:, 1] - centre_l[1])))
     if dist - rad > max_range:
@@ -209,7 +211,7 @@ def _trace_boxes(cuboids: Cuboids, sensor2global: np.ndarray, d_g: np.ndarray, e
     return trace
 
 
-def visible_fractions(cuboids: Cuboids, eye2global: np.ndarray, *, az_step_deg: float = 0.25,
+def visible_fractions(cuboids: Cuboids, eye2global: np.ndarray, *, az_step_deg: float = 0.5,
                       elevations_deg: np.ndarray = VISIBILITY_ELEVATIONS_DEG, max_range: float = 80.0) -> np.ndarray:
     """Visible share (M,) of each box's angular footprint seen from an eye: the rays of a panorama (every
     `az_step_deg` in azimuth, at `elevations_deg`) that meet the box, and of those, the ones that meet no nearer box.

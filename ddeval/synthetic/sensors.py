@@ -303,4 +303,4 @@ def _write_can_bus(root: str, scene: Scene, t0_us: int) -> None:
     route = ego.route.points[::10]
     for name, messages in canbus.can_messages(scene, t0_us, route).items():
         with open(os.path.join(root, "can_bus", f"{scene.spec.name}_{name}.json"), "w") as f:
-            json.dump(messages, f)
+            f.write(json.dumps(messages))  # dumps: the C encoder (dump streams in Python)

@@ -441,10 +441,15 @@ def _nearest_obstacles(rows: np.ndarray, bank: RouteBank, s: np.ndarray, pos: np
     """
     width, length = shape["width"], shape["length"]
     bound = LOOKAHEAD[-1] + 0.5 * width[rows, None] + shape["reach"][None] + 1.15  # (R, A) metres, + a margin
-    near = np.linalg.norm(pos[None] - pos[rows, None], axis=-1) < bound
-    near[np.arange(len(rows)), rows] = False
-    r, a = np.nonzero(near)  # candidate pairs (P,): driver row, agent
-    me = rows[r]
+    offset = pos[None] - pos[rows, None]  # (R, A, 2)
+    forward = np.stack([np.cos(head[rows]), np.sin(head[rows])], axis=-1)  # (R, 2)
+    in_front = np.einsum("rad,rd->ra", offset, forward) > 0
+    rel = head[None] - head[rows, None]  # (R, A)
+    oncoming = (np.cos(rel) < -0.2) & shape["moving"][None]
+    candidate = (np.linalg.norm(offset, axis=-1) < bound) & in_front & ~oncoming
+    candidate[np.arange(len(rows)), rows] = False
+    r, a = np.nonzero(candidate)  # pairs (P,) that may block: driver row, agent
+    me, rel = rows[r], rel[r, a]
     ahead_s = s[rows, None] + LOOKAHEAD[None]
     ahead = bank.position(ahead_s, np.broadcast_to(rows[:, None], ahead_s.shape)).astype(np.float32)  # (R, L, 2)
     pos32 = pos.astype(np.float32)
@@ -453,12 +458,8 @@ def _nearest_obstacles(rows: np.ndarray, bank: RouteBank, s: np.ndarray, pos: np
     d2 = dx * dx + dy * dy
     closest = d2.argmin(axis=1)  # (P,)
     lateral = np.sqrt(d2[np.arange(len(r)), closest]).astype(np.float64)
-    forward = np.stack([np.cos(head[me]), np.sin(head[me])], axis=-1)  # (P, 2)
-    in_front = np.einsum("pd,pd->p", pos[a] - pos[me], forward) > 0
-    rel = head[a] - head[me]
-    oncoming = (np.cos(rel) < -0.2) & shape["moving"][a]
     across = 0.5 * (np.abs(length[a] * np.sin(rel)) + np.abs(width[a] * np.cos(rel)))
-    blocking = (lateral < 0.5 * width[me] + across + 0.15) & in_front & ~oncoming
+    blocking = lateral < 0.5 * width[me] + across + 0.15
     hit = np.flatnonzero(blocking)
     pair_gap = LOOKAHEAD[closest[hit]] - 0.5 * (length[me[hit]] + length[a[hit]])
     order = np.lexsort((a[hit], pair_gap, r[hit]))  # by driver, then gap, then agent

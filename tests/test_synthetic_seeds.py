@@ -1,0 +1,127 @@
+"""The synthetic world over many seeds: every mini scene's draw and drive (everything short of rendering) is sound.
+
+Default: every mini scene is drawn (city, ego route, traffic, lights: `draw_agents`) for world seeds
+0..DRAW_SEEDS-1 and simulated over the first 0.5 s of its warm-up, and one scene that used to crash is driven in full.
+By hand, a broad sweep: `DDEVAL_DRAW_SEEDS=300` draws more seeds, and `DDEVAL_DRIVE_SEEDS=60` also drives every
+mini scene in full (`scene_world`, the generator's own path: re-draws, the whole simulation, commands, CAN bus) for
+seeds 0..59 (about 2 s per scene on one core).
+"""
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+
+import numpy as np
+import pytest
+
+from ddeval.synthetic.canbus import can_messages
+from ddeval.synthetic.city import City, build_city
+from ddeval.synthetic.generate import PRESETS, scene_spec, scene_world
+from ddeval.synthetic.scene import Scene, draw_agents
+from ddeval.synthetic.traffic import SIM_DT, SIZES, WARMUP, Agent, Signals, Trajectories, simulate
+from ddeval.vocab import COMMANDS
+
+DRAW_SEEDS = int(os.environ.get("DDEVAL_DRAW_SEEDS", "20"))
+DRIVE_SEEDS = int(os.environ.get("DDEVAL_DRIVE_SEEDS", "0"))
+KINDS = ("vehicle", "cyclist", "pedestrian", "static")
+MINI = PRESETS["mini"]
+
+
+@lru_cache(maxsize=4)
+def _city(location: str, seed: int) -> City:
+    return build_city(location, seed)
+
+
+def _check_draw(agents: list[Agent], signals: Signals, city: City, duration: float) -> None:
+    """The ego and its plan exist; every agent is complete and finite; the lights cover every intersection."""
+    ego = agents[0]
+    assert ego.is_ego and ego.kind == "vehicle" and ego.route is not None
+    assert len(ego.route.stops) >= 2, "the ego's manoeuvre plan reaches at least two intersections"
+    assert ego.s0 + ego.v0 * (WARMUP + duration) <= ego.route.s[-1], "the ego's route outlasts the scene"
+    assert [a.id for a in agents] == list(range(len(agents)))
+    assert sum(a.is_ego for a in agents) == 1
+    for a in agents:
+        assert a.kind in KINDS and (a.category in SIZES or a.is_ego), a.category
+        assert a.wlh.shape == (3,) and np.isfinite(a.wlh).all() and (a.wlh > 0).all()
+        assert np.isfinite([a.s0, a.v0]).all() and a.v0 >= 0
+        if a.kind == "static":
+            assert a.route is None and np.isfinite(a.static_pose).all() and len(a.static_pose) == 3
+            continue
+        r = a.route
+        assert r.points.ndim == 2 and r.points.shape[1] == 2 and len(r.points) >= 2
+        assert r.s.shape == r.speed_limit.shape == (len(r.points),)
+        assert np.isfinite(r.points).all() and (np.diff(r.s) > 0).all() and (r.speed_limit > 0).all()
+        assert all(np.isfinite(s) and node in city.intersections for s, node, *_ in r.stops)
+        assert all(node in city.intersections for _, node, _ in a.waits_at)
+    assert set(signals.index) == set(city.intersections) and np.isfinite(signals.offsets).all()
+
+
+def _check_traj(traj: Trajectories, n_agents: int) -> None:
+    """Arrays of one shape per agent and step, finite, time strictly increasing in SIM_DT steps, speeds >= 0."""
+    steps = len(traj.times)
+    assert traj.xy.shape == (n_agents, steps, 2)
+    assert traj.yaw.shape == traj.speed.shape == traj.accel.shape == (n_agents, steps)
+    assert np.allclose(np.diff(traj.times), SIM_DT)
+    for array in (traj.xy, traj.yaw, traj.speed, traj.accel):
+        assert np.isfinite(array).all()
+    assert (traj.speed >= 0).all()
+
+
+def _check_scene(scene: Scene) -> None:
+    """A full drive: trajectories, keyframe poses and commands, the annotated objects and the CAN bus messages."""
+    spec = scene.spec
+    _check_traj(scene.traj, len(scene.agents))
+    key_times = 0.5 * np.arange(spec.n_keyframes)
+    translation, rotation = scene.ego_poses(key_times)
+    assert translation.shape == (spec.n_keyframes, 3) and rotation.shape == (spec.n_keyframes, 4)
+    assert np.isfinite(translation).all() and np.allclose(np.linalg.norm(rotation, axis=1), 1.0)
+    commands = scene.keyframe_commands()
+    assert len(commands) == spec.n_keyframes and set(commands) <= set(COMMANDS)
+    for t in key_times:
+        objects = scene.objects_at(float(t))
+        m = len(objects)
+        assert objects.center.shape == objects.wlh.shape == (m, 3) and objects.yaw.shape == objects.ids.shape == (m,)
+        assert len(objects.category) == m and 0 not in objects.ids and len(set(objects.ids.tolist())) == m
+        assert np.isfinite(objects.center).all() and np.isfinite(objects.yaw).all()
+    messages = can_messages(scene, 1_500_000_000_000_000, scene.agents[0].route.points[::10])
+    for name in ("pose", "ms_imu", "steeranglefeedback", "zoesensors", "zoe_veh_info", "vehicle_monitor"):
+        utimes = np.array([m["utime"] for m in messages[name]])
+        assert len(utimes) and (np.diff(utimes) > 0).all(), name
+        assert np.isfinite([v for m in messages[name] for v in _numbers(m)]).all(), name
+
+
+def _numbers(message: dict) -> list:
+    return [x for v in message.values() for x in (v if isinstance(v, list) else [v])]
+
+
+@pytest.mark.parametrize("seed", range(DRAW_SEEDS))
+def test_every_mini_scene_draws_and_starts_simulating(seed):
+    for index in range(len(MINI.scenes)):
+        spec = scene_spec(MINI, index, seed)
+        city = _city(spec.location, seed)
+        agents, signals = draw_agents(city, spec)
+        _check_draw(agents, signals, city, 0.5 * spec.n_keyframes)
+        _check_traj(simulate(agents, -WARMUP + 0.5, signals), len(agents))
+
+
+def test_simulation_without_any_kind_of_agent():
+    """The ego alone, and scenes missing each other kind of agent, simulate (seed 11's scene-0757 had no cones)."""
+    spec = scene_spec(MINI, 4, 11)
+    city = _city(spec.location, 11)
+    agents, signals = draw_agents(city, spec)
+    for missing in KINDS:
+        kept = [a for a in agents if a.is_ego or a.kind != missing]
+        _check_traj(simulate(kept, -WARMUP + 1.0, signals), len(kept))
+    _check_traj(simulate(agents[:1], -WARMUP + 1.0, signals), 1)
+
+
+def test_seed_11_scene_0757_drives():
+    """The scene that crashed `make-synthetic --seed 11` (one of its re-draws has no static objects) drives."""
+    _check_scene(scene_world("mini", "scene-0757", seed=11)[1])
+
+
+@pytest.mark.skipif(DRIVE_SEEDS == 0, reason="broad sweep by hand: DDEVAL_DRIVE_SEEDS=N")
+@pytest.mark.parametrize("seed", range(DRIVE_SEEDS))
+def test_every_mini_scene_drives(seed):
+    for name, _, _ in MINI.scenes:
+        _check_scene(scene_world("mini", name, seed)[1])
