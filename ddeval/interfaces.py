@@ -40,7 +40,8 @@ Array = Union[torch.Tensor, np.ndarray]
 BATCH_FIELDS: Dict[str, str] = {
     "token": "list[str] (B,) sample tokens; both loaders",
     "index": "(B,) int64 index into the time-sorted info records; both loaders",
-    "new_sequence": "(B,) bool, first frame of a sequence in its batch slot (temporal state starts again); both",
+    "new_sequence": "(B,) bool, first frame of a sequence in its batch slot (temporal state starts again); "
+                    "both loaders",
     "ego_status": "(B, 10) float32 CAN bus, vehicle frame: accel (3), rotation rate (3), velocity (3), steering (1); "
                   "both loaders",
     "command": "(B,) int64 driving command 0 right, 1 left, 2 straight (derived from the GT future); both loaders",

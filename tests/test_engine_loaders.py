@@ -11,7 +11,7 @@ from ddeval.engine.loaders import build_source
 from ddeval.experiment import DataConfig
 from ddeval.interfaces import BATCH_FIELDS
 
-BOTH = [k for k, v in BATCH_FIELDS.items() if v.endswith("both loaders") or v.endswith("; both")]
+BOTH = [k for k, v in BATCH_FIELDS.items() if v.endswith("both loaders")]
 ONLY_INFOS = [k for k, v in BATCH_FIELDS.items() if v.endswith("loader 'infos'")]
 
 
