@@ -38,6 +38,8 @@ COMMANDS: Dict[str, tuple] = {
               "L2 / collision tables of a predictions file under every published protocol"),
     "compare": ("ddeval.eval.compare", "add_arguments", "run",
                 "one table of several runs (and the published rows), one column group per protocol"),
+    "visualize": ("ddeval.viz.preview", "add_arguments", "run",
+                  "the six cameras (with their boxes) and a bird's-eye view of one keyframe of a dataroot"),
     "demo": ("ddeval.demo", "add_arguments", "run", "the main job on the synthetic dataset (generates it if absent)"),
 }
 

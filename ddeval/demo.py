@@ -38,16 +38,11 @@ def _ddeval(argv: List[str], quiet: bool) -> None:
 def _previews(data: str, out: str) -> None:
     from nuscenes.nuscenes import NuScenes
 
-    from ddeval.viz.preview import bev_preview, camera_mosaic
+    from ddeval.viz.preview import preview_keyframe
 
     nusc = NuScenes(version="v1.0-mini", dataroot=data, verbose=False)
     scene = nusc.scene[0]
-    keyframe = min(10, scene["nbr_samples"] - 1)
-    sample = scene["first_sample_token"]
-    for _ in range(keyframe):
-        sample = nusc.get("sample", sample)["next"]
-    cams = camera_mosaic(nusc, sample, os.path.join(out, "cameras.png"))
-    bev = bev_preview(nusc, scene["token"], os.path.join(out, "bev.png"), sample_index=keyframe)
+    cams, bev = preview_keyframe(nusc, scene, min(10, scene["nbr_samples"] - 1), out)
     print(f"preview           {cams}\n                  {bev}")
 
 

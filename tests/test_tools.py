@@ -105,7 +105,7 @@ def test_train_test_score_compare(infos, tmp_path):
 
 @pytest.mark.skipif(shutil.which("torchrun", path=os.path.dirname(sys.executable)) is None,
                     reason="torchrun is not installed next to this python")
-def test_dist_train_runs_two_processes(infos, tmp_path):
+def test_dist_train_and_dist_test_run_two_processes(infos, tmp_path):
     work = str(tmp_path / "dist")
     _run("bash", os.path.join(ROOT, "tools", "dist_train.sh"), EGO_MLP, "2", "--work-dir", work, *_train_args(infos),
          "--quiet", timeout=180)
@@ -113,6 +113,15 @@ def test_dist_train_runs_two_processes(infos, tmp_path):
     import torch
 
     assert torch.load(os.path.join(work, "iter_0000002.pt"), weights_only=True)["world_size"] == 2
+    # dist_test.sh: 2 processes write the same predictions as 1
+    two, one = str(tmp_path / "pred2.json"), str(tmp_path / "pred1.json")
+    test_args = ["--data", infos, "--device", "cpu", "--cfg-options", "model.hidden=16", "--quiet"]
+    _run("bash", os.path.join(ROOT, "tools", "dist_test.sh"), EGO_MLP, work, "2", "--out", two, *test_args,
+         timeout=180)
+    _tool("test.py", EGO_MLP, work, "--out", one, *test_args)
+    assert json.load(open(two))["results"] == json.load(open(one))["results"]
+    refused = _run("bash", os.path.join(ROOT, "tools", "dist_test.sh"), EGO_MLP, work, "2", "--eval", check=False)
+    assert refused.returncode == 2 and "--eval" in refused.stderr
 
 
 def test_visualize_writes_both_pictures(tiny_root, tmp_path):
@@ -121,7 +130,7 @@ def test_visualize_writes_both_pictures(tiny_root, tmp_path):
     assert proc.stdout.split() == [os.path.join(out, "cameras.png"), os.path.join(out, "bev.png")]
     assert all(open(p, "rb").read(8) == b"\x89PNG\r\n\x1a\n" for p in proc.stdout.split())
     bad = _tool("visualize.py", "--dataroot", tiny_root, "--scene", "scene-9999", "--out", out, check=False)
-    assert bad.returncode == 2 and "its scenes: ['scene-0061', 'scene-0103']" in bad.stderr
+    assert bad.returncode == 2 and "--scene scene-9999" in bad.stderr and "['scene-0061', 'scene-0103']" in bad.stderr
 
 
 def test_every_tool_has_help():

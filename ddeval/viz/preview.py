@@ -1,12 +1,15 @@
 """Preview pictures of a nuScenes-format dataroot: the six cameras of a keyframe and a bird's-eye view of its map."""
 from __future__ import annotations
 
+import argparse
 import os
-from typing import Optional
+from typing import Optional, Tuple
 
 import numpy as np
 
+from ddeval.argtypes import non_negative_int
 from ddeval.data.summary import lidar_poses
+from ddeval.errors import InputError
 from ddeval.geometry import apply_transform
 
 CAMERA_GRID = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
@@ -108,3 +111,42 @@ def _nth_sample(nusc, scene: dict, n: int) -> str:
     for _ in range(n):
         token = nusc.get("sample", token)["next"] or token
     return token
+
+
+def preview_keyframe(nusc, scene: dict, sample_index: int, out: str) -> Tuple[str, str]:
+    """Both pictures of keyframe ``sample_index`` of ``scene`` (a ``nusc.scene`` record): OUT/cameras.png and
+    OUT/bev.png. Returns their paths."""
+    os.makedirs(out, exist_ok=True)
+    cams = camera_mosaic(nusc, _nth_sample(nusc, scene, sample_index), os.path.join(out, "cameras.png"))
+    bev = bev_preview(nusc, scene["token"], os.path.join(out, "bev.png"), sample_index=sample_index)
+    return cams, bev
+
+
+# ------------------------------------------------------------------------------------------- `ddeval visualize`
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``ddeval visualize``."""
+    p.add_argument("--dataroot", required=True, help="nuScenes folder (real or `ddeval make-synthetic`'s)")
+    p.add_argument("--version", default="v1.0-mini", help="dataset version (the tables' folder name)")
+    p.add_argument("--scene", default=None, help="scene name, e.g. scene-0061 (default: the first scene)")
+    p.add_argument("--sample-index", type=non_negative_int, default=0, help="keyframe of the scene (0 = first)")
+    p.add_argument("--out", required=True, help="folder for cameras.png and bev.png (replaced if present)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``ddeval visualize``: the camera mosaic and the bird's-eye preview of one keyframe."""
+    if not os.path.isdir(os.path.join(args.dataroot, args.version)):
+        raise InputError(f"--dataroot {args.dataroot}", f"a nuScenes folder with {args.version}/ tables",
+                         "no such folder", "pass the nuScenes folder and its --version")
+    if os.path.isfile(args.out):
+        raise InputError(f"--out {args.out}", "a folder (or a path to create)", "a file", "choose a folder")
+    from nuscenes.nuscenes import NuScenes
+
+    nusc = NuScenes(version=args.version, dataroot=args.dataroot, verbose=False)
+    scenes = {s["name"]: s for s in nusc.scene}
+    if args.scene is not None and args.scene not in scenes:
+        raise InputError(f"--scene {args.scene}", f"a scene of {args.dataroot}", "no such scene",
+                         f"choose one of {sorted(scenes)[:5]}{' ...' if len(scenes) > 5 else ''}")
+    scene = scenes[args.scene] if args.scene else nusc.scene[0]
+    for path in preview_keyframe(nusc, scene, min(args.sample_index, scene["nbr_samples"] - 1), args.out):
+        print(path)
+    return 0
