@@ -23,7 +23,8 @@ from ddeval.errors import InputError
 from ddeval.metrics.planning_geometry import (BOUNDARY_FRAMES, box_collisions, box_corners_bev, boxes_to_ego,
                                               check_input, check_lidar2ego, FlatBoxes, flatten_boxes, lidar_to_grid_xy,
                                               sparsedrive_yaw)
-from ddeval.metrics.planning_grid import flags_from_grids, occupancy_grids, rasterise_boundaries, rasterise_obstacles
+from ddeval.metrics.planning_grid import (boundary_segments, flags_from_grids, rasterise_boundaries,
+                                          rasterise_obstacles, window_flags)
 from ddeval.metrics.planning_results import PlanningResult, aggregate, breakdown, l2_errors, per_sample_frame
 from ddeval.metrics.protocols import PROTOCOLS, PlanningProtocol, get_protocol, select_obstacles
 
@@ -141,7 +142,6 @@ def evaluate_planning(pred_traj: Any, gt_traj: Any, gt_mask: Any, future_boxes: 
 
     keep = _sample_keep(card, mask)
     idx = np.nonzero(keep)[0]
-    m = len(idx)
     l2e_sel = None if l2e is None else l2e[idx]
     occ = boxes_flat = bnd = None
     if card.collision_test not in ("box_polygon", "grid_footprint"):
@@ -154,17 +154,20 @@ def evaluate_planning(pred_traj: Any, gt_traj: Any, gt_mask: Any, future_boxes: 
         sel = keep[si]
         boxes_flat = (boxes[sel], (np.cumsum(keep) - 1)[si[sel]], ti[sel])
     if card.collision_test == "grid_footprint":
-        if occupancy is not None:
+        if boundaries is not None:
+            check_input(len(boundaries) == n, "boundaries", f"{n} lists of (P, 2) polylines", len(boundaries))
+            selected = [boundaries[i] for i in idx]
+        if occupancy is not None:  # the caller's whole grids: look the cells up in them
             o = occupancy.detach().cpu().numpy() if isinstance(occupancy, torch.Tensor) else np.asarray(occupancy)
             size = card.grid_size
             check_input(o.shape == (n, card.horizon, size, size), "occupancy",
                         f"({n}, {card.horizon}, {size}, {size})", o.shape)
             occ = o[idx] != 0
-        else:
-            occ = occupancy_grids(*boxes_flat, m, card, mask.numpy()[idx], l2e_sel)
-        if boundaries is not None:
-            check_input(len(boundaries) == n, "boundaries", f"{n} lists of (P, 2) polylines", len(boundaries))
-            bnd = rasterise_boundaries([boundaries[i] for i in idx], card, l2e_sel, boundaries_frame)
+            if boundaries is not None:
+                bnd = rasterise_boundaries(selected, card, l2e_sel, boundaries_frame)
+        elif boundaries is not None:  # windowed route: the boundary raster as cell segments
+            bnd = boundary_segments(selected, card, l2e_sel if boundaries_frame == "lidar" else None,
+                                    boundaries_frame)
 
     # the grid protocols' own frame (BEV-Planner: ego axes, where it also computes L2; the nominal map is a pure
     # rotation, a per-sample one stretches distances by at most ~3e-4 through the LIDAR_TOP tilt)
@@ -172,7 +175,10 @@ def evaluate_planning(pred_traj: Any, gt_traj: Any, gt_mask: Any, future_boxes: 
     if card.collision_test == "grid_footprint":
         p_sel, g_sel = lidar_to_grid_xy(p_sel, card, l2e_sel), lidar_to_grid_xy(g_sel, card, l2e_sel)
     err = l2_errors(p_sel, g_sel, mask[idx], card)
-    flags = _collisions(card, p_sel, g_sel, boxes_flat, occ, bnd)
+    if card.collision_test == "grid_footprint" and occ is None:
+        flags = window_flags(p_sel, g_sel, *boxes_flat, card, mask.numpy()[idx], l2e_sel, bnd)
+    else:
+        flags = _collisions(card, p_sel, g_sel, boxes_flat, occ, bnd)
     per_step, native = aggregate(card, err, flags)
     report_flags = {k: v for k, v in flags.items() if k in per_step}
     result = PlanningResult(card, len(idx), n - len(idx), per_step,

@@ -83,6 +83,17 @@ def flatten_boxes(future_boxes: "Sequence[Sequence[Any]] | FlatBoxes", n: int, t
         order = np.argsort(sample * t + step, kind="stable")
         return b[order], sample[order], step[order]
     check_input(len(future_boxes) == n, "future_boxes", f"a list of N={n} lists", f"length {len(future_boxes)}")
+    if all(len(per) == t for per in future_boxes):  # fast path: every step an (M, 7) float array
+        arrays = [b for per in future_boxes for b in per]
+        if all(isinstance(b, np.ndarray) and b.ndim == 2 and b.shape[1] == 7 and b.dtype in (np.float32, np.float64)
+               for b in arrays):
+            counts = np.fromiter((len(b) for b in arrays), dtype=np.int64, count=len(arrays))
+            # as the general path: an empty step counts as float64 (np.zeros((0, 7)))
+            dtype = np.result_type(*{a.dtype if a.size else np.dtype(np.float64) for a in arrays}) if arrays \
+                else np.float64
+            slot = np.repeat(np.arange(n * t), counts)
+            boxes = np.concatenate(arrays).astype(dtype, copy=False) if arrays else np.zeros((0, 7))
+            return boxes, slot // t, slot % t
     arrays, counts = [], []
     for i, per_sample in enumerate(future_boxes):
         check_input(len(per_sample) == t, f"future_boxes[{i}]", f"T={t} arrays of shape (M, 7)",
@@ -235,8 +246,37 @@ def box_collisions(traj: torch.Tensor, boxes: np.ndarray, owner: np.ndarray, car
     if len(idx):  # exact polygon test, corners only for the candidate pairs
         ego_c = box_corners_bev(ego[owner[idx]])  # (P, 4, 2)
         box_c = box_corners_bev(boxes[idx])
-        hit[idx] = shapely.intersects(shapely.polygons(ego_c), shapely.polygons(box_c))
+        verdict = quad_overlap(ego_c, box_c)  # clear cases by separating axes, the rest by shapely
+        unsure = np.nonzero(verdict == 0)[0]
+        hit[idx] = verdict > 0
+        if len(unsure):
+            hit[idx[unsure]] = shapely.intersects(shapely.polygons(ego_c[unsure]), shapely.polygons(box_c[unsure]))
     return segments_any(hit, owner, n * t).reshape(n, t)
+
+
+def quad_overlap(a: np.ndarray, b: np.ndarray, margin: float = 1e-6) -> np.ndarray:
+    """Separating-axis verdict for pairs of convex quadrilaterals (P, 4, 2): 1 = they overlap by more than
+    ``margin`` (m) along every edge normal of both (so ``shapely.intersects`` is True), -1 = an edge normal
+    separates them by more than ``margin`` (False), 0 = closer to touching than that, or a degenerate edge
+    (decided by shapely). -> (P,) int8. The margin dwarfs the float64 rounding of the projections (~1e-13 m)."""
+    out = np.zeros(len(a), dtype=np.int8)
+    overlap_all = np.ones(len(a), dtype=bool)
+    separated = np.zeros(len(a), dtype=bool)
+    degenerate = np.zeros(len(a), dtype=bool)
+    for quad in (a, b):
+        for k in range(4):
+            edge = quad[:, (k + 1) % 4] - quad[:, k]
+            length = np.hypot(edge[:, 0], edge[:, 1])
+            degenerate |= length < 1e-6
+            nx, ny = -edge[:, 1] / np.maximum(length, 1e-300), edge[:, 0] / np.maximum(length, 1e-300)
+            pa = a[..., 0] * nx[:, None] + a[..., 1] * ny[:, None]
+            pb = b[..., 0] * nx[:, None] + b[..., 1] * ny[:, None]
+            lo_a, hi_a, lo_b, hi_b = pa.min(1), pa.max(1), pb.min(1), pb.max(1)
+            separated |= (hi_a < lo_b - margin) | (hi_b < lo_a - margin)
+            overlap_all &= np.minimum(hi_a, hi_b) - np.maximum(lo_a, lo_b) > margin
+    out[overlap_all & ~degenerate] = 1
+    out[separated & ~degenerate] = -1
+    return out
 
 
 # ------------------------------------------------------------------------- lidar -> ego (BEV-Planner frames)
@@ -361,8 +401,9 @@ def rotated_footprint_cells(traj: torch.Tensor, card: PlanningProtocol) -> np.nd
     ang = segment_heading(traj)
     s, c = torch.sin(-ang).to(torch.float32), torch.cos(-ang).to(torch.float32)
     rot = torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2).numpy()  # (N, T, 2, 2)
-    out = rc_ori[None, None] @ rot - ratio  # (N, T, K, 2)
-    return np.round(out).astype(np.int64)
+    out = rc_ori[None, None] @ rot  # (N, T, K, 2)
+    out -= ratio
+    return np.rint(out, out=out).astype(np.int32)
 
 
 def footprint_indices(xy: torch.Tensor, card: PlanningProtocol) -> Tuple[np.ndarray, np.ndarray]:
@@ -378,10 +419,12 @@ def footprint_indices(xy: torch.Tensor, card: PlanningProtocol) -> Tuple[np.ndar
     if card.yaw_rule == "bevplanner_segment":
         if not card.offset_along_yaw or rs < 0 or cs < 0:
             raise card_error(card, "offset_along_yaw", "True with positive grid axes for the rotated footprint")
-        cells = rotated_footprint_cells(xy, card)
-        px = (xy / dx).numpy()[:, :, None, :] + cells  # (N, T, K, 2): (x index, y index)
-        r = np.clip(px[..., ra].astype(np.int32), 0, size - 1)
-        c = np.clip(px[..., ca].astype(np.int32), 0, size - 1)
+        cells = rotated_footprint_cells(xy, card)  # (N, T, K, 2) int (x, y) offsets
+        # int(float32 waypoint / dx + cell) clipped to the grid = clip(floor(waypoint / dx) + cell): the float64 sum
+        # is exact, truncation equals floor where the sum is >= 0, and both clip to 0 where it is negative
+        base = np.floor((xy / dx).numpy().astype(np.float64)).astype(np.int64)[:, :, None, :]
+        r = np.clip(base[..., ra] + cells[..., ra], 0, size - 1)
+        c = np.clip(base[..., ca] + cells[..., ca], 0, size - 1)
         return r, c
     if card.yaw_rule != "none":
         raise card_error(card, "yaw_rule", '"none" or "bevplanner_segment" for collision_test="grid_footprint"')

@@ -18,10 +18,29 @@ from ddeval.metrics.planning_geometry import (BOUNDARY_FRAMES, box_corners_bev, 
                                               check_lidar2ego, FlatBoxes, flatten_boxes, footprint_indices, grid_axes,
                                               nominal_lidar_to_ego, point_indices, points_to_ego)
 from ddeval.metrics.protocols import PlanningProtocol, get_protocol
-from ddeval.metrics.raster import draw_lines, fill_quads
+from ddeval.metrics.raster import cells_covered, draw_lines, fill_quads, query_windows
 
 
 # ------------------------------------------------------------------------------------------- label code
+def box_centre_cells(boxes: np.ndarray, card: PlanningProtocol, lidar2ego: Optional[np.ndarray] = None
+                     ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where boxes can paint, cheaply: centre (row, col) in fractional cells of the card's grid and a radius in
+    cells that bounds the distance from it to every vertex :func:`box_vertices` gives (half-diagonal + 2 cells for
+    the rounding). -> 3 x (B,) float64."""
+    bx, res = -card.grid_bound + card.grid_res / 2, card.grid_res
+    (ra, rs), (ca, cs) = grid_axes(card)
+    centre = np.asarray(boxes[:, :3], dtype=np.float64)
+    if card.ego_frame:
+        if lidar2ego is not None:
+            xy = (np.einsum("bij,bj->bi", lidar2ego[:, :3, :3], centre) + lidar2ego[:, :3, 3])[:, :2]
+        else:
+            xy = nominal_lidar_to_ego(centre[:, :2], card)
+    else:
+        xy = centre[:, :2] + np.array([0.0, card.obstacle_forward_shift])
+    radius = 0.5 * np.hypot(boxes[:, 3].astype(np.float64), boxes[:, 4].astype(np.float64)) / res + 2.0
+    return (rs * xy[:, ra] - bx) / res, (cs * xy[:, ca] - bx) / res, radius
+
+
 def box_vertices(boxes: np.ndarray, card: PlanningProtocol, lidar2ego: Optional[np.ndarray] = None) -> np.ndarray:
     """Integer OpenCV vertices (x = col, y = row) of the obstacle boxes under the card's label code. -> (B, 4, 2).
 
@@ -181,3 +200,114 @@ def flags_from_grids(pred: torch.Tensor, gt: torch.Tensor, occ: np.ndarray, boun
         out["obj_box_col_plus"] = cb & ~gb
         out["obj_col_plus"] = pb & ~gb
     return out
+
+
+# ------------------------------------------------------------------------------- windowed, chunked route
+#: Samples per chunk of the windowed route (scratch memory is proportional to it, not to N).
+CHUNK_SAMPLES = 256
+
+
+def _cells(cells: Tuple[np.ndarray, np.ndarray]) -> Tuple[np.ndarray, np.ndarray, tuple]:
+    """(row, col) arrays (m, T[, K]) -> (m * T, K) int64 query cells and their windows (:func:`query_windows`)."""
+    r, c = cells
+    k = r.shape[2] if r.ndim == 3 else 1
+    r, c = r.reshape(-1, k).astype(np.int64), c.reshape(-1, k).astype(np.int64)
+    return r, c, query_windows(r, c)
+
+
+def _clipped_points(traj: torch.Tensor, card: PlanningProtocol) -> Tuple[np.ndarray, np.ndarray]:
+    """Centre-point cells clipped onto the grid (the lookup; the in-grid test is separate). -> 2 x (m, T)."""
+    pr, pc = point_indices(traj, card)
+    return np.clip(pr, 0, card.grid_size - 1), np.clip(pc, 0, card.grid_size - 1)
+
+
+def _near_windows(boxes: np.ndarray, slot: np.ndarray, queries: Sequence[tuple],
+                  card: PlanningProtocol, lidar2ego: Optional[np.ndarray]) -> np.ndarray:
+    """(B,) bool: boxes whose cells may reach the window (cell bounding box) of any query of their slot; a
+    conservative filter (:func:`box_centre_cells`) so that only those boxes are rasterised."""
+    row, col, rad = box_centre_cells(boxes, card, lidar2ego)
+    near = np.zeros(len(boxes), dtype=bool)
+    for _, _, (r0, c0, hh, ww) in queries:  # one query (window) per slot
+        r0, c0 = r0[slot], c0[slot]
+        near |= (row + rad >= r0) & (row - rad <= r0 + hh - 1) & (col + rad >= c0) & (col - rad <= c0 + ww - 1)
+    return near
+
+
+def _tests(cells: Sequence[tuple], inside: np.ndarray, shape: Tuple[int, int], covered
+           ) -> Tuple[np.ndarray, np.ndarray]:
+    """Footprint hit (m, T) and in-grid centre-point value (m, T) from the footprint and point query cells
+    (:func:`_cells`), given ``covered(rows, cols, windows)`` that answers cell queries keyed per slot."""
+    foot, point = cells
+    return covered(*foot).any(axis=1).reshape(shape), covered(*point)[:, 0].reshape(shape) & inside
+
+
+def _point_inside(traj: torch.Tensor, card: PlanningProtocol) -> np.ndarray:
+    """(m, T) bool: the centre-point cell is on the grid (off-grid points are skipped)."""
+    pr, pc = point_indices(traj, card)
+    size = card.grid_size
+    return (pr >= 0) & (pr < size) & (pc >= 0) & (pc < size)
+
+
+def window_flags(pred: torch.Tensor, gt: torch.Tensor, boxes: np.ndarray, si: np.ndarray, ti: np.ndarray,
+                 card: PlanningProtocol, gt_mask: np.ndarray, lidar2ego: Optional[np.ndarray] = None,
+                 boundary: Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]] = None,
+                 chunk: int = CHUNK_SAMPLES) -> Dict[str, np.ndarray]:
+    """The flags of :func:`flags_from_grids` without whole grids: only the raster cells under each footprint and
+    centre point are computed (:func:`ddeval.metrics.raster.cells_covered`), ``chunk`` samples at a time.
+
+    Args:
+        pred, gt: (m, T, 2) trajectories in the protocol frame.
+        boxes, si, ti: (B, 7) obstacle boxes (lidar frame) with their sample (sorted) and step indices.
+        gt_mask: (m, T) GT mask (``masked_step_occupancy``); lidar2ego: (m, 4, 4) or None (ego-frame cards).
+        boundary: road-boundary cell segments (p0 (E, 2), p1 (E, 2), owner sample (E,), sorted) or None.
+    """
+    m, t, _ = pred.shape
+    size = card.grid_size
+    ignore = np.zeros((m, t), dtype=bool)
+    _ignore_masked(card, ignore, gt_mask)
+    use = lidar2ego is not None and card.ego_frame
+    parts: Dict[str, list] = {}
+    for lo in range(0, m, chunk):
+        hi = min(m, lo + chunk)
+        b0, b1 = np.searchsorted(si, [lo, hi])
+        g_cells = [_cells(footprint_indices(gt[lo:hi], card)), _cells(_clipped_points(gt[lo:hi], card))]
+        c_cells = [_cells(footprint_indices(pred[lo:hi], card)), _cells(_clipped_points(pred[lo:hi], card))]
+        g_in, c_in = _point_inside(gt[lo:hi], card), _point_inside(pred[lo:hi], card)
+        near = b0 + np.nonzero(_near_windows(boxes[b0:b1], (si[b0:b1] - lo) * t + ti[b0:b1], g_cells + c_cells,
+                                             card, lidar2ego[si[b0:b1]] if use else None))[0]
+        verts = box_vertices(boxes[near], card, lidar2ego[si[near]] if use else None)
+        key = (si[near] - lo) * t + ti[near]
+        slot = np.arange((hi - lo) * t)
+        shape = (hi - lo, t)
+
+        def on_boxes(rows: np.ndarray, cols: np.ndarray, windows: tuple) -> np.ndarray:
+            return cells_covered((size, size), verts, key, slot, rows, cols, windows=windows)
+
+        ign = ignore[lo:hi]
+        g, _ = _tests(g_cells, g_in, shape, on_boxes)
+        c, point = _tests(c_cells, c_in, shape, on_boxes)
+        g, c = g | ign, c | ign
+        point |= ign & c_in
+        out = {"col": c, "gt_col": g, "obj_col": point & ~g, "obj_box_col": c & ~g}
+        if boundary is not None:
+            p0, p1, owner = boundary
+            e0, e1 = np.searchsorted(owner, [lo, hi])
+            segs = np.stack([p0[e0:e1], p1[e0:e1]], axis=1)
+            sample = slot // t
+
+            def on_lines(rows: np.ndarray, cols: np.ndarray, windows: tuple) -> np.ndarray:
+                return cells_covered((size, size), segs, owner[e0:e1] - lo, sample, rows, cols, fill=False,
+                                     windows=windows)
+
+            gb, _ = _tests(g_cells, g_in, shape, on_lines)
+            cb, pb = _tests(c_cells, c_in, shape, on_lines)
+            out["obj_box_col_plus"] = cb & ~gb
+            out["obj_col_plus"] = pb & ~gb
+        for k, v in out.items():
+            parts.setdefault(k, []).append(v)
+    if m == 0:
+        empty = np.zeros((0, t), dtype=bool)
+        keys = ["col", "gt_col", "obj_col", "obj_box_col"] + (["obj_box_col_plus", "obj_col_plus"]
+                                                               if boundary is not None else [])
+        return {k: empty for k in keys}
+    return {k: np.concatenate(v) for k, v in parts.items()}

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
+import pandas as pd
 
 from ddeval.errors import InputError
 from ddeval.vocab import CATEGORY_TO_CLASS, HUMAN_CLASSES, VEHICLE_CLASSES
@@ -318,7 +319,7 @@ def select_obstacles(protocol: "str | PlanningProtocol", boxes: np.ndarray, name
 def class_rule(card: PlanningProtocol, boxes: np.ndarray, names: Sequence[str]) -> np.ndarray:
     """(M,) bool: the card's ``obstacles`` class (and, for ``vad_current_agents``, range) rule on boxes (M, 7)
     with names (M,); each distinct name is classified once."""
-    uniq, inverse = np.unique(np.asarray(names, dtype=str).reshape(-1), return_inverse=True)
+    inverse, uniq = pd.factorize(np.asarray(names, dtype=str).reshape(-1))
     short = np.array([detection_class(str(n)) for n in uniq], dtype=object)
     rule = card.obstacles
     if rule == "all":
