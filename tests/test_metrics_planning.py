@@ -580,3 +580,10 @@ def test_bevplanner_bad_lidar2ego_and_frame_are_one_clear_error():
         evaluate_planning(*args, protocol="bevplanner", lidar2ego=nan)
     with pytest.raises(InputError, match="boundaries_frame"):
         evaluate_planning(*args, protocol="bevplanner", boundaries_frame="global")
+
+
+def test_multi_mode_metrics_refuse_wrong_shapes_with_one_error_type():
+    with pytest.raises(InputError, match=r"mode_diversity candidates: expected shape \(N, K, T, 2\), found shape"):
+        mode_diversity(np.zeros((2, 6, 2)))
+    with pytest.raises(InputError, match=r"min_over_k_l2 candidates / gt: expected shapes"):
+        min_over_k_l2(np.zeros((2, 3, 6, 2)), np.zeros((2, 5, 2)))

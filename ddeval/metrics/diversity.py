@@ -6,6 +6,8 @@ from typing import Dict, Optional
 import numpy as np
 import shapely
 
+from ddeval.errors import InputError
+
 #: Half of the ego width (1.85 m): the trajectory "area" is its polyline buffered by this radius.
 HALF_EGO_WIDTH = 1.85 / 2
 
@@ -43,7 +45,7 @@ def mode_diversity(candidates: np.ndarray, radius: float = HALF_EGO_WIDTH) -> np
     """
     candidates = np.asarray(candidates, dtype=np.float64)
     if candidates.ndim != 4 or candidates.shape[-1] != 2:
-        raise ValueError(f"mode_diversity: expected candidates of shape (N, K, T, 2), received {candidates.shape}")
+        raise InputError("mode_diversity candidates", "shape (N, K, T, 2)", f"shape {candidates.shape}")
     if candidates.shape[0] == 0:
         return np.zeros(0)
     polys = trajectory_areas(candidates, radius)  # (N, K)
@@ -66,7 +68,7 @@ def min_over_k_l2(candidates: np.ndarray, gt_traj: np.ndarray, gt_mask: Optional
     cand = np.asarray(candidates, dtype=np.float64)
     gt = np.asarray(gt_traj, dtype=np.float64)
     if cand.ndim != 4 or gt.shape != (cand.shape[0],) + cand.shape[2:]:
-        raise ValueError(f"min_over_k_l2: expected candidates (N, K, T, 2) and gt (N, T, 2), received "
+        raise InputError("min_over_k_l2 candidates / gt", "shapes (N, K, T, 2) and (N, T, 2)",
                          f"{cand.shape} and {gt.shape}")
     mask = np.ones(gt.shape[:2]) if gt_mask is None else np.asarray(gt_mask, dtype=np.float64)
     err = np.linalg.norm(cand - gt[:, None], axis=-1) * mask[:, None]  # (N, K, T)
