@@ -1,0 +1,101 @@
+"""Instance queue of the motion planner: re-indexing by id, periods, masks, ego queue, projection, exact resume."""
+import math
+
+import torch
+
+from ddeval_plugins.motion_planning.instance_queue import EGO_ANCHOR, InstanceQueue, period_mask
+
+D = 4
+
+
+def _queue(length=4):
+    torch.manual_seed(0)
+    return InstanceQueue(D, length, 0.2, feature_map_scale=(2, 2)).eval()
+
+
+def _pose(x):
+    """lidar -> global: a pure translation by x metres along global x."""
+    T = torch.eye(4, dtype=torch.float64)[None]
+    T[0, 0, 3] = x
+    return T
+
+
+def _frame(q, ids, feat, anchor, pose_x, mask, conf, status_v=0.0):
+    T = _pose(pose_x)
+    out = q.get(feat, anchor, torch.tensor([ids]), torch.randn(1, D, 2, 2), torch.linalg.inv(T), mask)
+    status = torch.zeros(1, 1, 10)
+    status[..., 6] = status_v
+    q.cache(torch.tensor([conf]), torch.tensor([ids]), T, out.ego_feature + 1.0, status)
+    return out
+
+
+def _anchors(xs):
+    a = torch.zeros(1, len(xs), 11)
+    a[0, :, 0] = torch.tensor(xs)
+    a[0, :, 7] = 1.0
+    return a
+
+
+def test_three_frames_reindex_periods_masks():
+    q = _queue()
+    f1 = torch.arange(12.0).reshape(1, 3, D)
+    true = torch.tensor([True])
+    o1 = _frame(q, [0, 1, 2], f1, _anchors([10, 20, 30]), 0.0, None, [0.9, 0.1, 0.5], status_v=3.0)
+    assert o1.temp_feature.shape == (1, 4, 1, D) and not o1.temp_mask.any()
+    assert q.period.tolist() == [[1, 1, 1]] and q.ego_period.tolist() == [[1]]
+    assert o1.ego_anchor[0, 0, 9] == 0.0  # no previous status yet
+    # frame 2: id 2 moved to slot 0, id 0 to slot 1, a new id 5; the ego moved 1 m along global x
+    f2 = 100 + torch.arange(12.0).reshape(1, 3, D)
+    o2 = _frame(q, [2, 0, 5], f2, _anchors([1, 2, 3]), 1.0, true, [0.15, 0.8, 0.6])
+    assert q.period.tolist() == [[2, 2, 1]] and q.ego_period.tolist() == [[2]]
+    assert torch.equal(o2.temp_feature[0, 0, 0], f1[0, 2]) and torch.equal(o2.temp_feature[0, 1, 0], f1[0, 0])
+    assert torch.equal(o2.temp_feature[0, 2, 0], torch.zeros(D))
+    assert torch.equal(o2.temp_feature[0, :3, 1], f2[0])
+    assert o2.temp_anchor[0, 0, 0, 0].item() == 30 - 1 and o2.temp_anchor[0, 1, 0, 0].item() == 10 - 1
+    assert o2.temp_mask[0, :3].tolist() == [[False, False], [False, False], [True, False]]
+    assert math.isclose(o2.ego_anchor[0, 0, 9].item(), 3.0)  # VY = previous predicted speed
+    # the queued ego feature of frame 1 is the refined one (+1), its anchor moved by -1 m
+    assert torch.allclose(o2.temp_feature[0, 3, 0], o1.ego_feature[0, 0] + 1.0)
+    assert math.isclose(o2.temp_anchor[0, 3, 0, 0].item(), EGO_ANCHOR[0] - 1.0, abs_tol=1e-6)
+    # frame 3: id 2 was below the 0.2 tracking threshold, so its track restarts
+    o3 = _frame(q, [2, 0, 5], f2 + 100, _anchors([1, 2, 3]), 1.0, true, [0.5, 0.5, 0.5])
+    assert q.period.tolist() == [[1, 3, 2]] and q.ego_period.tolist() == [[3]]
+    assert o3.temp_mask[0].tolist() == [[True, True, False], [False, False, False], [True, False, False],
+                                       [False, False, False]]
+    assert torch.equal(o3.temp_feature[0, 0, :2], torch.zeros(2, D))
+    assert torch.equal(o3.temp_feature[0, 1, 0], f1[0, 0]) and torch.equal(o3.temp_feature[0, 2, 1], f2[0, 2])
+
+
+def test_length_cap_sequence_break_and_reset():
+    q = _queue(length=2)
+    f = torch.ones(1, 2, D)
+    true, false = torch.tensor([True]), torch.tensor([False])
+    for _ in range(3):
+        o = _frame(q, [0, 1], f, _anchors([0, 0]), 0.0, true, [0.9, 0.9], status_v=2.0)
+    assert len(q.anchor_queue) == 2 and q.period.tolist() == [[2, 2]] and o.temp_feature.shape[2] == 2
+    o = _frame(q, [0, 1], f, _anchors([0, 0]), 0.0, false, [0.9, 0.9])
+    assert q.ego_period.tolist() == [[1]] and o.ego_anchor[0, 0, 9] == 0.0 and o.temp_mask[0, 2].tolist() == [True,
+                                                                                                             False]
+    q.reset()
+    assert q.period is None and q.anchor_queue == [] and q.prev_ego_status is None
+
+
+def test_period_mask_values():
+    m = period_mask(torch.tensor([[0, 1, 2, 4]]), 4)
+    assert m[0].tolist() == [[True] * 4, [True, True, True, False], [True, True, False, False], [False] * 4]
+
+
+def test_state_dict_resume_is_exact():
+    q = _queue()
+    for k in range(2):
+        _frame(q, [0, 1, 2], torch.randn(1, 3, D), _anchors([1, 2, 3]), float(k), torch.tensor([True]),
+               [0.9, 0.9, 0.9], status_v=1.5)
+    r = InstanceQueue(D, 4, 0.2, feature_map_scale=(2, 2)).eval()
+    r.load_state_dict(q.state_dict())
+    torch.manual_seed(1)
+    a = _frame(q, [1, 2, 7], torch.randn(1, 3, D), _anchors([4, 5, 6]), 2.0, torch.tensor([True]), [0.5] * 3)
+    torch.manual_seed(1)
+    b = _frame(r, [1, 2, 7], torch.randn(1, 3, D), _anchors([4, 5, 6]), 2.0, torch.tensor([True]), [0.5] * 3)
+    for x, y in zip((a.temp_feature, a.temp_anchor, a.temp_mask, a.ego_anchor), (b.temp_feature, b.temp_anchor,
+                                                                                   b.temp_mask, b.ego_anchor)):
+        assert torch.equal(x, y)
