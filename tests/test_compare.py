@@ -96,6 +96,13 @@ def test_refuses_to_mix_protocols_in_a_column():
     changed = dict(sd, protocol=dict(sd["protocol"], ego_length=4.5))
     with pytest.raises(InputError, match=r"differing in \['ego_length'\].*cannot share a column"):
         compare([changed], published_rows(("DiffusionDrive",)))
+    # a card of the same version written before a field was added to the card class shares the column...
+    older = dict(sd, protocol={k: v for k, v in sd["protocol"].items() if k != "yaw_rule"}, name="older")
+    assert "| older |" in compare([older, sd], published_rows(("DiffusionDrive",)))
+    # ...but not with another version
+    bumped = dict(older, protocol=dict(older["protocol"], version="0.9"))
+    with pytest.raises(InputError, match=r"differing in \['version', 'yaw_rule'\]"):
+        compare([bumped], published_rows(("DiffusionDrive",)))
     custom = dict(sd, protocol=dict(sd["protocol"], name="mine", ego_length=4.5), name="a")
     other = dict(custom, protocol=dict(custom["protocol"], ego_length=5.0), name="b")
     assert "[mine]" in compare([custom])

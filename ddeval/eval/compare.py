@@ -77,6 +77,12 @@ def _result_items(results: Sequence[Any]) -> List[Tuple[str, Mapping[str, Any]]]
     return out
 
 
+def _older_spelling_of_same_card(mine: Mapping[str, Any], ref: Mapping[str, Any], diff: Sequence[str]) -> bool:
+    """A card of the same name and version written before fields were added to the card class (the differences
+    are only fields it lacks): the same numbers by the versioning rule, so it may share the column."""
+    return mine.get("version") == ref.get("version") and all(k not in mine for k in diff)
+
+
 def _check_card(name: str, card: Mapping[str, Any], seen: Dict[str, str]) -> str:
     """The protocol key of a run's card; refuses a reused name with different content."""
     proto = card.get("name")
@@ -87,6 +93,8 @@ def _check_card(name: str, card: Mapping[str, Any], seen: Dict[str, str]) -> str
     if reference is not None and reference != text:
         mine, ref = json.loads(text), json.loads(reference)
         diff = sorted(k for k in set(mine) | set(ref) if json.dumps(mine.get(k)) != json.dumps(ref.get(k)))
+        if _older_spelling_of_same_card(mine, ref, diff):
+            return proto
         raise InputError(f"compare: {name}.protocol {proto!r}",
                          "the same card as every other number in that column",
                          f"a card differing in {diff}",
