@@ -23,11 +23,12 @@ def sparse4d_operation_order(num_decoder: int = 6, num_single_frame_decoder: int
     return order if first_gnn else order[2:]
 
 
-def validate_operation_order(order: Sequence[str], where: str = "operation_order") -> List[str]:
-    """Return `order` as a list; raise InputError naming the position and the valid ops on an unknown entry."""
+def validate_operation_order(order: Sequence[str], where: str = "operation_order",
+                             ops: Sequence[str] = DECODER_OPS) -> List[str]:
+    """Return `order` as a list; raise InputError naming the position and the valid `ops` on an unknown entry."""
     for i, op in enumerate(order):
-        if op not in DECODER_OPS:
-            raise InputError(f"{where}[{i}]", f"one of {', '.join(DECODER_OPS)}", repr(op),
+        if op not in ops:
+            raise InputError(f"{where}[{i}]", f"one of {', '.join(ops)}", repr(op),
                              "fix the op name; unknown ops are never skipped")
     if order and order[-1] != "refine":
         raise InputError(f"{where}[-1]", "'refine' (every decoder layer ends with a refine)", repr(order[-1]))
@@ -45,11 +46,12 @@ class DecoderLayers(nn.ModuleList):
         operation_order: op names from DECODER_OPS.
         builders: op name -> zero-argument factory returning a new module for that op.
         where: name used in error messages, e.g. "det_head.operation_order".
+        ops: the op names this decoder accepts (DECODER_OPS; the motion planner has its own set).
     """
 
     def __init__(self, operation_order: Sequence[str], builders: Mapping[str, Callable[[], nn.Module]],
-                 where: str = "operation_order"):
-        self.operation_order = validate_operation_order(operation_order, where)
+                 where: str = "operation_order", ops: Sequence[str] = DECODER_OPS):
+        self.operation_order = validate_operation_order(operation_order, where, ops)
         missing = sorted({op for op in self.operation_order if op not in builders})
         if missing:
             raise InputError(f"{where} builders", f"a builder for every op used ({sorted(set(operation_order))})",
