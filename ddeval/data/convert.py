@@ -36,6 +36,7 @@ from ddeval.argtypes import positive_int
 from ddeval.data import gt_cache as gtc
 from ddeval.data.infos import SceneResult, build_scene
 from ddeval.data.map_vectors import LocationMap
+from ddeval.data.nuscenes_tables import CanBusReader, NuScenesTables, split_scene_names
 from ddeval.data.origin import dataroot_origin
 from ddeval.data.preflight import (
     TABLE_FIX, TABLES, VERSIONS, check_dataroot, check_records, check_sample_count, diagnose_tables,
@@ -138,14 +139,14 @@ def check_outputs(out_dir: str | Path, paths: Dict[str, Path], overwrite: bool) 
             raise OutputExistsError(str(p))
 
 
-def load_devkit(dataroot: str, version: str) -> Any:
-    """The devkit's ``NuScenes`` of the dataroot, its tables checked; a table that does not load or lacks a field
-    of the nuScenes schema is one :class:`InputError` naming the file (:func:`ddeval.data.preflight.diagnose_tables`).
+def load_devkit(dataroot: str, version: str) -> NuScenesTables:
+    """The dataroot's tables with the devkit's reverse index (:class:`ddeval.data.nuscenes_tables.NuScenesTables`,
+    the devkit's ``NuScenes`` without its plotting / ML imports), checked; a table that does not load or lacks a
+    field of the nuScenes schema is one :class:`InputError` naming the file
+    (:func:`ddeval.data.preflight.diagnose_tables`).
     """
-    from nuscenes.nuscenes import NuScenes
-
     try:
-        nusc = NuScenes(version=version, dataroot=dataroot, verbose=False)
+        nusc = NuScenesTables(version=version, dataroot=dataroot)
     except (ValueError, KeyError, TypeError, IndexError, AttributeError, AssertionError) as exc:
         raise diagnose_tables(dataroot, version, exc) from exc
     for table in TABLES:
@@ -158,16 +159,14 @@ def load_devkit(dataroot: str, version: str) -> Any:
 
 def train_scene_tokens(nusc, version: str) -> set:
     """Tokens of the scenes of the train list for ``version`` that exist in ``nusc`` (everything else is val)."""
-    from nuscenes.utils import splits
-
-    train_names = set(getattr(splits, SPLIT_LISTS[version][0]))
+    train_names = set(split_scene_names(SPLIT_LISTS[version][0]))
     return {s["token"] for s in nusc.scene if s["name"] in train_names}
 
 
 # ------------------------------------------------------------------------------------------------ parallel work
 @dataclass
 class _WorkerState:
-    """What a worker needs: the devkit tables, the CAN-bus API and the per-location maps (built lazily)."""
+    """What a worker needs: the tables, the CAN-bus reader and the per-location maps (built lazily)."""
 
     nusc: Any
     canbus: Any
@@ -184,18 +183,14 @@ _STATE: Optional[_WorkerState] = None
 
 
 def _make_state(nusc, dataroot: str) -> _WorkerState:
-    from nuscenes.can_bus.can_bus_api import NuScenesCanBus
-
-    return _WorkerState(nusc, NuScenesCanBus(dataroot=dataroot), dataroot, {})
+    return _WorkerState(nusc, CanBusReader(dataroot), dataroot, {})
 
 
 def _init_worker(dataroot: str, version: str) -> None:
     """Pool initializer: with ``fork`` the parent's state is inherited; with ``spawn`` load it here once."""
     global _STATE
     if _STATE is None:
-        from nuscenes.nuscenes import NuScenes
-
-        _STATE = _make_state(NuScenes(version=version, dataroot=dataroot, verbose=False), dataroot)
+        _STATE = _make_state(NuScenesTables(version=version, dataroot=dataroot), dataroot)
 
 
 def _scene_job(scene_token: str) -> Tuple[str, SceneResult]:
