@@ -415,9 +415,14 @@ def future_box_heading(q_global: Sequence[np.ndarray], k: int, n: int, frame: Li
         frame: keyframe k's poses.
 
     Returns:
-        n float64 (M_t,) arrays, radians, aligned with :func:`future_box_fields`' boxes (all annotations).
+        n float64 (M_t,) arrays, radians, aligned with :func:`future_box_fields`' boxes (all annotations). The n
+        steps are rotated in one call (row-wise arithmetic, so the values are those of one call per step).
     """
-    return [lidar_heading(q_global[k + t], frame) for t in range(1, n + 1)]
+    steps = [np.asarray(q_global[k + t]).reshape(-1, 4) for t in range(1, n + 1)]
+    if not steps:
+        return []
+    heading = lidar_heading(np.concatenate(steps), frame)
+    return np.split(heading, np.cumsum([len(q) for q in steps[:-1]]))
 
 
 def lidar_heading(q_global: np.ndarray, frame: LidarFrame) -> np.ndarray:

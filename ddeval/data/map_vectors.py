@@ -29,7 +29,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import shapely
 from shapely import affinity, ops
-from shapely.geometry import LinearRing, LineString, Polygon, box
+from shapely.geometry import LineString, Polygon, box
 from shapely.geometry.base import BaseGeometry
 
 from ddeval.errors import InputError
@@ -146,7 +146,7 @@ class LocationMap:
         dividers = _line_parts(self.clipped("lane_divider", patch, x, y, yaw_deg)
                                + self.clipped("road_divider", patch, x, y, yaw_deg))
         crossings = merge_crossings(_polygon_parts(self.clipped("ped_crossing", patch, x, y, yaw_deg)))
-        contours = [c for c in (crossing_contour(p, self._roi) for p in crossings) if c is not None]
+        contours = [c for c in crossing_contours(crossings, self._roi) if c is not None]
         boundaries = self.boundary_lines(patch, x, y, yaw_deg)
         return {1: [_coords(g) for g in dividers], 0: [_coords(g) for g in contours],
                 2: [_coords(g) for g in boundaries]}
@@ -246,10 +246,21 @@ def merge_crossings(polygons: Sequence[Polygon]) -> List[Polygon]:
 def crossing_contour(polygon: Polygon, roi: Polygon) -> Optional[LineString]:
     """Counter-clockwise exterior ring of a crossing clipped to ``roi`` as one LineString (pieces are line-merged,
     and if still several, their vertices are chained in order); None if nothing is left."""
-    ring = polygon.exterior
-    if not ring.is_ccw:
-        ring = LinearRing(list(ring.coords)[::-1])
-    lines = ring.intersection(roi)
+    return crossing_contours([polygon], roi)[0]
+
+
+def crossing_contours(polygons: Sequence[Polygon], roi: Polygon) -> List[Optional[LineString]]:
+    """:func:`crossing_contour` of each polygon; the orientation and the clip run as one vectorised call each (the
+    same GEOS operations per ring, so the same results)."""
+    if len(polygons) == 0:
+        return []
+    clipped = shapely.intersection(_oriented(shapely.get_exterior_ring(_object_array(polygons)), True), roi)
+    return [_single_line(lines) for lines in clipped]
+
+
+def _single_line(lines: BaseGeometry) -> Optional[LineString]:
+    """A clipped ring as one LineString: as is, else its non-point pieces line-merged, else their vertices chained;
+    None if nothing is left."""
     if lines.geom_type != "LineString":
         pieces = [g for g in shapely.get_parts(lines) if g.geom_type != "Point"]
         if not pieces:
@@ -262,25 +273,41 @@ def crossing_contour(polygon: Polygon, roi: Polygon) -> Optional[LineString]:
 
 def drivable_contours(polygons: Sequence[Polygon], roi: Polygon) -> List[LineString]:
     """Boundaries of drivable polygons: exteriors clockwise, holes counter-clockwise (drivable area on the right),
-    each clipped to ``roi``, line-merged and split into LineStrings (exteriors first, then holes)."""
-    exteriors = [p.exterior for p in polygons]
-    holes = [ring for p in polygons for ring in p.interiors]
+    each clipped to ``roi``, line-merged and split into LineStrings (exteriors first, then holes). Each step runs as
+    one vectorised call over the rings (the same GEOS operation per ring as one call per ring)."""
+    exteriors = shapely.get_exterior_ring(_object_array(polygons))
+    holes = _object_array([ring for p in polygons for ring in p.interiors])
     out: List[LineString] = []
     for rings, want_ccw in ((exteriors, False), (holes, True)):
-        for ring in rings:
-            if ring.is_ccw != want_ccw:
-                ring = LinearRing(list(ring.coords)[::-1])
-            lines = ring.intersection(roi)
-            if lines.geom_type == "MultiLineString":
-                lines = ops.linemerge(lines)
-            out.extend(_line_parts([lines]))
+        if len(rings) == 0:
+            continue
+        lines = shapely.intersection(_oriented(rings, want_ccw), roi)
+        multi = shapely.get_type_id(lines) == _MULTILINESTRING
+        if multi.any():
+            lines[multi] = shapely.line_merge(lines[multi])
+        out.extend(_line_parts(lines))
     return out
 
 
+def _oriented(rings: np.ndarray, want_ccw: bool) -> np.ndarray:
+    """The rings (object array) with their vertex order reversed where their orientation is not the wanted one."""
+    flip = shapely.is_ccw(rings) != want_ccw
+    if flip.any():
+        rings = rings.copy()
+        rings[flip] = shapely.reverse(rings[flip])
+    return rings
+
+
 # -------------------------------------------------------------------------------------------------------- helpers
-def _make_layer(geoms: List[BaseGeometry]) -> _Layer:
+def _object_array(geoms: Sequence[BaseGeometry]) -> np.ndarray:
+    """Geometries as a 1-D object array (for shapely's vectorised functions)."""
     arr = np.empty(len(geoms), dtype=object)
-    arr[:] = geoms
+    arr[:] = list(geoms)
+    return arr
+
+
+def _make_layer(geoms: List[BaseGeometry]) -> _Layer:
+    arr = _object_array(geoms)
     return _Layer(arr, shapely.STRtree(arr))
 
 
@@ -291,16 +318,14 @@ def _polygon(record: dict, nodes: Dict[str, Tuple[float, float]]) -> Polygon:
     return Polygon(exterior, [h for h in holes if len(h) > 0])
 
 
-_LINESTRING, _POLYGON = 1, 3  # shapely type ids
+_LINESTRING, _POLYGON, _MULTILINESTRING = 1, 3, 5  # shapely type ids
 
 
 def _valid_parts(geoms: Sequence[BaseGeometry], type_id: int) -> List[BaseGeometry]:
     """Parts of (multi-part) geometries, in order, of one shapely type id, valid and non-empty (vectorised)."""
     if len(geoms) == 0:
         return []
-    arr = np.empty(len(geoms), dtype=object)
-    arr[:] = list(geoms)
-    parts = shapely.get_parts(arr)
+    parts = shapely.get_parts(geoms if isinstance(geoms, np.ndarray) else _object_array(geoms))
     keep = (shapely.get_type_id(parts) == type_id) & shapely.is_valid(parts) & ~shapely.is_empty(parts)
     return list(parts[keep])
 
