@@ -270,12 +270,12 @@ def pack_records(records: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
     out["fut_boxes"] = _concat(step_boxes, (7,), np.float64)
     for key, dtype in FUT_BOX_FIELDS.items():
         out[key] = _concat(step_fields[key], (), dtype)
-    out["fut_box_names"] = _str_array([s for nm in step_names for s in nm.tolist()])
+    out["fut_box_names"] = _concat_str(step_names)
     out["fut_box_offsets"] = _offsets(counts.reshape(-1))
     out["fut_steps"] = np.array([len(r["fut_boxes"]) for r in records], dtype=np.int64).reshape(n)
 
     out["agent_boxes"] = _concat([np.asarray(r["agent_boxes"]).reshape(-1, 7) for r in records], (7,), np.float64)
-    out["agent_names"] = _str_array([s for r in records for s in np.asarray(r["agent_names"]).tolist()])
+    out["agent_names"] = _concat_str([np.asarray(r["agent_names"]).reshape(-1) for r in records])
     out["agent_num_lidar_pts"] = _concat([np.asarray(r["agent_num_lidar_pts"]).reshape(-1) for r in records], (),
                                          np.int64)
     out["agent_num_radar_pts"] = _concat([np.asarray(r["agent_num_radar_pts"]).reshape(-1) for r in records], (),
@@ -428,6 +428,17 @@ def _offsets(counts: Sequence[int]) -> np.ndarray:
 
 def _str_array(items: List[str]) -> np.ndarray:
     return np.array(items, dtype=str) if items else np.zeros((0,), dtype="<U1")
+
+
+def _concat_str(parts: List[np.ndarray]) -> np.ndarray:
+    """The strings of several 1-D arrays as one, with the dtype :func:`_str_array` gives the same strings (``<U``
+    of the longest, ``<U1`` when empty), without a Python list of millions of strings in between."""
+    parts = [p.astype(str) if p.dtype.kind != "U" else p for p in parts if len(p)]
+    if not parts:
+        return np.zeros((0,), dtype="<U1")
+    out = np.concatenate(parts)
+    width = max(1, int(np.char.str_len(out).max()))
+    return out.astype(f"<U{width}", copy=False)
 
 
 def _stack(items: List[Any], shape: tuple, dtype) -> np.ndarray:
