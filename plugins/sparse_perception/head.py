@@ -41,7 +41,8 @@ class HeadOutput:
         instance_feature: (B, A, D) the last layer's instance features (stage 2's instance queries).
         anchor_embed: (B, A, D) the embedding of the last layer's input anchors (stage 2's positional embeds).
         time_interval: (B,) float seconds since the cached frame (the default interval when there is none).
-        instance_id: (B, A) int64 tracking ids, eval mode only (None in training).
+        instance_id: (B, A) int64 tracking ids, eval mode only (None in training) unless the head's
+            `ids_in_training` is set (stage 2's instance queue needs them in training too, as the reference).
     """
 
     classification: List[torch.Tensor] = field(default_factory=list)
@@ -80,6 +81,9 @@ class Sparse4DHead(nn.Module):
         num_output: decoded instances per sample (det 300, map 100). score_threshold: of the instance ids (None).
     """
 
+    #: Give instance ids in training mode too (stage 2 sets it; stage 1 does not need them).
+    ids_in_training: bool = False
+
     def __init__(self, task: Task, instance_bank: InstanceBank, anchor_encoder: nn.Module, layers: DecoderLayers,
                  embed_dims: int, decouple_attn: bool, num_single_frame_decoder: int = 1, target: Any = None,
                  loss_kwargs: Optional[Mapping[str, Any]] = None, num_output: int = 300,
@@ -98,6 +102,7 @@ class Sparse4DHead(nn.Module):
         self.target = target if target is not None else (BoxTarget() if task == "det" else PolylineTarget())
         self.loss_kwargs = dict(loss_kwargs or {})
         self.num_output, self.score_threshold = num_output, score_threshold
+        self.last_indices: Optional[List[Optional[Any]]] = None
 
     @property
     def num_layers(self) -> int:
@@ -152,7 +157,7 @@ class Sparse4DHead(nn.Module):
                     temp_embed = embed[:, :bank.num_temp_instances]
         out.instance_feature, out.anchor_embed = feat, embed
         bank.cache(feat, anchor, cls, timestamp, T_global)
-        if not self.training:
+        if not self.training or self.ids_in_training:
             out.instance_id = bank.get_instance_id(cls, self.score_threshold)
         return out
 
@@ -168,17 +173,21 @@ class Sparse4DHead(nn.Module):
 
         Returns:
             {"loss_{task}_{name}_{layer}": scalar}; det names cls, box, cns, yns; map names cls, line.
+            The last layer's Hungarian indices stay in `self.last_indices` (per sample (pred_idx, gt_idx) or None),
+            which stage 2's motion targets reuse.
         """
         losses: Dict[str, torch.Tensor] = {}
         for i, (cls, pred, quality) in enumerate(zip(output.classification, output.prediction, output.quality)):
             if self.task == "det":
-                cls_t, reg_t, reg_w, _ = self.target.sample(cls, pred[..., :BOX_TARGET_DIMS], gt_labels, gt_targets)
+                cls_t, reg_t, reg_w, indices = self.target.sample(cls, pred[..., :BOX_TARGET_DIMS], gt_labels,
+                                                                  gt_targets)
                 parts = detection_loss(cls, pred, quality, cls_t, reg_t, reg_w, **self.loss_kwargs)
             else:
-                cls_t, reg_t, reg_w, _ = self.target.sample(cls, pred, gt_labels, gt_targets)
+                cls_t, reg_t, reg_w, indices = self.target.sample(cls, pred, gt_labels, gt_targets)
                 parts = map_loss(cls, pred, cls_t, reg_t, reg_w, **self.loss_kwargs)
             for name, value in parts.items():
                 losses[f"loss_{self.task}_{name}_{i}"] = value
+            self.last_indices = indices
         return losses
 
     @torch.no_grad()

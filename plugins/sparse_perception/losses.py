@@ -34,13 +34,15 @@ def num_positives(matched: torch.Tensor) -> float:
 
 
 def sigmoid_focal_loss(logits: torch.Tensor, labels: torch.Tensor, alpha: float = 0.25,
-                       gamma: float = 2.0) -> torch.Tensor:
-    """Summed sigmoid focal loss; (M, C) logits, (M,) labels in [0, C] where C = background (all-zero target)."""
+                       gamma: float = 2.0, weight: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Summed sigmoid focal loss; (M, C) logits, (M,) labels in [0, C] where C = background (all-zero target);
+    optional `weight` (M, 1) or (M, C) multiplies each element before the sum (mmdet's per-sample weight)."""
     target = F.one_hot(labels, logits.shape[-1] + 1)[:, :-1].to(logits)
     p = logits.sigmoid()
     pt = (1 - p) * target + p * (1 - target)
-    weight = (alpha * target + (1 - alpha) * (1 - target)) * pt.pow(gamma)
-    return (F.binary_cross_entropy_with_logits(logits, target, reduction="none") * weight).sum()
+    focal = (alpha * target + (1 - alpha) * (1 - target)) * pt.pow(gamma)
+    loss = F.binary_cross_entropy_with_logits(logits, target, reduction="none") * focal
+    return (loss if weight is None else loss * weight.to(loss)).sum()
 
 
 def gaussian_focal_loss(prob: torch.Tensor, target: torch.Tensor, alpha: float = 2.0, gamma: float = 4.0,
