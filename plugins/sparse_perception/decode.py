@@ -25,7 +25,8 @@ def decode_detections(cls_logits: torch.Tensor, boxes: torch.Tensor, quality: Op
 
     Returns:
         Per sample: boxes_3d (n, 10) [x, y, z, w, l, h, yaw, vx, vy, vz] lidar frame, scores_3d (n,),
-        labels_3d (n,), cls_scores (n,) before centerness (with quality), instance_ids (n,) (with ids).
+        labels_3d (n,), cls_scores (n,) before centerness (with quality), instance_ids (n,) (with ids), indices (n,)
+        the decoded instances' rows in the head's A (stage 2 picks their motion forecasts with them).
     """
     scores = cls_logits.sigmoid()
     b, a, c = scores.shape
@@ -45,7 +46,7 @@ def decode_detections(cls_logits: torch.Tensor, boxes: torch.Tensor, quality: Op
     for i in range(b):
         keep = torch.ones_like(top[i], dtype=torch.bool) if score_threshold is None else raw[i] >= score_threshold
         res = {"boxes_3d": decode_box(boxes[i, inst[i][keep]]).cpu(), "scores_3d": top[i][keep].cpu(),
-               "labels_3d": labels[i][keep].cpu()}
+               "labels_3d": labels[i][keep].cpu(), "indices": inst[i][keep].cpu()}
         if quality is not None:
             res["cls_scores"] = raw[i][keep].cpu()
         if instance_id is not None:
