@@ -21,6 +21,7 @@ inputs (tables, maps, ``--out``) are :class:`InputError` before the work starts.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import multiprocessing
@@ -36,7 +37,7 @@ from ddeval.argtypes import positive_int
 from ddeval.data import gt_cache as gtc
 from ddeval.data.infos import SceneResult, build_scene
 from ddeval.data.map_vectors import LocationMap
-from ddeval.data.nuscenes_tables import CanBusReader, NuScenesTables, split_scene_names
+from ddeval.data.nuscenes_tables import CanBusReader, NuScenesTables, gc_paused, split_scene_names
 from ddeval.data.origin import dataroot_origin
 from ddeval.data.preflight import (
     TABLE_FIX, TABLES, VERSIONS, check_dataroot, check_records, check_sample_count, diagnose_tables,
@@ -90,8 +91,32 @@ def create_data(dataroot: str, version: str, out_dir: str, workers: int = 2, ove
     locations = sorted({nusc.get("log", s["log_token"])["location"] for s in nusc.scene})
     t_load = time.time() - t0
 
-    results = _convert_scenes(nusc, dataroot, version, locations, workers, progress)
-    t_convert = time.time() - t0 - t_load
+    try:
+        results = _convert_scenes(nusc, dataroot, version, locations, workers, progress)
+        t_convert = time.time() - t0 - t_load
+        infos, records = _split_results(nusc, results, train_scenes, warnings)
+        summary = {
+            "dataroot": dataroot, "version": version, "out": str(Path(out_dir)),
+            "scenes": {s: len({i["scene_token"] for _, i in infos[s]}) for s in SPLITS},
+            "samples": {s: len(infos[s]) for s in SPLITS},
+            "workers": workers, "load_seconds": round(t_load, 2), "convert_seconds": round(t_convert, 2),
+            "warnings": warnings,
+            "files": {k: str(v) for k, v in paths.items()},
+        }
+        t_write = time.time()
+        with gc_paused():  # packing creates millions of acyclic arrays and lists
+            _write_outputs(paths, version, infos, records, summary)
+    finally:
+        gc.unfreeze()  # the tables become collectable again once dropped (frozen in _convert_scenes)
+    summary["write_seconds"] = round(time.time() - t_write, 2)
+    summary["seconds"] = round(time.time() - t0, 2)
+    return summary
+
+
+def _split_results(nusc, results: Dict[str, SceneResult], train_scenes: set, warnings: List[str]
+                   ) -> Tuple[Dict[str, List[Tuple[int, dict]]], Dict[str, List[dict]]]:
+    """Info and GT records per split (train if the scene is in ``train_scenes``, else val); appends the CAN-bus
+    warning to ``warnings`` and logs them all."""
     infos: Dict[str, List[Tuple[int, dict]]] = {s: [] for s in SPLITS}
     records: Dict[str, List[dict]] = {s: [] for s in SPLITS}
     no_can = []
@@ -108,20 +133,7 @@ def create_data(dataroot: str, version: str, out_dir: str, workers: int = 2, ove
                         f"{sorted(no_can)}")
     for w in warnings:
         log.warning(w)
-
-    summary = {
-        "dataroot": dataroot, "version": version, "out": str(Path(out_dir)),
-        "scenes": {s: len({i["scene_token"] for _, i in infos[s]}) for s in SPLITS},
-        "samples": {s: len(infos[s]) for s in SPLITS},
-        "workers": workers, "load_seconds": round(t_load, 2), "convert_seconds": round(t_convert, 2),
-        "warnings": warnings,
-        "files": {k: str(v) for k, v in paths.items()},
-    }
-    t_write = time.time()
-    _write_outputs(paths, version, infos, records, summary)
-    summary["write_seconds"] = round(time.time() - t_write, 2)
-    summary["seconds"] = round(time.time() - t0, 2)
-    return summary
+    return infos, records
 
 
 def check_outputs(out_dir: str | Path, paths: Dict[str, Path], overwrite: bool) -> None:
@@ -213,6 +225,7 @@ def _convert_scenes(nusc, dataroot: str, version: str, locations: Sequence[str],
     _STATE = _make_state(nusc, dataroot)
     for loc in locations:  # once, before forking, so workers share it
         _STATE.map_for(loc)
+    gc.freeze()  # long-lived tables and maps: keep the collector off them (and off the workers' shared pages)
     scene_tokens = [s["token"] for s in nusc.scene]
     sizes = {s["token"]: s.get("nbr_samples", 0) for s in nusc.scene}
     results: Dict[str, SceneResult] = {}

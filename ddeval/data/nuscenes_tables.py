@@ -22,10 +22,12 @@ of them; the map PNGs are checked by :mod:`ddeval.data.preflight`).
 from __future__ import annotations
 
 import ast
+import gc
 import importlib.util
 import json
 import os
 import re
+from contextlib import contextmanager
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Dict, List, Sequence, Union
@@ -54,9 +56,10 @@ class NuScenesTables:
         self.version = version
         self.dataroot = dataroot
         assert os.path.exists(self.table_root), f"Database version not found: {self.table_root}"
-        for name in TABLE_NAMES:
-            setattr(self, name, self._load_table(name))
-        self._make_reverse_index()
+        with gc_paused():  # millions of acyclic records: collections during the load only rescan them
+            for name in TABLE_NAMES:
+                setattr(self, name, self._load_table(name))
+            self._make_reverse_index()
 
     @property
     def table_root(self) -> str:
@@ -106,6 +109,19 @@ class NuScenesTables:
     def getind(self, table_name: str, token: str) -> int:
         """The row of ``token`` in ``table_name``."""
         return self._token2ind[table_name][token]
+
+
+@contextmanager
+def gc_paused():
+    """Disable Python's cyclic garbage collector inside the block (restored afterwards). Loading trainval's tables
+    creates millions of dicts and lists without cycles; every full collection would walk all of them again."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
 
 
 class CanBusReader:
