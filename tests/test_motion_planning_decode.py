@@ -74,6 +74,9 @@ def test_reference_ego_shift_bug_is_reproduced_and_switchable():
     cls = torch.tensor([[1.0, 0.0]])
     assert rescore(cls, plan, mcls, mreg, det, conf, reference_bug=True).tolist() == [[1.0, 0.0]]
     assert rescore(cls, plan, mcls, mreg, det, conf, reference_bug=False).tolist() == [[1.0 - 999.0, 0.0]]
+    # with mode 1 at y = 0 the bug's corruption alone moves box 0 (mode 0, step 1) 0.5 m forward: a collision
+    plan[0, 1, :, 1] = 0.0
+    assert rescore(cls, plan, mcls, mreg, det, conf, reference_bug=True).tolist() == [[1.0 - 999.0, 0.0]]
     flat = torch.rand(9, 7, dtype=torch.float64)
     bug = shift_ego_boxes(flat, True)
     assert torch.equal(bug[2:], flat[2:]) and torch.allclose(bug[0], flat[0] + 0.5 * flat[6].cos())

@@ -115,7 +115,10 @@ class SparsePerception(DrivingModel):
     def loss(self, batch: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
         """Stage-1 losses, all to be summed: det (every layer: cls, box, cns, yns), map (every layer: cls, line)
         and depth (`loss_depth`, weight 0.2 inside `DenseDepthNet`)."""
-        out = self.perceive(batch)
+        return self.perception_losses(self.perceive(batch), batch)
+
+    def perception_losses(self, out: PerceptionOutput, batch: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
+        """The stage-1 losses of `loss` from an existing `perceive` output (stage 2 adds its own to them)."""
         losses = self.det_head.loss(out.det, batch["gt_labels_3d"], batch["gt_bboxes_3d"])
         if self.map_head is not None:
             losses.update(self.map_head.loss(out.map, batch["gt_map_labels"], batch["gt_map_pts"]))
@@ -133,7 +136,10 @@ class SparsePerception(DrivingModel):
         """Decoded perception per sample, lidar frame: `token`, `boxes_3d` (n, 10) [x, y, z, w, l, h, yaw, vx, vy,
         vz], `scores_3d`, `labels_3d`, `cls_scores`, `instance_ids` (det, top 300), and `vectors` (m, 20, 2),
         `map_scores`, `map_labels` (map, top 100). Call in eval mode for instance ids."""
-        out = self.perceive(batch)
+        return self.decode_perception(self.perceive(batch), batch)
+
+    def decode_perception(self, out: PerceptionOutput, batch: Mapping[str, Any]) -> List[Dict[str, Any]]:
+        """What `predict` returns, from an existing `perceive` output."""
         dets = self.det_head.decode(out.det)
         maps = self.map_head.decode(out.map) if self.map_head is not None else [{} for _ in dets]
         tokens = batch.get("token", [None] * len(dets))
@@ -153,7 +159,10 @@ class SparsePerception(DrivingModel):
         nuScenes w, which is exactly the [x, y, z, l, w, h, yaw, vx, vy] layout of the GT boxes and of
         `lidar_boxes_to_submission`: the first 9 columns pass through unchanged (vz is dropped).
         """
-        decoded = self.predict(batch)
+        return self.perception_prediction(self.predict(batch))
+
+    def perception_prediction(self, decoded: List[Dict[str, Any]]) -> Prediction:
+        """The `Prediction` (detection, map) of `decode_perception` results."""
         detection = [Detections(r["boxes_3d"][:, :9].double(), r["scores_3d"],
                                 [DETECTION_CLASSES[int(k)] for k in r["labels_3d"].tolist()]) for r in decoded]
         maps = None

@@ -1,0 +1,67 @@
+"""Config dataclass of SparseDrive stage 2 (stage-1 settings + the motion planner); `build()` makes a
+`SparseDrivePlanner`. Defaults are SparseDrive-S stage 2 (spec/model.md §2): 33 temporal map instances, 3
+interaction layers, queue 4, 6 agent modes x 12 steps, 3 commands x 6 ego modes x 6 steps."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import List, Optional, Tuple
+
+from ddeval.config import in_range, positive
+from ddeval_plugins.sparse_perception.configs import SparsePerceptionConfig
+
+from .head import build_motion_plan_head
+from .mode_queries import (expected_motion_shape, expected_plan_shape, init_motion_anchors, init_plan_anchors,
+                           load_mode_anchors)
+from .model import SparseDrivePlanner
+
+
+@dataclass(frozen=True)
+class SparseDriveConfig(SparsePerceptionConfig):
+    """Stage-2 settings on top of `SparsePerceptionConfig`.
+
+    `motion_anchors` / `plan_anchors`: `ddeval kmeans --kind motion / plan` files of shape (num_det_classes,
+    fut_mode, fut_ts, 2) / (3, ego_fut_mode, ego_fut_ts, 2) (None: generated arcs, for tiny runs).
+    `motion_layers` interaction layers, `queue_length`, `tracking_threshold`, `num_det` / `num_map` attended
+    instances, `ego_feature_map_scale` (h, w) of the stride-32 map (input H / 32, W / 32), `use_rescore`,
+    `rescore_reference_bug` (reproduce the reference's ego-box shift bug).
+    """
+
+    num_map_temp_instances: int = 33
+    motion_anchors: Optional[str] = None
+    plan_anchors: Optional[str] = None
+    fut_mode: int = 6
+    fut_ts: int = 12
+    ego_fut_mode: int = 6
+    ego_fut_ts: int = 6
+    motion_layers: int = 3
+    queue_length: int = 4
+    tracking_threshold: float = 0.2
+    num_det: int = 50
+    num_map: int = 10
+    ego_feature_map_scale: Tuple[int, int] = (8, 22)
+    use_rescore: bool = True
+    rescore_reference_bug: bool = True
+
+    def validate(self) -> List[str]:
+        problems = super().validate()
+        problems += positive(self, "fut_mode", "fut_ts", "ego_fut_mode", "ego_fut_ts", "motion_layers",
+                             "queue_length", "num_det", "num_map")
+        problems += in_range(self, "tracking_threshold", 0.0, 1.0)
+        for name, cap in (("num_det", "num_det_anchors"), ("num_map", "num_map_anchors")):
+            if getattr(self, name) > getattr(self, cap):
+                problems.append(f"{name}: expected at most {cap} ({getattr(self, cap)}), found {getattr(self, name)}")
+        return problems
+
+    def build(self) -> SparseDrivePlanner:  # type: ignore[override]
+        stage1 = super().build()
+        motion, motion_meta = load_mode_anchors(
+            self.motion_anchors, "motion", expected_motion_shape(self.num_det_classes, self.fut_mode, self.fut_ts),
+            lambda: init_motion_anchors(self.num_det_classes, self.fut_mode, self.fut_ts))
+        plan, plan_meta = load_mode_anchors(self.plan_anchors, "plan",
+                                            expected_plan_shape(self.ego_fut_mode, self.ego_fut_ts),
+                                            lambda: init_plan_anchors(self.ego_fut_mode, self.ego_fut_ts))
+        head = build_motion_plan_head(motion, plan, self.embed_dims, self.num_groups, self.dropout, self.motion_layers,
+                                      self.queue_length, self.tracking_threshold, self.ego_feature_map_scale,
+                                      self.num_det, self.num_map)
+        meta = {**stage1.anchor_metadata, "motion": motion_meta, "plan": plan_meta}
+        return SparseDrivePlanner(stage1, head, self.use_rescore, self.rescore_reference_bug, meta)
