@@ -95,6 +95,7 @@ def create_data(dataroot: str, version: str, out_dir: str, workers: int = 2, ove
         results = _convert_scenes(nusc, dataroot, version, locations, workers, progress)
         t_convert = time.time() - t0 - t_load
         infos, records = _split_results(nusc, results, train_scenes, warnings)
+        del nusc, results  # the tables are not needed any more: free them before the writing's own arrays
         summary = {
             "dataroot": dataroot, "version": version, "out": str(Path(out_dir)),
             "scenes": {s: len({i["scene_token"] for _, i in infos[s]}) for s in SPLITS},
@@ -258,18 +259,19 @@ def _write_outputs(paths: Dict[str, Path], version: str, infos: Dict[str, List[T
                    records: Dict[str, List[dict]], summary: Dict[str, Any]) -> None:
     """Write every file into a hidden folder next to the output folder, then publish it
     (:func:`ddeval.fileio.staged_folder`: one rename when the output folder is new or empty; otherwise the files
-    are moved in with the GT cache index, the cache's completion marker, last)."""
+    are moved in with the GT cache index, the cache's completion marker, last). ``infos`` and ``records`` are
+    emptied split by split as they are written, so their memory goes as the files grow."""
     out = paths["train_pkl"].parent
     index_rel = paths["gt_index"].relative_to(out)
     with staged_folder(out, "create-data", last=[str(index_rel)]) as stage:
         (stage / "gt_cache").mkdir()
         for split in SPLITS:
-            ordered = [info for _, info in sorted(infos[split], key=lambda e: e[0])]
+            ordered = [info for _, info in sorted(infos.pop(split), key=lambda e: e[0])]  # freed once written
             with open(stage / paths[f"{split}_pkl"].relative_to(out), "wb") as f:
                 pickle.dump({"infos": ordered, "metadata": {"version": version}}, f, protocol=PICKLE_PROTOCOL)
         split_meta = {}
         for split in SPLITS:
-            recs = sorted(records[split], key=lambda r: r["timestamp"])
+            recs = sorted(records.pop(split), key=lambda r: r["timestamp"])
             sha = gtc.write_npz(stage / paths[f"gt_{split}"].relative_to(out), gtc.pack_records(recs))
             split_meta[split] = {"file": f"{split}.npz", "samples": len(recs), "sha256": sha,
                                  "scenes": summary["scenes"][split]}

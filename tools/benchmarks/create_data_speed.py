@@ -8,7 +8,8 @@ interpreter start and imports count. Printed per run: wall seconds, user + syste
 tree, the command's own split (table load / scenes / writing), the largest resident set of one process (``ru_maxrss``)
 and the peak of the process tree's summed proportional set size (PSS: pages shared by the forked workers counted
 once), sampled every 0.2 s from ``/proc``; plus the 1-minute load average before the run (other jobs on the machine
-slow every number down). Outputs go to a temporary folder that is removed afterwards.
+slow every number down). Outputs go to a temporary folder that is removed afterwards (``--keep DIR``: to
+``DIR/<scale>``, kept, e.g. to compare them with another version's).
 """
 from __future__ import annotations
 
@@ -74,11 +75,11 @@ class PeakSampler(threading.Thread):
         self.join()
 
 
-def run_once(dataroot: str, version: str, workers: int) -> Dict[str, Optional[float]]:
-    """One ``create-data`` run into a temporary folder; its timings and memory."""
+def run_once(dataroot: str, version: str, workers: int, keep: Optional[str] = None) -> Dict[str, Optional[float]]:
+    """One ``create-data`` run into a temporary folder (or into ``keep``, left in place); its timings and memory."""
     out = tempfile.mkdtemp(prefix="cd_bench_")
     cmd = [sys.executable, "-m", "ddeval", "--quiet", "create-data", "--dataroot", dataroot, "--version", version,
-           "--out", os.path.join(out, "infos"), "--workers", str(workers)]
+           "--out", keep or os.path.join(out, "infos"), "--workers", str(workers), "--overwrite"]
     load = os.getloadavg()[0]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
@@ -105,6 +106,7 @@ def main() -> None:
     p.add_argument("--trainval", help="a v1.0-trainval dataroot (e.g. make-synthetic --preset trainval --no-images)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--repeat", type=int, default=1, help="runs per dataroot")
+    p.add_argument("--keep", help="write the outputs of each scale to KEEP/<scale> and leave them there")
     args = p.parse_args()
     roots = {k: getattr(args, k) for k in VERSIONS if getattr(args, k)}
     if not roots:
@@ -115,7 +117,7 @@ def main() -> None:
         if not Path(root, VERSIONS[scale]).is_dir():
             raise SystemExit(f"{root} has no {VERSIONS[scale]}/ folder")
         for i in range(args.repeat):
-            r = run_once(root, VERSIONS[scale], args.workers)
+            r = run_once(root, VERSIONS[scale], args.workers, args.keep and os.path.join(args.keep, scale))
             cols = [f"{r[k]:.2f}" if r[k] is not None else "?" for k in ("load_s", "convert_s", "write_s")]
             print(f"{scale:<9}{i + 1:>4}{r['wall_s']:>9.2f}{r['cpu_s']:>8.2f}{cols[0]:>8}{cols[1]:>10}{cols[2]:>9}"
                   f"{r['max_rss_mb']:>12.0f}{r['peak_pss_mb']:>13.0f}{r['loadavg']:>9.2f}", flush=True)
