@@ -40,6 +40,9 @@ COMMANDS: Dict[str, tuple] = {
                 "one table of several runs (and the published rows), one column group per protocol"),
     "visualize": ("ddeval.viz.preview", "add_arguments", "run",
                   "the six cameras (with their boxes) and a bird's-eye view of one keyframe of a dataroot"),
+    "convert-checkpoint": ("ddeval.engine.convert_checkpoint", "add_arguments", "run",
+                           "map a released SparseDrive checkpoint (mmcv .pth) onto a config's model, strictly, and "
+                           "write a ddeval weights file"),
     "demo": ("ddeval.demo", "add_arguments", "run", "the main job on the synthetic dataset (generates it if absent)"),
 }
 
