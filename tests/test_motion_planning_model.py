@@ -30,7 +30,7 @@ def test_tiny_planner_infer_and_loss():
     with torch_threads(1):
         torch.manual_seed(0)
         model = exp.model.build().eval()
-        assert model.tasks == ("planning", "detection", "map") and model.inputs.command
+        assert model.tasks == ("planning", "detection", "map", "motion") and model.inputs.command
         for t in (0.0, 0.5):
             pred = model(_batch(t))
         assert pred.plan.plan.shape == (1, 6, 2) and pred.plan.candidates.shape == (1, 6, 6, 2)

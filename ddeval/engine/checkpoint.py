@@ -30,7 +30,7 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple
 import numpy as np
 import torch
 
-from ddeval.fileio import atomic_write, atomic_write_text
+from ddeval.fileio import atomic_write, atomic_write_text, sha256_file
 from torch import nn
 
 from ddeval.errors import DdevalError, InputError
@@ -254,3 +254,85 @@ def resolve_checkpoint(path: str) -> str:
                              f"no checkpoint in {path}")
         return latest
     return path
+
+
+# ------------------------------------------------------------------------------------------------ init_from
+#: The value of ``model.init_from`` that starts a model with such a field from scratch on purpose.
+INIT_NONE = "none"
+INIT_KEY = "model.init_from"
+
+
+def init_from_setting(model_cfg: Any) -> Optional[str]:
+    """The checkpoint a model config starts from: ``model.init_from`` (a file or a work dir), or None when the
+    config has no such field or sets it to ``"none"``.
+
+    A model config with an ``init_from`` field (a stage-2 model, whose perception comes from a stage-1 run) must
+    name it: an unset (None) or empty value raises :class:`InputError` naming the key, before anything is written.
+    """
+    if not hasattr(model_cfg, "init_from"):
+        return None
+    value = getattr(model_cfg, "init_from")
+    if isinstance(value, str) and value.strip().lower() == INIT_NONE:
+        return None
+    if not isinstance(value, str) or not value.strip():
+        raise InputError(INIT_KEY, "the stage-1 checkpoint this model starts from (a checkpoint file or a training "
+                         "work dir)", "none set" if value is None else repr(value),
+                         f"--set {INIT_KEY}=WORK_DIR (or =none to train from scratch on purpose)")
+    return value
+
+
+def resolve_init_from(value: str) -> str:
+    """The checkpoint file ``model.init_from`` names (a work dir: its latest), as an absolute path."""
+    if not os.path.exists(value):
+        raise InputError(f"{INIT_KEY} {value}", "an existing checkpoint file or training work dir", "nothing there",
+                         f"train stage 1 first (`ddeval train ... --work-dir {value}`) or fix the path")
+    if os.path.isdir(value) and WorkDir(value).latest() is None:
+        raise InputError(f"{INIT_KEY} {value}", "a work dir with iter_*.pt checkpoints", "none in it",
+                         "let stage 1 write a checkpoint first, or name the checkpoint file")
+    return os.path.abspath(resolve_checkpoint(value))
+
+
+def _weights(state: Mapping[str, Any]) -> Dict[str, Any]:
+    """The entries of a state dict that are weights (the ``*._extra_state`` temporal caches are left out)."""
+    return {k: v for k, v in state.items() if not k.endswith("_extra_state")}
+
+
+def init_mismatch(own: Mapping[str, Any], state: Mapping[str, Any],
+                  new_prefixes: Tuple[str, ...]) -> Tuple[List[str], List[str], List[str], List[str]]:
+    """(allowed missing, refused missing, unexpected, mis-shaped descriptions) of loading ``state`` into a model
+    whose state dict is ``own``; only keys under ``new_prefixes`` may be missing."""
+    own, state = _weights(own), _weights(state)
+    missing = sorted(k for k in own if k not in state)
+    allowed = [k for k in missing if k.startswith(new_prefixes)]
+    refused = [k for k in missing if not k.startswith(new_prefixes)]
+    unexpected = sorted(k for k in state if k not in own)
+    shapes = [f"{k} checkpoint {list(state[k].shape)} vs model {list(own[k].shape)}" for k in sorted(own)
+              if k in state and isinstance(state[k], torch.Tensor) and isinstance(own[k], torch.Tensor)
+              and tuple(state[k].shape) != tuple(own[k].shape)]
+    return allowed, refused, unexpected, shapes
+
+
+def load_init_weights(model: nn.Module, path: str) -> Dict[str, Any]:
+    """Load the weights of checkpoint ``path`` (resolved, absolute) into ``model`` before training.
+
+    Strict except for the model's new parts: keys under ``model.init_new_prefixes`` (e.g. ``motion_plan_head.``)
+    may be missing (they keep their fresh initialisation); any other missing key, any unexpected key and any
+    mis-shaped tensor is one :class:`InputError` listing them all. The temporal caches (``*._extra_state``) are
+    not loaded: a run starts with empty banks. Returns {"path", "sha256", "iteration", "loaded", "missing"}.
+    """
+    obj = load_checkpoint(path)
+    state = model_state_from(obj, path)
+    prefixes = tuple(getattr(model, "init_new_prefixes", ()))
+    allowed, refused, unexpected, shapes = init_mismatch(model.state_dict(), state, prefixes)
+    if refused or unexpected or shapes:
+        found = (f"missing ({len(refused)}): {_clip(refused)}; unexpected ({len(unexpected)}): {_clip(unexpected)}; "
+                 f"mis-shaped ({len(shapes)}): {_clip(shapes)}")
+        new = ", ".join(f"{p}*" for p in prefixes) or "none"
+        raise InputError(f"{INIT_KEY} {path}", f"weights for every parameter of the model but its new ones ({new})",
+                         found, "start from a stage-1 run with the same perception settings (its config is in the "
+                         "checkpoint under 'config'), or convert the weights explicitly")
+    weights = _weights(state)
+    model.load_state_dict(weights, strict=False)
+    iteration = obj.get("iteration") if obj.get("format") == FORMAT else None
+    return {"path": path, "sha256": sha256_file(path), "iteration": None if iteration is None else int(iteration),
+            "loaded": len(weights), "missing": allowed}

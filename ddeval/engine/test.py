@@ -23,6 +23,7 @@ config (``config_to_dict``), ``checkpoint`` (absolute path) and ``checkpoint_sha
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import os
@@ -48,7 +49,8 @@ def build_model(experiment: Any, checkpoint: Optional[str], device: torch.device
     """The model in eval mode with its weights; returns {"model", "checkpoint" (abs path or None), "sha256",
     "iteration"}."""
     model = experiment.model.build()
-    info: Dict[str, Any] = {"model": model, "checkpoint": None, "sha256": None, "iteration": None}
+    info: Dict[str, Any] = {"model": model, "checkpoint": None, "sha256": None, "iteration": None,
+                            "init_from": None}
     if checkpoint is None:
         n = sum(p.numel() for p in model.parameters())
         if n:
@@ -59,7 +61,8 @@ def build_model(experiment: Any, checkpoint: Optional[str], device: torch.device
         obj = ck.load_checkpoint(path)
         _warn_config_change(obj, experiment, path)
         ck.load_model_strict(model, ck.model_state_from(obj, path), f"checkpoint {path}")
-        info.update(checkpoint=path, sha256=sha256_file(path), iteration=obj.get("iteration"))
+        info.update(checkpoint=path, sha256=sha256_file(path), iteration=obj.get("iteration"),
+                    init_from=obj.get("init_from"))
     info["model"] = model.to(device).eval()
     return info
 
@@ -116,13 +119,20 @@ def _numpy(value: Any) -> np.ndarray:
 
 
 def perception_results(pred: Prediction, tokens: List[str], infos: Mapping[str, Mapping[str, Any]],
-                       class_range: Optional[Mapping[str, float]] = None) -> Dict[str, Dict[str, Any]]:
+                       class_range: Optional[Mapping[str, float]] = None,
+                       motion: bool = False) -> Dict[str, Dict[str, Any]]:
     """A Prediction's ``detection`` (lidar frame) and ``map`` -> per-token result fields ``detection`` (submission
-    boxes, global frame, by the info's poses) and ``map`` (lidar frame, numpy points)."""
+    boxes, global frame, by the info's poses) and ``map`` (lidar frame, numpy points); with ``motion``, also
+    ``motion`` from ``pred.extras["motion"]``: the forecast rows of the boxes written, in the same order."""
     results: Dict[str, Dict[str, Any]] = {str(t): {} for t in tokens}
+    forecasts = motion_extras(pred, len(tokens)) if motion else None
     if pred.detection is not None:
-        for token, det in zip(tokens, pred.detection):
-            results[str(token)]["detection"] = _submission_boxes(det, infos[token], class_range)
+        for i, (token, det) in enumerate(zip(tokens, pred.detection)):
+            boxes, rows = _submission_boxes(det, infos[token], class_range)
+            results[str(token)]["detection"] = boxes
+            if forecasts is not None:
+                results[str(token)]["motion"] = {k: _numpy(forecasts[i][k])[rows]
+                                                 for k in ("trajectories", "probabilities")}
     if pred.map is not None:
         for token, mp in zip(tokens, pred.map):
             results[str(token)]["map"] = [{"label": str(label), "points": pts, "score": float(score)}
@@ -131,17 +141,52 @@ def perception_results(pred: Prediction, tokens: List[str], infos: Mapping[str, 
     return results
 
 
+def motion_extras(pred: Prediction, batch_size: int) -> List[Mapping[str, Any]]:
+    """``pred.extras["motion"]`` checked: per sample {"trajectories" (D, K, 12, 2), "probabilities" (D, K)}, D =
+    that sample's detection boxes (row i forecasts box i)."""
+    from ddeval.eval.predictions import MOTION_HORIZON
+
+    forecasts = pred.extras.get("motion")
+    where = "Prediction.extras['motion'] (task 'motion')"
+    if not isinstance(forecasts, (list, tuple)) or len(forecasts) != batch_size or pred.detection is None:
+        raise InputError(where, f"a list of {batch_size} per-sample forecasts next to the detections",
+                         type(forecasts).__name__ if not isinstance(forecasts, (list, tuple)) else
+                         f"{len(forecasts)} forecasts, detection {'given' if pred.detection is not None else 'none'}")
+    for f, det in zip(forecasts, pred.detection):
+        traj, prob = tuple(f["trajectories"].shape), tuple(f["probabilities"].shape)
+        n = len(det.names)
+        if len(traj) != 4 or traj[0] != n or traj[2:] != (MOTION_HORIZON, 2) or prob != traj[:2]:
+            raise InputError(where, f"trajectories ({n}, K, {MOTION_HORIZON}, 2) and probabilities ({n}, K) for "
+                             f"{n} boxes", f"{traj} and {prob}")
+    return list(forecasts)
+
+
+def _in_class_range(boxes: np.ndarray, names: List[str], info: Mapping[str, Any],
+                    class_range: Optional[Mapping[str, float]]) -> np.ndarray:
+    """(N,) bool: the box centre's ego-frame planar distance is within its class range (all True without ranges)."""
+    if class_range is None:
+        return np.ones(len(boxes), dtype=bool)
+    from ddeval.geometry import quat_to_matrix
+
+    centre = boxes[:, :3] @ quat_to_matrix(info["lidar2ego_rotation"]).T + np.asarray(info["lidar2ego_translation"])
+    return np.linalg.norm(centre[:, :2], axis=1) <= np.array([class_range[n] for n in names], dtype=np.float64)
+
+
 def _submission_boxes(det: Detections, info: Mapping[str, Any],
-                      class_range: Optional[Mapping[str, float]]) -> List[Dict[str, Any]]:
-    """One sample's lidar-frame boxes -> at most MAX_BOXES submission boxes (global frame), best first."""
+                      class_range: Optional[Mapping[str, float]]) -> Tuple[List[Dict[str, Any]], np.ndarray]:
+    """One sample's lidar-frame boxes -> at most MAX_BOXES submission boxes (global frame), best first, and the
+    rows of ``det`` they come from (so that per-box outputs such as motion stay aligned)."""
     from ddeval.eval.predictions import MAX_BOXES
     from ddeval.metrics.detection import lidar_boxes_to_submission
 
     boxes, scores = _numpy(det.boxes).reshape(-1, 9), _numpy(det.scores).reshape(-1)
-    sub = lidar_boxes_to_submission(boxes, scores, list(det.names), info["lidar2ego_translation"],
-                                    info["lidar2ego_rotation"], info["ego2global_translation"],
-                                    info["ego2global_rotation"], class_range=class_range)
-    return sorted(sub, key=lambda b: -b["detection_score"])[:MAX_BOXES]
+    names = list(det.names)
+    rows = np.nonzero(_in_class_range(boxes, names, info, class_range))[0]
+    sub = lidar_boxes_to_submission(boxes[rows], scores[rows], [names[i] for i in rows],
+                                    info["lidar2ego_translation"], info["lidar2ego_rotation"],
+                                    info["ego2global_translation"], info["ego2global_rotation"], class_range=None)
+    order = sorted(range(len(sub)), key=lambda j: -sub[j]["detection_score"])[:MAX_BOXES]
+    return [sub[j] for j in order], rows[np.asarray(order, dtype=np.int64)]
 
 
 def _detection_class_range() -> Dict[str, float]:
@@ -151,9 +196,19 @@ def _detection_class_range() -> Dict[str, float]:
     return dict(config_factory("detection_cvpr_2019").class_range)
 
 
+def scene_seed(seed: int, scene_token: str) -> int:
+    """The RNG seed of one scene in ``ddeval test``: a pure function of the config seed and the scene, so a
+    stochastic model draws the same numbers for a scene on any rank of any number of processes."""
+    digest = hashlib.sha256(f"{int(seed)}:{scene_token}".encode()).digest()
+    return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
+
+
 def predict(model: Any, source: Source, batches: List[List[int]], ctx: D.DistContext, workers: int = 0,
-            progress: bool = True) -> Dict[str, Dict[str, Any]]:
-    """Run ``model`` over this rank's batches; token -> result (the fields of ``model.tasks``)."""
+            progress: bool = True, seed: int = 0) -> Dict[str, Dict[str, Any]]:
+    """Run ``model`` over this rank's batches; token -> result (the fields of ``model.tasks``). At every scene's
+    first frame the model is reset and python / numpy / torch are seeded with :func:`scene_seed`."""
+    from ddeval.engine.train import seed_everything
+
     results: Dict[str, Dict[str, Any]] = {}
     loader = infer_loader(source, batches, workers)
     if loader is None:
@@ -171,9 +226,11 @@ def predict(model: Any, source: Source, batches: List[List[int]], ctx: D.DistCon
             if scene_of[indices[0]] != current_scene:  # batches never cross scenes (scene_batches)
                 current_scene = scene_of[indices[0]]
                 model.reset()
+                seed_everything(scene_seed(seed, current_scene))
             tokens = [str(t) for t in batch["token"]]
             pred = infer_batch(model, to_device(batch, ctx.device), tasks)
-            part = perception_results(pred, tokens, infos, class_range) if perception else {t: {} for t in tokens}
+            part = (perception_results(pred, tokens, infos, class_range, "motion" in tasks) if perception
+                    else {t: {} for t in tokens})
             if "planning" in tasks:
                 for t, r in sample_results(pred.plan, batch, uses_command).items():
                     part[t].update(r)
@@ -210,6 +267,7 @@ def make_test_meta(experiment: Any, model: Any, info: Dict[str, Any], config_pat
                      command=bool(inputs.get("command")), command_source=source, tasks=list(model_tasks(model)))
     meta["inputs"] = {**inputs, "command_source": source}
     meta.update(checkpoint_sha256=info["sha256"], checkpoint_iteration=info["iteration"],
+                init_from=info.get("init_from"),
                 config_resolved=config_to_dict(experiment), model_class=f"{type(model).__module__}:"
                 f"{type(model).__qualname__}", split=split, num_samples=n, world_size=ctx.world_size,
                 ddeval_version=__version__)
@@ -236,7 +294,8 @@ def run_test(experiment: Any, out: str, checkpoint: Optional[str] = None, infos_
         info = build_model(experiment, checkpoint, ctx.device)
         source = build_source(experiment.data, split, train=False)
         batches = scene_batches(source, experiment.data.batch_size, ctx.rank, ctx.world_size)
-        mine = predict(info["model"], source, batches, ctx, int(experiment.data.num_workers), progress)
+        mine = predict(info["model"], source, batches, ctx, int(experiment.data.num_workers), progress,
+                       seed=int(getattr(getattr(experiment, "train", None), "seed", 0)))
         gathered = D.all_gather_objects(mine, ctx)
         summary: Dict[str, Any] = {"samples": len(mine)}
         if ctx.is_main:

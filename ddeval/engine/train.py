@@ -42,7 +42,8 @@ log = logging.getLogger("ddeval")
 
 #: Config keys that may change between a run and its resume (bookkeeping); anything else is refused.
 RESUME_MAY_CHANGE = ("train.checkpoint_interval", "train.log_interval", "train.max_nonfinite_steps",
-                     "data.num_workers", "data.infos_dir", "train.iterations", "train.find_unused_parameters")
+                     "data.num_workers", "data.infos_dir", "train.iterations", "train.find_unused_parameters",
+                     "model.init_from")  # init_from: applied at iteration 0 only, never on resume
 
 
 class NonFiniteLossError(DdevalError):
@@ -114,12 +115,19 @@ def total_loss(losses: Dict[str, torch.Tensor], model_name: str) -> Tuple[torch.
 class Trainer:
     """One training run on this process (see the module docstring); build it, then :meth:`run`."""
 
-    def __init__(self, experiment: Any, work_dir: str, ctx: D.DistContext, progress: bool = True):
+    def __init__(self, experiment: Any, work_dir: str, ctx: D.DistContext, progress: bool = True,
+                 init_from: Optional[str] = None):
         self.exp, self.cfg, self.ctx, self.progress = experiment, experiment.train, ctx, progress
         self.dir = ck.WorkDir(work_dir)
         self.config_dict = config_to_dict(experiment)
         seed_everything(self.cfg.seed)
-        self.module = experiment.model.build().to(ctx.device)  # what checkpoints hold; self.model may wrap it
+        self.module = experiment.model.build()  # what checkpoints hold; self.model may wrap it
+        #: the checkpoint the weights started from ({"path", "sha256", "iteration"}), kept in every checkpoint
+        self.init_from: Optional[Dict[str, Any]] = None
+        self.init_record: Optional[Dict[str, Any]] = None  # the log record of the loading (fresh runs)
+        if init_from is not None:  # before DDP's broadcast of rank 0's weights
+            self.init_from = self._init_weights(init_from)
+        self.module = self.module.to(ctx.device)
         if not getattr(self.module, "trainable", True) or not hasattr(self.module, "loss"):
             raise ConfigError(f"model {type(self.module).__name__} has nothing to train (no loss); evaluate it "
                               "with `ddeval test` directly")
@@ -142,6 +150,19 @@ class Trainer:
         self.last_checkpoint: Optional[str] = None
         self.last_summary: Dict[str, float] = {}
 
+    def _init_weights(self, value: str) -> Dict[str, Any]:
+        """Load ``model.init_from`` (stage 1) into the fresh module; log what was new (left at its init)."""
+        path = ck.resolve_init_from(value)
+        info = ck.load_init_weights(self.module, path)
+        missing = info.pop("missing")
+        shown = ", ".join(missing[:6]) + (f", ... (+{len(missing) - 6} more)" if len(missing) > 6 else "")
+        log.info("model.init_from %s (iteration %s, sha256 %s): %d tensors loaded; %d new, not in it (fresh "
+                 "init): %s", path, info["iteration"], info["sha256"][:12], info["loaded"], len(missing),
+                 shown or "none")
+        info["new_keys"] = len(missing)
+        self.init_record = {"event": "init_from", "iter": 0, **info, "missing": missing}
+        return info
+
     # -- checkpoints -----------------------------------------------------------------------------------------
     def state(self, rng: List[Dict[str, Any]]) -> Dict[str, Any]:
         """The checkpoint dict at the current iteration (see :mod:`ddeval.engine.checkpoint`)."""
@@ -152,6 +173,7 @@ class Trainer:
             "sampler": self.sampler.state_at(self.iteration), "nonfinite_streak": self.streak,
             "skipped": self.skipped, "world_size": self.ctx.world_size, "global_batch": self.global_batch,
             "config": json.dumps(self.config_dict, sort_keys=True), "anchors": ck.anchor_metadata(self.module),
+            "init_from": self.init_from,
             "torch_version": str(torch.__version__), "ddeval_version": __version__, "created": time.time(),
         }
 
@@ -180,6 +202,7 @@ class Trainer:
         self._restore_rng(obj["rng"], int(obj["iteration"]))
         self.iteration, self.streak, self.skipped = int(obj["iteration"]), int(obj["nonfinite_streak"]), \
             int(obj.get("skipped", 0))
+        self.init_from = obj.get("init_from")  # where the run's weights started; init_from is not applied again
         self.scheduler.last_iter = self.iteration - 1
         dropped = self.jsonl.truncate_after(self.iteration)
         self.jsonl.write({"event": "resume", "iter": self.iteration, "path": path, "dropped_log_records": dropped})
@@ -363,12 +386,13 @@ def train(experiment: Any, work_dir: str, resume: bool = False, overwrite: bool 
 
     Under torchrun the process group is joined here (gloo on CPU, NCCL on CUDA) unless ``ctx`` is given.
     """
+    init_from = ck.init_from_setting(experiment.model)  # refuses an unset model.init_from before any file is made
     own = ctx is None
     ctx = ctx or D.init_distributed(device)
     try:
         with determinism(bool(experiment.train.deterministic)):
             latest = prepare_work_dir(work_dir, resume, overwrite, ctx)
-            trainer = Trainer(experiment, work_dir, ctx, progress)
+            trainer = Trainer(experiment, work_dir, ctx, progress, init_from=None if latest else init_from)
             if latest:
                 trainer.resume(latest)  # checks the config against the checkpoint's first
             else:
@@ -376,6 +400,8 @@ def train(experiment: Any, work_dir: str, resume: bool = False, overwrite: bool 
                 trainer.jsonl.write({"event": "start", "iter": 0, "world_size": ctx.world_size,
                                      "global_batch": trainer.global_batch, "lr": trainer.lr,
                                      "device": str(ctx.device)})
+                if trainer.init_record is not None:
+                    trainer.jsonl.write(trainer.init_record)
             if ctx.is_main:
                 atomic_write_text(trainer.dir.config_json,
                                   json.dumps(trainer.config_dict, indent=1, sort_keys=True) + "\n")

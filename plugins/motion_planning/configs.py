@@ -24,6 +24,9 @@ class SparseDriveConfig(SparsePerceptionConfig):
     `motion_layers` interaction layers, `queue_length`, `tracking_threshold`, `num_det` / `num_map` attended
     instances, `ego_feature_map_scale` (h, w) of the stride-32 map (input H / 32, W / 32), `use_rescore`,
     `rescore_reference_bug` (reproduce the reference's ego-box shift bug).
+    `init_from`: the stage-1 checkpoint (file, or work dir: its latest) whose weights `ddeval train` loads before
+    the first iteration (only `motion_plan_head.*` may be missing; not applied on `--resume`). Unset (None),
+    `ddeval train` refuses to start; `"none"` trains from scratch on purpose. `ddeval test` ignores it.
     """
 
     num_map_temp_instances: int = 33
@@ -41,6 +44,7 @@ class SparseDriveConfig(SparsePerceptionConfig):
     ego_feature_map_scale: Tuple[int, int] = (8, 22)
     use_rescore: bool = True
     rescore_reference_bug: bool = True
+    init_from: Optional[str] = None
 
     def validate(self) -> List[str]:
         problems = super().validate()
@@ -64,4 +68,4 @@ class SparseDriveConfig(SparsePerceptionConfig):
                                       self.queue_length, self.tracking_threshold, self.ego_feature_map_scale,
                                       self.num_det, self.num_map)
         meta = {**stage1.anchor_metadata, "motion": motion_meta, "plan": plan_meta}
-        return SparseDrivePlanner(stage1, head, self.use_rescore, self.rescore_reference_bug, meta)
+        return SparseDrivePlanner(stage1, head, self.use_rescore, self.rescore_reference_bug, meta, self.norm_eval)

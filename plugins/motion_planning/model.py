@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import Any, Dict, Mapping, Optional, Tuple
 
 import torch
+from torch import nn
 
 from ddeval.errors import InputError
 from ddeval.interfaces import InputSpec, PlanOutput, Prediction
@@ -29,23 +30,37 @@ class SparseDrivePlanner(SparsePerception):
         use_rescore: collision-aware rescoring in the planning decoder (True).
         rescore_reference_bug: reproduce the reference's row-indexed ego-box shift (True; False shifts the ego box
             0.5 m forward as intended).
+        norm_eval: keep the motion head's BatchNorms (ego feature encoder) in eval mode while training, as the
+            backbone's with `norm_eval` (then W processes train as one; SparseDrive: False).
     """
 
     inputs = InputSpec(camera=True, command=True)
+    #: what a stage-1 checkpoint lacks (`model.init_from` may leave exactly these keys missing)
+    init_new_prefixes = ("motion_plan_head.",)
 
     def __init__(self, stage1: SparsePerception, motion_plan_head: MotionPlanningHead, use_rescore: bool = True,
-                 rescore_reference_bug: bool = True, anchor_metadata: Optional[Dict[str, Any]] = None):
+                 rescore_reference_bug: bool = True, anchor_metadata: Optional[Dict[str, Any]] = None,
+                 norm_eval: bool = False):
         if stage1.map_head is None:
             raise InputError("SparseDrivePlanner", "a perception model with a map head", "none")
         super().__init__(stage1.backbone, stage1.neck, stage1.det_head, stage1.map_head, stage1.depth_net,
                          stage1.grid_mask, anchor_metadata or stage1.anchor_metadata)
         self.motion_plan_head = motion_plan_head
         self.det_head.ids_in_training = True
-        self.use_rescore, self.rescore_reference_bug = use_rescore, rescore_reference_bug
+        self.use_rescore, self.rescore_reference_bug, self.norm_eval = use_rescore, rescore_reference_bug, norm_eval
+
+    def train(self, mode: bool = True) -> "SparseDrivePlanner":
+        """nn.Module.train, with the motion head's BatchNorms kept in eval mode under `norm_eval`."""
+        super().train(mode)
+        if mode and self.norm_eval:
+            for m in self.motion_plan_head.modules():
+                if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                    m.eval()
+        return self
 
     @property
     def tasks(self) -> Tuple[str, ...]:  # type: ignore[override]
-        return ("planning", "detection", "map")
+        return ("planning", "detection", "map", "motion")
 
     def reset(self) -> None:
         """Forget the instance banks and the motion queues."""
