@@ -8,6 +8,8 @@ seeds 0..59 (about 2 s per scene on one core).
 """
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 from functools import lru_cache
 
@@ -113,6 +115,32 @@ def test_simulation_without_any_kind_of_agent():
         kept = [a for a in agents if a.is_ego or a.kind != missing]
         _check_traj(simulate(kept, -WARMUP + 1.0, signals), len(kept))
     _check_traj(simulate(agents[:1], -WARMUP + 1.0, signals), 1)
+
+
+@pytest.mark.parametrize("images", [True, False])
+def test_a_scene_without_traffic_records(tmp_path, images):
+    """The ego alone on the map: sensors, annotations (none), instances (none) and the table files still work."""
+    from ddeval.synthetic.presets import LogSlot
+    from ddeval.synthetic.rig import channels
+    from ddeval.synthetic.sensors import RecordOptions, record_scene
+    from ddeval.synthetic.tables import TableWriter
+
+    spec = dataclasses.replace(scene_spec(MINI, 4, 11), n_keyframes=2)
+    city = _city(spec.location, 11)
+    agents, signals = draw_agents(city, spec)
+    scene = Scene(spec, agents[:1], simulate(agents[:1], 1.0, signals), {})
+    for sub in [f"samples/{c}" for c in channels()] + ["sweeps/LIDAR_TOP", "can_bus"]:
+        os.makedirs(tmp_path / sub)
+    tables = record_scene(str(tmp_path), city, scene, LogSlot(0, 0, spec.name), RecordOptions((160, 90), 1, images))
+    assert tables.sample_annotation == [] and tables.instance == [] and len(tables.sample) == 2
+    assert len(tables.sample_data) == 2 * len(channels()) + 1 and tables.n_images == (12 if images else 0)
+    writer = TableWriter(str(tmp_path / "v1.0-mini"))
+    writer.add(tables.encode())
+    writer.close({})
+    with open(tmp_path / "v1.0-mini" / "sample_annotation.json") as f:
+        assert json.load(f) == []
+    with open(tmp_path / "v1.0-mini" / "sample_data.json") as f:
+        assert len(json.load(f)) == len(tables.sample_data)
 
 
 def test_seed_11_scene_0757_drives():

@@ -55,18 +55,12 @@ def make_synthetic(out: str, preset: "str | Preset" = "mini", seed: int = 0, ima
     preset's scenes to write (None: all); each is the same as in a run with all scenes. version: the version
     folder (default: the preset's). sweeps: lidar sweeps between keyframes (default: the preset's).
     """
-    if isinstance(preset, str) and preset not in PRESETS:
-        raise InputError("--preset", f"one of {sorted(PRESETS)}", repr(preset))
-    chosen = PRESETS[preset] if isinstance(preset, str) else preset
+    chosen = _preset(preset)
     version = version or chosen.version
+    indices = chosen.indices(scenes)
+    options = _record_options(chosen, image_size, images, sweeps)
     if version not in VERSIONS:
         raise InputError("--version", f"one of {', '.join(VERSIONS)}", repr(version))
-    indices = chosen.indices(scenes)
-    if sweeps is not None and sweeps < 0:
-        raise InputError("--sweeps", "an integer >= 0", repr(sweeps))
-    width, height = image_size
-    if not (64 <= width <= 4096 and 64 <= height <= 4096):
-        raise InputError("--image-size", "W H between 64 and 4096 pixels", f"{width} {height}")
     out = os.path.abspath(out)
     check_output_folder(out, "--out")
     if os.path.exists(out) and not overwrite:
@@ -75,7 +69,6 @@ def make_synthetic(out: str, preset: "str | Preset" = "mini", seed: int = 0, ima
     tmp = f"{out}.partial-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     try:
-        options = RecordOptions(tuple(image_size), chosen.sweeps if sweeps is None else sweeps, images)
         summary = _generate(tmp, version, chosen, indices, seed, options, workers, progress)
         if os.path.exists(out):
             shutil.rmtree(out)
@@ -91,6 +84,22 @@ def make_synthetic(out: str, preset: "str | Preset" = "mini", seed: int = 0, ima
                    size_mb=round(_folder_size(out) / 1e6, 1))
     atomic_write_json(os.path.join(out, "synthetic_summary.json"), summary, indent=2)
     return summary
+
+
+def _preset(preset: "str | Preset") -> Preset:
+    if isinstance(preset, str) and preset not in PRESETS:
+        raise InputError("--preset", f"one of {sorted(PRESETS)}", repr(preset))
+    return PRESETS[preset] if isinstance(preset, str) else preset
+
+
+def _record_options(preset: Preset, image_size: Tuple[int, int], images: bool, sweeps: Optional[int]) -> RecordOptions:
+    """The checked recording options; sweeps None: the preset's."""
+    width, height = image_size
+    if not (64 <= width <= 4096 and 64 <= height <= 4096):
+        raise InputError("--image-size", "W H between 64 and 4096 pixels", f"{width} {height}")
+    if sweeps is not None and sweeps < 0:
+        raise InputError("--sweeps", "an integer >= 0", repr(sweeps))
+    return RecordOptions((int(width), int(height)), preset.sweeps if sweeps is None else sweeps, images)
 
 
 def _generate(root: str, version: str, preset: Preset, indices: List[int], seed: int, options: RecordOptions,
@@ -117,7 +126,7 @@ def _generate(root: str, version: str, preset: Preset, indices: List[int], seed:
     writer.close(_small_tables(writer.logs, map_tokens))
     return {"scenes": writer.counts["scene"], "samples": writer.counts["sample"],
             "sample_annotations": writer.counts["sample_annotation"], "instances": writer.counts["instance"],
-            "images": n_images,
+            "images": n_images, "sweeps": options.sweeps,
             "command_mix": {name: round(commands.count(name) / max(len(commands), 1), 3) for name in COMMANDS}}
 
 

@@ -10,6 +10,7 @@ import json
 import os
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
+from functools import lru_cache
 from typing import Dict, List, Optional, Tuple
 
 import cv2
@@ -158,7 +159,13 @@ def _sensor_pose(scene: Scene, cal: Calibration, t: float) -> Tuple[np.ndarray, 
     """ego translation (3,), rotation (4,) at t and the sensor -> global matrix (4, 4)."""
     translation, rotation = scene.ego_pose(t)
     ego2global = transform_matrix(translation, rotation)
-    return translation, rotation, ego2global @ transform_matrix(cal.translation, cal.rotation)
+    return translation, rotation, ego2global @ _mount(cal.translation, cal.rotation)
+
+
+@lru_cache(maxsize=64)
+def _mount(translation: Tuple[float, ...], rotation: Tuple[float, ...]) -> np.ndarray:
+    """sensor -> ego (4, 4) of a calibration (computed once per sensor of a log; do not modify)."""
+    return transform_matrix(translation, rotation)
 
 
 def _sample_data(out: SceneTables, chains, scene: Scene, cal: Calibration, calib_tokens, t0_us: int, t: float,
