@@ -249,3 +249,16 @@ def test_tools_wrapper_defaults_to_sparsedrive(tmp_path, stage2_ref):
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.startswith(f"wrote {out}: SparseDrivePlanner ")
     assert ck.load_checkpoint(out)["format"] == WEIGHTS_FORMAT
+
+
+def test_converted_stage1_is_a_model_init_from_for_stage2(tmp_path):
+    ref1 = _reference_state(TINY1, seed=2)
+    out = str(tmp_path / "s1.pt")
+    convert("sparsedrive", _save_mmcv(tmp_path / "s1.pth", ref1), TINY1, out)
+    model = load_config(TINY2).model.build()
+    info = ck.load_init_weights(model, out)
+    head = sorted(k for k, v in model.state_dict().items()
+                  if k.startswith("motion_plan_head.") and isinstance(v, torch.Tensor))
+    assert info["sha256"] == sha256_file(out) and info["iteration"] is None and info["missing"] == head
+    state = model.state_dict()
+    assert all(torch.equal(state[SPARSEDRIVE.model_key(k)], v) for k, v in ref1.items() if k != FIX_SCALE)
