@@ -1,7 +1,9 @@
 """The synthetic world over many seeds: every mini scene's draw and drive (everything short of rendering) is sound.
 
-Default: every mini scene is drawn (city, ego route, traffic, lights: `draw_agents`) for world seeds
-0..DRAW_SEEDS-1 and simulated over the first 0.5 s of its warm-up, and one scene that used to crash is driven in full.
+Default (about 50 s of one core): every mini scene is drawn (city, ego route, traffic, lights: `draw_agents`) for
+world seeds 0..DRAW_SEEDS-1 (40) and simulated over the first 0.5 s of its warm-up; scenes missing each kind of
+agent simulate and record; and the scene that used to crash is driven in full. A full drive costs about 2 s a scene,
+too much for the default.
 By hand, a broad sweep: `DDEVAL_DRAW_SEEDS=300` draws more seeds, and `DDEVAL_DRIVE_SEEDS=60` also drives every
 mini scene in full (`scene_world`, the generator's own path: re-draws, the whole simulation, commands, CAN bus) for
 seeds 0..59 (about 2 s per scene on one core).
@@ -23,7 +25,7 @@ from ddeval.synthetic.scene import Scene, draw_agents
 from ddeval.synthetic.traffic import SIM_DT, SIZES, WARMUP, Agent, Signals, Trajectories, simulate
 from ddeval.vocab import COMMANDS
 
-DRAW_SEEDS = int(os.environ.get("DDEVAL_DRAW_SEEDS", "20"))
+DRAW_SEEDS = int(os.environ.get("DDEVAL_DRAW_SEEDS", "40"))
 DRIVE_SEEDS = int(os.environ.get("DDEVAL_DRIVE_SEEDS", "0"))
 KINDS = ("vehicle", "cyclist", "pedestrian", "static")
 MINI = PRESETS["mini"]
