@@ -221,15 +221,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=sorted(PRESETS), default="mini",
                    help="mini: the 10 v1.0-mini scenes, ~40 keyframes each; trainval: the 850 v1.0-trainval scenes "
                         "(34,149 keyframes; use with --no-images); tiny: 2 short scenes for tests")
-    p.add_argument("--version", choices=VERSIONS, default=None,
+    # defaults set on the parser (not the option), so that the help shows the wording below and no "(default: None)"
+    p.set_defaults(version=None, images=True, sweeps=None, scenes=None)
+    p.add_argument("--version", choices=VERSIONS, default=argparse.SUPPRESS,
                    help="version folder and devkit version (default: the preset's, v1.0-mini or v1.0-trainval)")
-    p.add_argument("--no-images", dest="images", action="store_false",
+    p.add_argument("--no-images", dest="images", action="store_false", default=argparse.SUPPRESS,
                    help="leave out the camera JPEGs (every table, sample_data record, lidar file, map and CAN bus "
                         "file is still written); enough for create-data, kmeans, score and the image-free baselines")
-    p.add_argument("--sweeps", type=non_negative_int, default=None,
+    p.add_argument("--sweeps", type=non_negative_int, default=argparse.SUPPRESS,
                    help="LIDAR_TOP sweeps between keyframes (default 1); 0 halves the lidar time and disk (no ddeval "
                         "command reads sweep files; infos then list the earlier keyframes as sweeps)")
-    p.add_argument("--scenes", nargs="+", metavar="NAME", default=None,
+    p.add_argument("--scenes", nargs="+", metavar="NAME", default=argparse.SUPPRESS,
                    help="write only these scenes of the preset (each as in a full run), e.g. scene-0001 scene-0003")
     p.add_argument("--seed", type=integer, default=0, help="world seed; the same seed gives the same files")
     p.add_argument("--image-size", nargs=2, type=positive_int, metavar=("W", "H"), default=[1600, 900],
