@@ -14,6 +14,8 @@ reads it)::
     world_size, global_batch processes and samples per step of the run that wrote it
     config                   the resolved config, JSON text of ddeval.config.config_to_dict
     anchors                  JSON text of the model's ``anchor_metadata`` (or null)
+    init_from                {"path", "sha256", "iteration", "loaded", "new_keys"} of the checkpoint that
+                             ``model.init_from`` loaded at iteration 0 (kept through resumes), or null
     torch_version, ddeval_version, created (unix seconds)
 
 Files are written to a temporary name in the destination folder, flushed, fsync'ed and renamed (``os.replace``):

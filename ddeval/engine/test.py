@@ -12,11 +12,15 @@ One call per batch: ``model(batch)`` in eval mode (the :class:`ddeval.interfaces
 ``plan`` -> ``plan`` (+ candidates, scores, command); ``detection`` (lidar frame) -> nuScenes submission boxes,
 global frame, with the info record's lidar2ego / ego2global poses by
 :func:`ddeval.metrics.detection.lidar_boxes_to_submission`, SparseDrive's class-range filter and attribute rule,
-at most 500 boxes by score; ``map`` -> the map polylines. ``meta.tasks`` records the model's tasks, so a
-perception-only model (stage 1) writes a file without plans.
+at most 500 boxes by score; ``map`` -> the map polylines; ``motion`` -> ``Prediction.extras["motion"]`` (per
+sample trajectories (D, K, 12, 2) and probabilities (D, K), row i for box i), through the same selection and order
+as the boxes. ``meta.tasks`` records the model's tasks, so a perception-only model (stage 1) writes a file without
+plans. Each scene starts with ``model.reset()`` and the RNGs seeded by :func:`scene_seed` (``train.seed``, scene
+token), so a stochastic model writes the same file for any number of processes.
 
 ``meta`` (beyond the required fields): ``config`` = the config file's path, ``config_resolved`` = the resolved
 config (``config_to_dict``), ``checkpoint`` (absolute path) and ``checkpoint_sha256``, ``checkpoint_iteration``,
+``init_from`` (the checkpoint's record of the stage-1 checkpoint it started from, with its sha256, or None),
 ``inputs`` = ``model.inputs.to_dict()`` (``command_source`` "gt_future" / "navigation" / "none"), ``model_class``,
 ``split``, ``num_samples``, ``world_size``, ``ddeval_version``, ``tasks``.
 """

@@ -3,8 +3,8 @@
 `SparseDrivePlanner` is a `SparsePerception` (same parameter names, so a stage-1 checkpoint loads into it) with a
 `motion_plan_head`. Training mode: `model(batch)` = stage-1 losses + motion / planning losses. Eval mode: one
 `Prediction` with the plan (the GT command's row, collision-rescored), its candidates and scores, detection, map,
-and in `extras` the motion forecasts of the decoded boxes ({"motion": B {"trajectories", "probabilities"}}) and all
-3 x K plan candidates. Lidar frame, metres, absolute waypoints 0.5 s apart.
+and in `extras` the motion forecasts of the decoded boxes ({"motion": B {"trajectories", "probabilities"}}, task
+"motion": `ddeval test` writes them) and all 3 x K plan candidates. Lidar frame, metres, absolute waypoints 0.5 s apart.
 """
 from __future__ import annotations
 
