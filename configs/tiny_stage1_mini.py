@@ -1,7 +1,7 @@
 """Stage 1 (sparse perception) at CPU scale on the synthetic mini set (`mini_train`, 323 keyframes): the tiny
 model of `configs/tiny_stage1.py` (ResNet-18 from scratch, 352 x 128, 64-d heads, 2 decoder layers) with k-means
-anchors of the mini train split (100 det, 20 map), no GridMask, lr 1e-3. Its checkpoints are what
-`configs/tiny_stage2_sparsedrive.py` starts from (docs/stage2.md has the whole two-stage run):
+anchors of the mini train split (100 det, 20 map), no GridMask, lr 1e-3, 300 iterations of batch 2. Its
+checkpoints are what `configs/tiny_stage2_sparsedrive.py` starts from (docs/stage2.md has the whole two-stage run):
 
     ddeval make-synthetic --out data/synthetic-mini
     ddeval create-data --dataroot data/synthetic-mini --version v1.0-mini --out data/infos-mini
@@ -30,7 +30,7 @@ config = Experiment(
     model=SparsePerceptionConfig(**MODEL),
     data=DataConfig(infos_dir=INFOS, train_split="train", test_split="val", loader="images", batch_size=2,
                     input_size=(352, 128), sequences_split_num=2),
-    train=TrainConfig(iterations=450, lr=1e-3, weight_decay=1e-3, backbone_lr_mult=0.5, warmup_iters=30,
+    train=TrainConfig(iterations=300, lr=1e-3, weight_decay=1e-3, backbone_lr_mult=0.5, warmup_iters=30,
                       min_lr_ratio=1e-2, grad_clip=25.0, checkpoint_interval=150, log_interval=10,
                       base_batch_size=2),
 )

@@ -2,8 +2,9 @@
 perception (its model fields, read from that file, so the stage-1 weights load), the map head's 3 temporal
 instances, and the motion planner (3 interaction layers, queue 4, 6 agent / 6 ego modes) with k-means motion and
 plan anchors (`ddeval kmeans --kind all`). Joint training as in the reference (spec/model.md §2.8): the
-perception losses are kept, lr 3e-4 with the backbone at x0.1, warm-up and cosine; `model.init_from` names the
-stage-1 work dir (its latest checkpoint; only `motion_plan_head.*` is new). Pass stage 1's `--set` values again.
+perception losses are kept, the backbone's lr at x0.1, warm-up and cosine; but lr 1e-3 (the reference's 3e-4 is
+for 5,860 iterations of 48 samples; this run has 200 of 2). `model.init_from` names the stage-1 work dir (its
+latest checkpoint; only `motion_plan_head.*` is new). Pass stage 1's `--set` values again.
 
     nice ddeval train configs/tiny_stage2_sparsedrive.py --work-dir work/s2 --threads 1
     ddeval test configs/tiny_stage2_sparsedrive.py --checkpoint work/s2 --out work/s2/val.json
@@ -29,7 +30,7 @@ config = Experiment(
         num_det=50, num_map=10, ego_feature_map_scale=(4, 11), init_from="work/s1",
     ),
     data=STAGE1.data,
-    train=TrainConfig(iterations=300, lr=3e-4, weight_decay=1e-3, backbone_lr_mult=0.1, warmup_iters=30,
+    train=TrainConfig(iterations=200, lr=1e-3, weight_decay=1e-3, backbone_lr_mult=0.1, warmup_iters=20,
                       min_lr_ratio=1e-3, grad_clip=25.0, checkpoint_interval=100, log_interval=10,
                       base_batch_size=2),
 )

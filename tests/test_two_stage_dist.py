@@ -68,5 +68,5 @@ def test_stage2_configs_carry_the_reference_recipe():
     t1 = load_config(os.path.join(ROOT, "configs", "tiny_stage1_mini.py"))
     t2 = load_config(os.path.join(ROOT, "configs", "tiny_stage2_sparsedrive.py"))
     assert _perception(t2.model) == _perception(t1.model) and t2.model.init_from == "work/s1"
-    assert (t2.train.lr, t2.train.backbone_lr_mult, t2.data) == (3e-4, 0.1, t1.data)
+    assert (t2.train.lr, t2.train.backbone_lr_mult, t2.data) == (1e-3, 0.1, t1.data)
     assert t1.data.train_split == "train" and t1.data.test_split == "val"
