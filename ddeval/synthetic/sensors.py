@@ -136,23 +136,28 @@ def _camera_records(out, chains, root, scene: Scene, cameras: _Cameras, calib_to
     Returns {agent id: (visible amount, unoccluded amount)}: pixels summed over the six images, or, without images,
     the visible share of the agent in a panorama from the camera mounts (`visible_fractions`) over 1.
     """
-    visible: Dict[int, Tuple[float, float]] = {}
-    for channel in CAMERAS:
-        cal = cameras.rig[channel]
-        if cameras.ground is None:
+    if cameras.ground is None:
+        for channel in CAMERAS:
+            cal = cameras.rig[channel]
             image_draws(rng)  # the draws of the image that is not rendered: the later ones stay the same
             _sample_data(out, chains, scene, cal, calib_tokens, t0_us, t_key + cal.delay, sample_token, True,
                          _camera_filename(cal, logfile, t0_us, t_key), cameras.image_size)
-            continue
-        for agent_id, (painted, area) in _camera_record(out, chains, root, scene, cameras, cal, calib_tokens,
-                                                        logfile, t0_us, t_key, sample_token, rng).items():
+        return _panorama_visibility(scene, cameras, t_key)
+    visible: Dict[int, Tuple[float, float]] = {}
+    for channel in CAMERAS:
+        for agent_id, (painted, area) in _camera_record(out, chains, root, scene, cameras, cameras.rig[channel],
+                                                        calib_tokens, logfile, t0_us, t_key, sample_token,
+                                                        rng).items():
             acc = visible.get(agent_id, (0.0, 0.0))
             visible[agent_id] = (acc[0] + painted, acc[1] + area)
-    if cameras.ground is None:
-        objects = scene.objects_at(t_key, SENSOR_RANGE)
-        eye2global = transform_matrix(*scene.ego_pose(t_key)) @ transform_matrix(cameras.eye(), (1.0, 0.0, 0.0, 0.0))
-        visible = {int(i): (float(f), 1.0) for i, f in zip(objects.ids, visible_fractions(objects, eye2global))}
     return visible
+
+
+def _panorama_visibility(scene: Scene, cameras: _Cameras, t: float) -> Dict[int, Tuple[float, float]]:
+    """{agent id: (visible share, 1.0)} of the objects in sensor range at time t, seen from the camera mounts."""
+    objects = scene.objects_at(t, SENSOR_RANGE)
+    eye2global = transform_matrix(*scene.ego_pose(t)) @ transform_matrix(cameras.eye(), (1.0, 0.0, 0.0, 0.0))
+    return {int(i): (float(f), 1.0) for i, f in zip(objects.ids, visible_fractions(objects, eye2global))}
 
 
 def _sensor_pose(scene: Scene, cal: Calibration, t: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
