@@ -12,11 +12,13 @@ Splits as SparseDrive: v1.0-mini -> mini_train / mini_val, v1.0-trainval -> trai
 a sample goes to train if its scene is in the train list, otherwise to val. Pickles can run code when loaded:
 only load info pickles from a trusted source.
 
-Speed: the devkit tables are loaded once in the parent and shared with the worker processes by ``fork`` (or loaded
-once per worker where only ``spawn`` exists); map geometry is built once per location; scenes are converted in
-parallel, each with vectorised box / future / CAN-bus work. Everything is written under a hidden temporary folder
-next to ``out_dir`` and renamed into place at the end, so a failed or killed run leaves no partial output; bad
-inputs (tables, maps, ``--out``) are :class:`InputError` before the work starts.
+Speed: the tables are read once in the parent (:mod:`ddeval.data.nuscenes_tables`: the devkit's records and reverse
+index without importing the devkit, whose import alone costs seconds) and shared with the worker processes by
+``fork`` (or read once per worker where only ``spawn`` exists), frozen out of the garbage collector; map geometry is
+built once per location; scenes are converted in parallel, each with vectorised box / future / CAN-bus work.
+Everything is written under a hidden temporary folder next to ``out_dir`` and renamed into place at the end, so a
+failed or killed run leaves no partial output; bad inputs (tables, maps, ``--out``) are :class:`InputError` before
+the work starts.
 """
 from __future__ import annotations
 
