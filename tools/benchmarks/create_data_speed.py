@@ -7,7 +7,7 @@ Each run is the real command in a fresh process (``python -m ddeval --quiet crea
 interpreter start and imports count. Printed per run: wall seconds, user + system CPU seconds of the whole process
 tree, the command's own split (table load / scenes / writing), the largest resident set of one process (``ru_maxrss``)
 and the peak of the process tree's summed proportional set size (PSS: pages shared by the forked workers counted
-once), sampled every 0.2 s from ``/proc``; plus the 1-minute load average before the run (other jobs on the machine
+once), sampled every second from ``/proc``; plus the 1-minute load average before the run (other jobs on the machine
 slow every number down). Outputs go to a temporary folder that is removed afterwards (``--keep DIR``: to
 ``DIR/<scale>``, kept, e.g. to compare them with another version's).
 """
@@ -60,7 +60,7 @@ def pss_kb(pid: int) -> int:
 class PeakSampler(threading.Thread):
     """Samples the summed PSS of a process tree until :meth:`stop`; ``peak_kb`` is the largest sum seen."""
 
-    def __init__(self, pid: int, interval_s: float = 0.2):
+    def __init__(self, pid: int, interval_s: float = 1.0):
         super().__init__(daemon=True)
         self.pid, self.interval_s, self.peak_kb = pid, interval_s, 0
         self._done = threading.Event()
