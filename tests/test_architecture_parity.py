@@ -1,5 +1,5 @@
 """Architecture parity with the released models: the reference-size configs build models whose tensors match the
-state-dict manifests of SparseDrive-S (shared/reference/checkpoints/*.json, built from the reference code) one to
+state-dict manifests of SparseDrive-S (tests/data/reference_checkpoints/*.json, built from the reference code) one to
 one, with the same parameter counts per top-level module; a state dict made from each manifest (random tensors of
 its shapes, mmcv layout) converts, loads strictly and keeps every value. DiffusionDrive's manifest: how much of it
 the SparseDrive stage-2 model already holds (its own head is not built here).
@@ -24,7 +24,7 @@ from ddeval.engine import checkpoint as ck
 from ddeval.engine.convert_checkpoint import SPARSEDRIVE, Layout, build_for_conversion, convert, match_keys
 
 ROOT = Path(__file__).resolve().parents[1]
-MANIFESTS = ROOT.parent / "shared" / "reference" / "checkpoints"
+MANIFESTS = ROOT / "tests" / "data" / "reference_checkpoints"
 STAGE1 = ROOT / "configs" / "sparsedrive_small_stage1.py"
 STAGE2 = ROOT / "configs" / "sparsedrive_small_stage2.py"
 FIX_SCALE = "head.det_head.instance_bank.anchor_handler.fix_scale"
@@ -32,7 +32,6 @@ KPS_FIX_SCALE = [f"head.det_head.layers.{i}.kps_generator.fix_scale" for i in (0
 TOP = {"img_backbone": "backbone", "img_neck": "neck", "head.det_head": "det_head", "head.map_head": "map_head",
        "depth_branch": "depth_net", "head.motion_plan_head": "motion_plan_head"}
 
-pytestmark = pytest.mark.skipif(not MANIFESTS.is_dir(), reason=f"no reference manifests at {MANIFESTS}")
 
 
 def _manifest(name: str) -> dict:

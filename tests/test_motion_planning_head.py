@@ -15,7 +15,7 @@ from ddeval_plugins.motion_planning.mode_queries import (agent_to_lidar, check_a
 from ddeval_plugins.sparse_perception.anchor_blocks import BoxAnchorEncoder
 from ddeval_plugins.sparse_perception.head import HeadOutput
 
-MANIFEST = Path("/work/shared/reference/checkpoints/sparsedrive_small_stage2.json")
+MANIFEST = Path(__file__).parent / "data" / "reference_checkpoints" / "sparsedrive_small_stage2.json"
 D, A, M, C = 32, 7, 5, 3
 
 
