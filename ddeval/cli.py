@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import traceback
 from typing import Callable, Dict, Optional, Sequence
@@ -96,6 +97,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except KeyboardInterrupt:
         print(f"ddeval {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `ddeval ... | head`: the reader left; stop quietly, as other command-line tools do
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error when Python flushes stdout
+        return 141
     except BaseException as exc:  # the last line of defence: one line, a traceback only with DEBUG
         return _report(args.command, exc, debug)
 

@@ -429,3 +429,19 @@ def test_a_good_run_after_a_failed_one_is_not_blocked(tiny_root, env: Env, capsy
     assert code == 0, err
     assert sorted(os.listdir(env.tmp / "scored")) == ["metrics.json", "per_sample_vad.csv"]
     assert not list(env.tmp.rglob("*-tmp-*"))
+
+
+def test_a_reader_that_leaves_early_ends_the_command_quietly() -> None:
+    """`ddeval ... | head -1`: a broken pipe is no bug line and no traceback (exit 141, as other command-line tools)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import ddeval.eval.compare as c; from ddeval.cli import main\n"
+            "def run(args):\n    for _ in range(200000): print('row')\n    return 0\n"
+            "c.run = run; sys.exit(main(['compare', '--published']))")
+    proc = subprocess.run(f"{sys.executable} -c \"{code}\" | head -1", shell=True, capture_output=True, text=True,
+                          executable="/bin/bash", timeout=60)
+    assert proc.stdout == "row\n" and proc.stderr == ""
+    status = subprocess.run(f"set -o pipefail; {sys.executable} -c \"{code}\" | head -1 > /dev/null", shell=True,
+                            executable="/bin/bash", timeout=60).returncode
+    assert status == 141

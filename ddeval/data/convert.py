@@ -162,7 +162,7 @@ def load_devkit(dataroot: str, version: str) -> NuScenesTables:
     """
     try:
         nusc = NuScenesTables(version=version, dataroot=dataroot)
-    except (ValueError, KeyError, TypeError, IndexError, AttributeError, AssertionError) as exc:
+    except (ValueError, KeyError, TypeError, IndexError, AttributeError) as exc:
         raise diagnose_tables(dataroot, version, exc) from exc
     for table in TABLES:
         check_records(table, getattr(nusc, table), os.path.join(dataroot, version, f"{table}.json"))

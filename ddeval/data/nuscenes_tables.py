@@ -22,6 +22,7 @@ of them; the map PNGs are checked by :mod:`ddeval.data.preflight`).
 from __future__ import annotations
 
 import ast
+import errno
 import gc
 import importlib.util
 import json
@@ -55,7 +56,8 @@ class NuScenesTables:
     def __init__(self, version: str, dataroot: str):
         self.version = version
         self.dataroot = dataroot
-        assert os.path.exists(self.table_root), f"Database version not found: {self.table_root}"
+        if not os.path.isdir(self.table_root):
+            raise FileNotFoundError(errno.ENOENT, f"no {version}/ tables folder in the dataroot", self.table_root)
         with gc_paused():  # millions of acyclic records: collections during the load only rescan them
             for name in TABLE_NAMES:
                 setattr(self, name, self._load_table(name))
@@ -130,7 +132,8 @@ class CanBusReader:
     def __init__(self, dataroot: str):
         self.can_dir = os.path.join(dataroot, "can_bus")
         if not os.path.isdir(self.can_dir):
-            raise FileNotFoundError(f"CAN bus directory not found: {self.can_dir}")
+            raise FileNotFoundError(errno.ENOENT, "no can_bus/ folder (the CAN bus expansion) in the dataroot",
+                                    self.can_dir)
         self.can_blacklist = can_blacklist()
 
     def get_messages(self, scene_name: str, message_name: str, print_warnings: bool = True
@@ -138,13 +141,17 @@ class CanBusReader:
         """The messages of one type of one scene (a list; a dict for ``meta``, keys lower-cased). Raises for a
         scene the devkit lists as having no CAN data, a bad name or a missing file. ``print_warnings`` is accepted
         for the devkit's signature; the devkit's warnings concern ``route`` / ``vehicle_monitor`` only."""
-        assert _SCENE_NAME.match(scene_name), f"bad scene name {scene_name!r}"
-        assert message_name in CAN_MESSAGES, f"Invalid CAN bus message name: {message_name}"
+        if not _SCENE_NAME.match(scene_name):
+            raise ValueError(f"CAN bus: {scene_name!r} is not a scene name of the form scene-NNNN")
+        if message_name not in CAN_MESSAGES:
+            raise ValueError(f"CAN bus: {message_name!r} is not one of the message types {list(CAN_MESSAGES)}")
         if int(scene_name[-4:]) in self.can_blacklist:
-            raise ValueError(f"{scene_name} does not have any CAN bus data (devkit blacklist)")
+            raise ValueError(f"CAN bus: {scene_name} is on the devkit's list of scenes recorded without CAN data")
         with open(os.path.join(self.can_dir, f"{scene_name}_{message_name}.json")) as f:
             messages = json.load(f)
-        assert type(messages) in (list, dict)
+        if not isinstance(messages, (list, dict)):
+            raise ValueError(f"CAN bus file of {scene_name} / {message_name}: a JSON list or object expected, "
+                             f"found {type(messages).__name__}")
         if isinstance(messages, dict):
             messages = {k.lower(): v for k, v in messages.items()}
         return messages
