@@ -136,8 +136,9 @@ class Prediction:
     """What one inference call (`model(batch)` in eval mode) returns for a batch of B frames.
 
     plan: the batch's `PlanOutput` (task "planning"); detection: B `Detections` (task "detection"); map: B
-    `MapPolylines` (task "map"); extras: anything else a model wants to hand on (not written to the predictions
-    file). A field is None when the model does not do that task.
+    `MapPolylines` (task "map"); extras: anything else a model hands on; of it, ``ddeval test`` writes only
+    ``extras["motion"]`` (task "motion": the forecast rows of the boxes it writes, in their order). A field is None
+    when the model does not do that task.
     """
 
     plan: Optional[PlanOutput] = None
