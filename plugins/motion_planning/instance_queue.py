@@ -182,12 +182,7 @@ class InstanceQueue(nn.Module):
             self.feature_queue = [torch.einsum("bij,bjd->bid", m.to(f), f) for f in self.feature_queue]
             self.anchor_queue = [torch.einsum("bij,bjd->bid", m.to(a), a) for a in self.anchor_queue]
             self.period = torch.einsum("bij,bj->bi", m, self.period.float()).round().long()
-        self.feature_queue.append(feature.detach())
-        self.anchor_queue.append(anchor.detach())
-        self.period = (self.period + 1).clamp(0, self.queue_length)
-        if len(self.feature_queue) > self.queue_length:
-            self.feature_queue.pop(0)
-            self.anchor_queue.pop(0)
+        self.period = self._enqueue(self.feature_queue, self.anchor_queue, self.period, feature, anchor)
 
     def _ego_anchor(self, b: int, keep: torch.Tensor) -> torch.Tensor:
         anchor = self.ego_anchor[None].repeat(b, 1, 1)
@@ -201,12 +196,19 @@ class InstanceQueue(nn.Module):
             self.ego_period = torch.zeros((ego_feature.shape[0], 1), dtype=torch.long, device=ego_feature.device)
         else:
             self.ego_period = torch.where(keep[:, None], self.ego_period, 0)
-        self.ego_feature_queue.append(ego_feature.detach())
-        self.ego_anchor_queue.append(ego_anchor.detach())
-        self.ego_period = (self.ego_period + 1).clamp(0, self.queue_length)
-        if len(self.ego_feature_queue) > self.queue_length:
-            self.ego_feature_queue.pop(0)
-            self.ego_anchor_queue.pop(0)
+        self.ego_period = self._enqueue(self.ego_feature_queue, self.ego_anchor_queue, self.ego_period, ego_feature,
+                                        ego_anchor)
+
+    def _enqueue(self, features: List[torch.Tensor], anchors: List[torch.Tensor], period: torch.Tensor,
+                 feature: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
+        """Append one frame to a (feature, anchor) queue pair in place, dropping the oldest beyond queue_length;
+        returns the period advanced by one frame."""
+        features.append(feature.detach())
+        anchors.append(anchor.detach())
+        if len(features) > self.queue_length:
+            features.pop(0)
+            anchors.pop(0)
+        return (period + 1).clamp(0, self.queue_length)
 
     def cache(self, det_confidence: torch.Tensor, instance_id: torch.Tensor, T_global: torch.Tensor,
               ego_feature: torch.Tensor, ego_status: torch.Tensor) -> None:
