@@ -21,6 +21,7 @@ from ddeval.data.gt_cache import EGO_STEPS, GTCache, load_gt_cache
 from ddeval.errors import InputError, OutputExistsError
 from ddeval.argtypes import check_output_folder
 from ddeval.fileio import atomic_write_json, atomic_write_text, staged_folder
+from ddeval.eval.data_ref import data_block
 from ddeval.eval.predictions import Predictions, load_predictions
 from ddeval.metrics.map_ap import evaluate_map, map_predictions_from
 from ddeval.metrics.motion import evaluate_motion, motion_gt_from_cache, motion_predictions_from
@@ -202,8 +203,6 @@ def metrics_document(pred_path: str, preds: Predictions, cache: GTCache, gt_dir:
                      planning: Dict[str, PlanningResult], extra: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
     """metrics.json; its ``data`` block (dataset, synthetic seed, version, split, samples: ``ddeval.eval.data_ref``)
     is what `ddeval compare` ranks rows within."""
-    from ddeval.eval.data_ref import data_block
-
     scored = len([t for t in cache.tokens if t in preds.results])
     doc = {"schema": METRICS_SCHEMA, "schema_version": METRICS_VERSION, "predictions": os.path.abspath(pred_path),
            "model": preds.meta.get("model"), "inputs": preds.meta.get("inputs"), "tasks": preds.tasks,
