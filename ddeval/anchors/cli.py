@@ -49,8 +49,6 @@ def run(args: argparse.Namespace) -> int:
     if args.k is not None and len(kinds) > 1:
         raise InputError("--k", "a single --kind (K differs per kind)", f"--kind {args.kind} --k {args.k}",
                          "run once per kind, e.g. --kind plan --k 6")
-    if args.k is not None and args.k < 1:
-        raise InputError("--k", "a positive integer", str(args.k))
     check_output_folder(args.out, "--out")
     out = Path(args.out)
     for kind in kinds:

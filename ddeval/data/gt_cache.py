@@ -73,7 +73,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import os
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -82,7 +81,7 @@ from typing import Any, Dict, List, Mapping, Sequence, Union
 import numpy as np
 
 from ddeval.errors import InputError
-from ddeval.fileio import read_json, sha256_file
+from ddeval.fileio import atomic_write, read_json, sha256_file
 from ddeval.geometry import pose_matrix
 from ddeval.vocab import AGENT_STEPS, COMMANDS, DT_S, EGO_STEPS, MAP_CLASSES
 
@@ -316,16 +315,8 @@ def write_npz(path: Union[str, Path], arrays: Mapping[str, np.ndarray]) -> str:
 
     The file is what ``np.savez_compressed`` writes (a deflated zip of ``<key>.npy`` members, no pickles), at zlib
     level :data:`NPZ_COMPRESSLEVEL`; ``np.load`` reads it the same way."""
-    path = Path(path)
     data = npz_bytes(arrays)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    atomic_write(path, lambda f: f.write(data), overwrite=True)
     return hashlib.sha256(data).hexdigest()
 
 
