@@ -19,3 +19,12 @@ def tiny_nusc(tiny_root):
     from nuscenes.nuscenes import NuScenes
 
     return NuScenes(version="v1.0-mini", dataroot=tiny_root, verbose=False)
+
+
+@pytest.fixture(scope="session")
+def infos(tiny_root, tmp_path_factory) -> str:
+    """INFOS_DIR of the tiny dataroot for the engine tests (`engine_utils.engine_infos`: train / val / both /
+    train_valid pickles), made once. Test modules that need other infos define their own `infos`."""
+    from engine_utils import engine_infos
+
+    return engine_infos(tiny_root, tmp_path_factory)

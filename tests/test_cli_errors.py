@@ -12,7 +12,7 @@ from typing import Callable, Dict, List, Optional, Tuple
 
 import pytest
 import torch
-from engine_utils import CONST_VEL, EGO_MLP, ROOT, engine_infos
+from engine_utils import CONST_VEL, EGO_MLP, ROOT
 
 from ddeval.cli import main
 from ddeval.data.preflight import LOCATIONS
@@ -282,11 +282,6 @@ CASES = [pytest.param(command, case, id=f"{command}:{case.id}") for command, cas
 
 
 # ------------------------------------------------------------------------------------------------ fixtures
-@pytest.fixture(scope="module")
-def infos(tiny_root, tmp_path_factory) -> str:
-    return engine_infos(tiny_root, tmp_path_factory)
-
-
 @pytest.fixture(scope="module")
 def pred(infos, tmp_path_factory) -> str:
     """A valid predictions file of the val split: the GT future of each sample as its plan."""

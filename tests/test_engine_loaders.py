@@ -2,9 +2,7 @@
 values (the image-free batches computed from the info records, the camera dataset through its own targets code)."""
 from __future__ import annotations
 
-import pytest
 import torch
-from engine_utils import engine_infos
 
 from ddeval.data.dataset import DatasetConfig
 from ddeval.engine.loaders import build_source
@@ -13,11 +11,6 @@ from ddeval.interfaces import BATCH_FIELDS
 
 BOTH = [k for k, v in BATCH_FIELDS.items() if v.endswith("both loaders")]
 ONLY_INFOS = [k for k, v in BATCH_FIELDS.items() if v.endswith("loader 'infos'")]
-
-
-@pytest.fixture(scope="module")
-def infos(tiny_root, tmp_path_factory):
-    return engine_infos(tiny_root, tmp_path_factory)
 
 
 def _batch(infos_dir, loader, indices):

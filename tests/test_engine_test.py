@@ -8,7 +8,7 @@ import os
 import numpy as np
 import pytest
 import torch
-from engine_utils import CONST_VEL, EGO_MLP, GT_ORACLE, ddeval_cmd, engine_infos, run, torch_threads
+from engine_utils import CONST_VEL, EGO_MLP, GT_ORACLE, ddeval_cmd, run, torch_threads
 
 from ddeval.data.info_file import load_infos
 from ddeval.cli import main
@@ -19,11 +19,6 @@ from ddeval.engine.train import train
 from ddeval.errors import InputError
 from ddeval.eval.predictions import load_predictions
 from ddeval.interfaces import Detections, DrivingModel, PlanOutput, Prediction
-
-
-@pytest.fixture(scope="module")
-def infos(tiny_root, tmp_path_factory):
-    return engine_infos(tiny_root, tmp_path_factory)
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import os
 import numpy as np
 import pytest
 import torch
-from engine_utils import ROOT, engine_infos, torch_threads
+from engine_utils import ROOT, torch_threads
 
 from ddeval.data.info_file import load_infos
 from ddeval.cli import main
@@ -29,11 +29,6 @@ def _resample(line, n=20):
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
     t = np.linspace(0.0, s[-1], n)
     return np.stack([np.interp(t, s, line[:, 0]), np.interp(t, s, line[:, 1])], axis=1)
-
-
-@pytest.fixture(scope="module")
-def infos(tiny_root, tmp_path_factory):
-    return engine_infos(tiny_root, tmp_path_factory)
 
 
 def test_untrained_tiny_stage1_test_then_score(infos, tmp_path, capsys):

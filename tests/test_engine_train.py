@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import pytest
 import torch
 from ddeval_plugins.baselines.planners import EgoMLP
-from engine_utils import (EGO_MLP, GT_ORACLE, ddeval_cmd, engine_infos, final_weights, kill_mid_run, model_config_file,
+from engine_utils import (EGO_MLP, GT_ORACLE, ddeval_cmd, final_weights, kill_mid_run, model_config_file,
                           run, torch_threads)
 
 from ddeval.config import ConfigError, load_config
@@ -18,11 +18,6 @@ from ddeval.engine import checkpoint as ck
 from ddeval.engine.train_log import read_jsonl
 from ddeval.engine.train import NonFiniteLossError, train
 from ddeval.errors import InputError
-
-
-@pytest.fixture(scope="module")
-def infos(tiny_root, tmp_path_factory):
-    return engine_infos(tiny_root, tmp_path_factory)
 
 
 def _experiment(infos_dir, **train_changes):

@@ -10,8 +10,7 @@ import time
 from pathlib import Path
 from typing import Callable, List
 
-import pytest
-from engine_utils import CONST_VEL, EGO_MLP, ROOT, engine_infos, env
+from engine_utils import CONST_VEL, EGO_MLP, ROOT, env
 
 from ddeval.cli import main
 from ddeval.engine import checkpoint as ck
@@ -45,11 +44,6 @@ if target.endswith(".pt"):  # checkpoints: atomic_torch_save holds its own refer
 from ddeval.cli import main
 sys.exit(main(sys.argv[1:]))
 """
-
-
-@pytest.fixture(scope="module")
-def infos(tiny_root, tmp_path_factory) -> str:
-    return engine_infos(tiny_root, tmp_path_factory)
 
 
 def _kill_when(cmd: List[str], ready: Callable[[], bool], extra_env: dict = None, timeout: float = 120) -> None:

@@ -8,7 +8,7 @@ import os
 
 import pytest
 import torch
-from engine_utils import ROOT, ddeval_cmd, engine_infos, final_weights, kill_mid_run, run
+from engine_utils import ROOT, ddeval_cmd, final_weights, kill_mid_run, run
 
 from ddeval.engine import checkpoint as ck
 from ddeval.engine.train_log import read_jsonl
@@ -20,11 +20,6 @@ SMALL = ["model.embed_dims=32", "model.det_encoder_dims=(16,4,4,8)", "model.num_
          "data.input_size=(176,64)", "data.batch_size=2"]
 #: No per-process randomness and no batch statistics, so that W processes compute what one process computes.
 DETERMINISTIC_MATH = ["model.dropout=0.0", "model.attn_drop=0.0", "model.grid_mask_prob=0.0", "model.norm_eval=True"]
-
-
-@pytest.fixture(scope="module")
-def infos(tiny_root, tmp_path_factory):
-    return engine_infos(tiny_root, tmp_path_factory)
 
 
 def _sets(*groups):

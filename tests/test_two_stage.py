@@ -11,7 +11,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from engine_utils import ROOT, engine_infos, torch_threads
+from engine_utils import ROOT, torch_threads
 
 from ddeval.config import load_config
 from ddeval.engine import checkpoint as ck
@@ -36,11 +36,6 @@ HEAD = ["model.ego_feature_map_scale=(2,6)", "model.num_det=12"]
 
 def _stage2(infos: str, *extra: str):
     return load_config(STAGE2, SMALL + HEAD + [f"data.infos_dir={infos}", *extra])
-
-
-@pytest.fixture(scope="module")
-def infos(tiny_root, tmp_path_factory):
-    return engine_infos(tiny_root, tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
