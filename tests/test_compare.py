@@ -99,6 +99,11 @@ def test_refuses_to_mix_protocols_in_a_column():
     # a card of the same version written before a field was added to the card class shares the column...
     older = dict(sd, protocol={k: v for k, v in sd["protocol"].items() if k != "yaw_rule"}, name="older")
     assert "| older |" in compare([older, sd], published_rows(("DiffusionDrive",)))
+    # ...in either order, also for a custom card (compared with the first one seen)
+    new_custom = dict(sd, protocol=dict(sd["protocol"], name="mine"), name="new")
+    old_custom = dict(older, protocol=dict(older["protocol"], name="mine"), name="old")
+    for runs in ([old_custom, new_custom], [new_custom, old_custom]):
+        assert "| old |" in compare(runs)
     # ...but not with another version
     bumped = dict(older, protocol=dict(older["protocol"], version="0.9"))
     with pytest.raises(InputError, match=r"differing in \['version', 'yaw_rule'\]"):

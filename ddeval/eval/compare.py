@@ -78,9 +78,9 @@ def _result_items(results: Sequence[Any]) -> List[Tuple[str, Mapping[str, Any]]]
 
 
 def _older_spelling_of_same_card(mine: Mapping[str, Any], ref: Mapping[str, Any], diff: Sequence[str]) -> bool:
-    """A card of the same name and version written before fields were added to the card class (the differences
-    are only fields it lacks): the same numbers by the versioning rule, so it may share the column."""
-    return mine.get("version") == ref.get("version") and all(k not in mine for k in diff)
+    """One card of the two (either) was written before fields were added to the card class: same name and
+    version, and the differences are only fields it lacks. Same numbers by the versioning rule: one column."""
+    return mine.get("version") == ref.get("version") and any(all(k not in card for k in diff) for card in (mine, ref))
 
 
 def _check_card(name: str, card: Mapping[str, Any], seen: Dict[str, str]) -> str:
