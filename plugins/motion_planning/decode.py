@@ -14,7 +14,6 @@ import torch
 from ddeval_plugins.sparse_perception.box3d import COS_YAW, SIN_YAW, W, X
 
 from .instance_queue import EGO_SIZE
-from .losses import select_command
 
 #: Reference rescoring settings (HierarchicalPlanningDecoder.rescore).
 SCORE_THRESH, STATIC_DIST, DIM_SCALE, EGO_OFFSET, COLLISION_PENALTY = 0.5, 0.5, 1.1, 0.5, -999.0
@@ -148,12 +147,12 @@ def decode_planning(plan_cls: torch.Tensor, plan_reg: torch.Tensor, command: tor
     b, k = plan_cls.shape[0], plan_cls.shape[-1] // 3
     cls_all = plan_cls.reshape(b, 3, k).clone()
     traj_all = plan_reg.reshape(b, 3, k, *plan_reg.shape[-2:]).cumsum(-2)
-    cls, traj = select_command(plan_cls, command, k), select_command(plan_reg, command, k).cumsum(-2)
+    rows, cmd = torch.arange(b, device=plan_cls.device), command.to(plan_cls.device).long()
+    cls, traj = cls_all[rows, cmd], traj_all[rows, cmd]  # the command row (advanced indexing: copies)
     if use_rescore:
         conf = det_cls.sigmoid().max(dim=-1).values
         cls = rescore(cls, traj, motion_cls, motion_reg, det_boxes, conf, reference_bug)
-    rows = torch.arange(b, device=cls.device)
-    cls_all[rows, command.long()] = cls
+    cls_all[rows, cmd] = cls
     mode = cls.argmax(dim=-1)
     return {"plan": traj[rows, mode], "candidates": traj, "scores": cls.sigmoid(), "all_candidates": traj_all,
             "all_scores": cls_all.sigmoid(), "mode": mode}
