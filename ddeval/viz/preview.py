@@ -129,7 +129,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--version", default="v1.0-mini", help="dataset version (the tables' folder name)")
     p.add_argument("--scene", default=None, help="scene name, e.g. scene-0061 (default: the first scene)")
     p.add_argument("--sample-index", type=non_negative_int, default=0, help="keyframe of the scene (0 = first)")
-    p.add_argument("--out", required=True, help="folder for cameras.png and bev.png (replaced if present)")
+    p.add_argument("--out", required=True,
+                   help="folder for cameras.png and bev.png (those two files are replaced if present)")
 
 
 def run(args: argparse.Namespace) -> int:
