@@ -219,11 +219,11 @@ def driving_commands(lidar2global: List[np.ndarray], horizon: int = EGO_STEPS) -
     The lateral x (lidar frame, right-positive) of the lidar origin ``horizon`` keyframes ahead (or at the last
     keyframe) decides it with :func:`ddeval.vocab.command_index`.
     """
-    names = []
-    for k, pose in enumerate(lidar2global):
-        ahead = lidar2global[min(k + horizon, len(lidar2global) - 1)][:3, 3]
-        names.append(COMMANDS[command_index(apply_transform(invert_transform(pose), ahead)[0])])
-    return names
+    poses = np.asarray(lidar2global, dtype=np.float64).reshape(-1, 4, 4)
+    ahead = poses[np.minimum(np.arange(len(poses)) + horizon, len(poses) - 1), :3, 3]  # (N, 3) global
+    inv = invert_transform(poses)
+    lateral = (ahead[:, None, :] @ np.swapaxes(inv[:, :3, :3], -1, -2))[:, 0, 0] + inv[:, 0, 3]  # (N,) lidar x
+    return [COMMANDS[command_index(x)] for x in lateral.tolist()]
 
 
 def agent_futures_lidar(fut_xy_global: np.ndarray, center_global: np.ndarray, yaw_global: np.ndarray,
