@@ -98,8 +98,8 @@ def agent_boxes(motion_cls: torch.Tensor, motion_reg: torch.Tensor, det_boxes: t
 def shift_ego_boxes(flat: torch.Tensor, reference_bug: bool, offset: float = EGO_OFFSET) -> torch.Tensor:
     """Move the flat (N, 7) ego boxes `offset` m forward along their heading, or (`reference_bug`) reproduce the
     reference, which indexes rows instead of columns: row 0 += offset cos(row 6), row 1 += offset sin(row 6), so
-    no box is shifted and the first two flattened boxes are corrupted. With 6 boxes or fewer there is no row 6
-    (the reference would raise an IndexError) and nothing changes; every real call has A x M x K x T > 6 rows."""
+    no box is shifted and the first two flattened boxes are corrupted. With 6 boxes or fewer there is no row 6,
+    so nothing changes; every real call has A x M x K x T > 6 rows."""
     flat = flat.clone()
     if not reference_bug:
         flat[:, 0] += offset * flat[:, 6].cos()
