@@ -7,7 +7,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from ddeval.argtypes import non_negative_int
+from ddeval.argtypes import check_output_folder, non_negative_int
 from ddeval.data.summary import lidar_poses
 from ddeval.errors import InputError
 from ddeval.geometry import apply_transform
@@ -138,8 +138,7 @@ def run(args: argparse.Namespace) -> int:
     if not os.path.isdir(os.path.join(args.dataroot, args.version)):
         raise InputError(f"--dataroot {args.dataroot}", f"a nuScenes folder with {args.version}/ tables",
                          "no such folder", "pass the nuScenes folder and its --version")
-    if os.path.isfile(args.out):
-        raise InputError(f"--out {args.out}", "a folder (or a path to create)", "a file", "choose a folder")
+    check_output_folder(args.out, "--out")
     from nuscenes.nuscenes import NuScenes
 
     nusc = NuScenes(version=args.version, dataroot=args.dataroot, verbose=False)
