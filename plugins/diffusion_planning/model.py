@@ -1,0 +1,112 @@
+"""DiffusionDrive (nuScenes): sparse perception + part 1's motion planner with the truncated-diffusion planning head.
+
+`DiffusionDrivePlanner` is a `SparseDrivePlanner` (same stage-1 parameter names; only `motion_plan_head.*` is new
+to a stage-1 checkpoint) whose head plans by denoising anchors. Training mode: stage-1 losses + motion, status and
+diffusion losses. Eval mode: one `Prediction` per frame: plan = the top mode after part 1's collision rescoring,
+candidates / scores = every mode (n_infer), detection, map, and in `extras` the motion forecasts and ego status.
+The planning parts take an existing perception pass (`PerceptionOutput`), so a cached-features path can reuse them.
+
+Start noise: `batch["plan_noise"]` (B, n_infer, T, 2) in normalised units when given (to repeat a run exactly or
+feed another implementation the same noise); else drawn from the model's CPU generator, seeded at its first use
+after `reset()` from torch's global generator, which `ddeval test` seeds per scene (`scene_seed`). Lidar frame,
+metres, absolute waypoints 0.5 s apart.
+"""
+from __future__ import annotations
+
+from typing import Any, Dict, Mapping, Optional
+
+import torch
+
+from ddeval.errors import InputError
+from ddeval.interfaces import PlanOutput, Prediction
+from ddeval_plugins.motion_planning.decode import decode_motion, decode_planning
+from ddeval_plugins.motion_planning.model import SparseDrivePlanner
+from ddeval_plugins.sparse_perception.model import PerceptionOutput, SparsePerception
+
+from .head import DiffusionPlanningHead, DiffusionPlanOutput
+from .losses import diffusion_head_losses
+
+#: Seeds of the noise generator are drawn below this bound from torch's global generator.
+_SEED_BOUND = 2 ** 62
+
+
+class DiffusionDrivePlanner(SparseDrivePlanner):
+    """Stage 1's modules plus the DiffusionDrive `motion_plan_head`; reads the GT command at test time (anchors,
+    navigation queries and the decoder's row), as the reference.
+
+    Args: as `SparseDrivePlanner`, with a `DiffusionPlanningHead`.
+    """
+
+    def __init__(self, stage1: SparsePerception, motion_plan_head: DiffusionPlanningHead, use_rescore: bool = True,
+                 rescore_reference_bug: bool = True, anchor_metadata: Optional[Dict[str, Any]] = None,
+                 norm_eval: bool = False):
+        super().__init__(stage1, motion_plan_head, use_rescore, rescore_reference_bug, anchor_metadata, norm_eval)
+        self._noise_generator: Optional[torch.Generator] = None
+
+    def reset(self) -> None:
+        """Forget the banks and queues; the next frame seeds a new noise generator."""
+        super().reset()
+        self._noise_generator = None
+
+    def noise_generator(self) -> torch.Generator:
+        """This scene's CPU generator of start noise (seeded on first use from torch's global generator)."""
+        if self._noise_generator is None:
+            seed = int(torch.randint(0, _SEED_BOUND, (1,)).item())
+            self._noise_generator = torch.Generator().manual_seed(seed)
+        return self._noise_generator
+
+    @staticmethod
+    def command(batch: Mapping[str, Any]) -> torch.Tensor:
+        """batch["command"] (B,), or InputError."""
+        if "command" not in batch:
+            raise InputError("DiffusionDrivePlanner batch", "field 'command' (B,) 0 right, 1 left, 2 straight",
+                             "none", "use the images loader, which derives it from the GT future")
+        return batch["command"]
+
+    def plan_head(self, out: PerceptionOutput, batch: Mapping[str, Any]) -> DiffusionPlanOutput:
+        """The planning head on an existing perception pass of `batch` (noise: `batch["plan_noise"]` or drawn)."""
+        noise = batch.get("plan_noise")
+        generator = None if self.training or noise is not None else self.noise_generator()
+        return self.motion_plan_head(out.det, out.map, out.feature_maps, self.metas(batch),
+                                     self.det_head.anchor_encoder, self.det_head.instance_bank.mask,
+                                     self.command(batch), noise=noise, generator=generator)
+
+    def run(self, batch: Mapping[str, Any]):  # type: ignore[override]
+        """One perception pass and the planning head on it."""
+        out = self.perceive(batch)
+        return out, self.plan_head(out, batch)
+
+    def loss(self, batch: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
+        """Stage-1 losses + `loss_motion_*`, `loss_plan_status_*` and `loss_diff_{cls,reg}_{k}`."""
+        out, dp = self.run(batch)
+        losses = self.perception_losses(out, batch)
+        losses.update(self.planning_losses(dp, batch))
+        return losses
+
+    def planning_losses(self, dp: DiffusionPlanOutput, batch: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
+        """The head's losses (motion targets through the det head's last-layer Hungarian indices of this call)."""
+        return diffusion_head_losses(dp, self.det_head.last_indices, batch)
+
+    @torch.no_grad()
+    def infer(self, batch: Mapping[str, Any]) -> Prediction:
+        """Plan, candidates, scores, detection, map and (extras) motion of one frame per sample."""
+        out, dp = self.run(batch)
+        decoded = self.decode_perception(out, batch)
+        pred = self.perception_prediction(decoded)
+        motion = decode_motion(dp.motion.motion_classification[-1], dp.motion.motion_prediction[-1], decoded)
+        return Prediction(plan=self.plan_output(out, dp, batch), detection=pred.detection, map=pred.map,
+                          extras={"motion": motion, "ego_status": dp.motion.plan_status[-1][:, 0]})
+
+    def plan_output(self, out: PerceptionOutput, dp: DiffusionPlanOutput, batch: Mapping[str, Any]) -> PlanOutput:
+        """Part 1's hierarchical decoder on the N modes: they are tiled into its 3 command rows (as the reference
+        tiles its 6), so the command row is all N; collision rescoring (-999), argmax. candidates (B, N, T, 2)
+        cumulative, scores (B, N) sigmoid of the rescored logits; extras: noise (B, N, T, 2), anchor_index (N,),
+        mode (B,)."""
+        det = out.det
+        logits = dp.logits[:, None].repeat(1, 1, 3)
+        steps = dp.trajectories[:, None].repeat(1, 1, 3, 1, 1)
+        plan = decode_planning(logits, steps, self.command(batch), dp.motion.motion_classification[-1],
+                               dp.motion.motion_prediction[-1], det.prediction[-1], det.classification[-1],
+                               self.use_rescore, self.rescore_reference_bug)
+        return PlanOutput(plan["plan"], plan["candidates"], plan["scores"],
+                          {"noise": dp.noise, "anchor_index": dp.anchor_index, "mode": plan["mode"]})
