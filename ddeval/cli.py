@@ -35,6 +35,9 @@ COMMANDS: Dict[str, tuple] = {
               "train a model from a config (iteration based, resumable; torchrun for several processes)"),
     "test": ("ddeval.engine.cli", "add_test_arguments", "run_test",
              "run a model over a split and write a predictions file (JSON)"),
+    "cache-features": ("ddeval.engine.cli", "add_cache_features_arguments", "run_cache_features",
+                       "run stage 1 once over a split and store what a stage-2 planner consumes (planner-only "
+                       "training and testing with data.loader=features)"),
     "score": ("ddeval.eval.score", "add_arguments", "run",
               "L2 / collision tables of a predictions file under every published protocol"),
     "compare": ("ddeval.eval.compare", "add_arguments", "run",

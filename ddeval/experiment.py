@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, List, Literal, Tuple
+from typing import Any, List, Literal, Optional, Tuple
 
 from ddeval.config import in_range, non_negative, positive
 
@@ -12,7 +12,11 @@ class DataConfig:
     """Where the infos are and how batches are made.
 
     loader: 'infos' = image-free batches from the info records (ddeval.data.info_batches);
-            'images' = the full camera Dataset (ddeval.data.dataset).
+            'images' = the full camera Dataset (ddeval.data.dataset);
+            'features' = a stage-2 model's cached perception outputs (`ddeval cache-features`,
+            ddeval.data.feature_cache): only the planner trains / runs, perception stays at the cached stage-1
+            weights (docs/stage2.md).
+    features_dir: the `ddeval cache-features --out` folder (its <split>/ subfolders) for loader 'features'.
     batch_size: the global batch (all processes together); `torchrun` with W processes gives each
             batch_size / W of the sampler's batch slots (docs/training.md).
     sequences_split_num: training sequences per scene (the sequence sampler's chunks; reference 2).
@@ -22,12 +26,13 @@ class DataConfig:
     infos_dir: str = "data/infos"
     train_split: str = "train"
     test_split: str = "val"
-    loader: Literal["infos", "images"] = "infos"
+    loader: Literal["infos", "images", "features"] = "infos"
     batch_size: int = 8
     num_workers: int = 0
     input_size: Tuple[int, int] = (704, 256)  # W, H of the network input (images loader)
     sequences_split_num: int = 2
     dataset: Any = None
+    features_dir: Optional[str] = None
 
     def validate(self) -> List[str]:
         """Out-of-range values ("field: expected ..., found ...", see :func:`ddeval.config.validate_config`)."""
@@ -37,6 +42,9 @@ class DataConfig:
         for name in ("infos_dir", "train_split", "test_split"):
             if not isinstance(getattr(self, name), str) or not getattr(self, name):
                 problems.append(f"{name}: expected a non-empty string, found {getattr(self, name)!r}")
+        if self.loader == "features" and not (isinstance(self.features_dir, str) and self.features_dir):
+            problems.append(f"features_dir: expected the `ddeval cache-features --out` folder for loader 'features', "
+                            f"found {self.features_dir!r}")
         return problems
 
 

@@ -55,6 +55,12 @@ BATCH_FIELDS: Dict[str, str] = {
 }
 
 
+#: A batch of loader 'features' (`ddeval.data.feature_cache`) has this field set to True: it holds a stage-2 model's
+#: cached `planner_inputs` (stage 1's outputs, written by `ddeval cache-features`) instead of camera images, plus
+#: `token`, `index` and `new_sequence`; the model then runs only its planner (docs/stage2.md).
+CACHED_FEATURES = "cached_features"
+
+
 @dataclass(frozen=True)
 class InputSpec:
     """What a model reads. Recorded in the predictions file's `meta.inputs`."""

@@ -225,6 +225,26 @@ TEST = [
          lambda env: _bare_infos(env.tmp / "bare", "val")),
 ]
 
+
+TINY2 = os.path.join(ROOT, "configs", "tiny_stage2.py")
+CFE = "cache-features {ego} --checkpoint {tmp}/ckpt.pt --data {infos} --split val --out {tmp}/out --device cpu"
+CF = CFE.replace("{ego}", TINY2) + " --set data.input_size=(176,64) --set model.ego_feature_map_scale=(2,6)"
+CACHE_FEATURES = [
+    Case("checkpoint-missing", CF, ("--checkpoint", "ckpt.pt", "nothing there")),
+    Case("checkpoint-not-torch", CF, ("ckpt.pt", "not a plain torch checkpoint"), _file("ckpt.pt", "garbage")),
+    Case("checkpoint-of-another-model", CF, ("--checkpoint", "ckpt.pt", "missing (", "unexpected (1): w"),
+         _torch(lambda: {"w": torch.zeros(2)})),
+    Case("config-not-a-planner", CFE, ("EgoMLPConfig", "feature_cache_key()"),
+         _file("ckpt.pt")),
+    Case("data-missing", CF.replace("{infos}", "{tmp}/nope"), ("--data", "nope", "nothing there")),
+    Case("split-missing", CF.replace("--split val", "--split nope"), ("nope.pkl", "info files"), _file("ckpt.pt")),
+    Case("out-is-file", CF, ("--out", "a file at"), _file("out"), absent=(), unchanged=("{tmp}/out",)),
+    Case("out-exists", CF, ("out/val already exists", "--overwrite"),
+         _both(_file("ckpt.pt"), _file("out/val/manifest.json", "{}")), absent=(),
+         unchanged=("{tmp}/out/val/manifest.json",)),
+    Case("threads-zero", CF + " --threads 0", ("--threads", "positive integer")),
+]
+
 SC = "score --pred {pred} --gt {infos} --out {tmp}/out"
 SCORE = [
     Case("pred-directory", SC.replace("{pred}", "{tmp}"), ("a predictions file", "a directory")),
@@ -276,7 +296,8 @@ DEMO = [
 ]
 
 TABLE: Dict[str, List[Case]] = {"create-data": CREATE_DATA, "kmeans": KMEANS, "train": TRAIN, "test": TEST,
-                                "score": SCORE, "compare": COMPARE, "make-synthetic": MAKE_SYNTHETIC, "demo": DEMO}
+                                "cache-features": CACHE_FEATURES, "score": SCORE, "compare": COMPARE,
+                                "make-synthetic": MAKE_SYNTHETIC, "demo": DEMO}
 CASES = [pytest.param(command, case, id=f"{command}:{case.id}") for command, cases in TABLE.items()
          for case in cases]
 

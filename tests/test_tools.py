@@ -1,6 +1,6 @@
 """tools/: the SparseDrive-style entry points, each run once for real in a subprocess on the tiny synthetic dataset
-(create_data, the four k-means kinds, train + test + score + compare of a tiny ego-MLP, dist_train.sh on 2 CPU
-processes), and the --help of each."""
+(create_data, the four k-means kinds, train + test + score + compare of a tiny ego-MLP, cache_features of the tiny
+stage-2 model, dist_train.sh on 2 CPU processes), and the --help of each."""
 from __future__ import annotations
 
 import json
@@ -18,7 +18,7 @@ from ddeval.vocab import DETECTION_CLASSES
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EGO_MLP = os.path.join(ROOT, "configs", "baselines", "ego_mlp.py")
 PY_TOOLS = ("train.py", "test.py", "create_data.py", "score.py", "compare.py", "visualize.py", "kmeans/kmeans_plan.py",
-            "kmeans/kmeans_motion.py", "kmeans/kmeans_det.py", "kmeans/kmeans_map.py")
+            "kmeans/kmeans_motion.py", "kmeans/kmeans_det.py", "kmeans/kmeans_map.py", "cache_features.py")
 
 
 def _run(*cmd: str, check: bool = True, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -101,6 +101,24 @@ def test_train_test_score_compare(infos, tmp_path):
     assert text.startswith("Rows on different data") and "| ego_mlp | B |" in text
     missing = _tool("test.py", EGO_MLP, work, "--out", pred, "--eval", check=False)
     assert missing.returncode == 2 and "--eval scores against a GT cache" in missing.stderr
+
+
+def test_cache_features_writes_the_split_cache(infos, tmp_path):
+    """tools/cache_features.py with the tiny stage-2 config's fresh perception as the stage-1 file (a state dict)."""
+    import torch
+
+    from ddeval.config import load_config
+
+    small = ["data.input_size=(176,64)", "model.ego_feature_map_scale=(2,6)"]
+    model = load_config(os.path.join(ROOT, "configs", "tiny_stage2.py"), small).model.build()
+    stage1 = str(tmp_path / "stage1.pt")
+    torch.save({k: v for k, v in model.state_dict().items() if not k.startswith("motion_plan_head.")}, stage1)
+    out = str(tmp_path / "features")
+    proc = _tool("cache_features.py", os.path.join(ROOT, "configs", "tiny_stage2.py"), stage1, "--out", out,
+                 "--data", infos, "--split", "val", "--device", "cpu", "--quiet", "--cfg-options", *small)
+    assert "wrote the feature cache of 10 samples (val split)" in proc.stdout
+    manifest = json.load(open(os.path.join(out, "val", "manifest.json")))
+    assert manifest["num_samples"] == 10 and manifest["checkpoint"]["path"] == stage1
 
 
 @pytest.mark.skipif(shutil.which("torchrun", path=os.path.dirname(sys.executable)) is None,

@@ -56,6 +56,15 @@ class SampleKey(NamedTuple):
     pass_index: int = 0
 
 
+def key_index(key: Any, scene_start: np.ndarray) -> Tuple[int, bool]:
+    """(index, new_sequence) of a dataset key: a :class:`SampleKey` from the training sampler, or an int (test
+    order: a new sequence at every scene start)."""
+    if isinstance(key, SampleKey):
+        return key.index, key.new_sequence
+    index = int(key)
+    return index, bool(scene_start[index])
+
+
 def dist_info() -> Tuple[int, int]:
     """(rank, world_size) of the default torch.distributed group, (0, 1) when it is not initialised."""
     import torch.distributed as dist

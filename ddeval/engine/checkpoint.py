@@ -314,13 +314,14 @@ def init_mismatch(own: Mapping[str, Any], state: Mapping[str, Any],
     return allowed, refused, unexpected, shapes
 
 
-def load_init_weights(model: nn.Module, path: str) -> Dict[str, Any]:
+def load_init_weights(model: nn.Module, path: str, key: str = INIT_KEY) -> Dict[str, Any]:
     """Load the weights of checkpoint ``path`` (resolved, absolute) into ``model`` before training.
 
     Strict except for the model's new parts: keys under ``model.init_new_prefixes`` (e.g. ``motion_plan_head.``)
     may be missing (they keep their fresh initialisation); any other missing key, any unexpected key and any
     mis-shaped tensor is one :class:`InputError` listing them all. The temporal caches (``*._extra_state``) are
     not loaded: a run starts with empty banks. Returns {"path", "sha256", "iteration", "loaded", "missing"}.
+    ``key`` names the setting in the error (``ddeval cache-features`` loads its ``--checkpoint`` the same way).
     """
     obj = load_checkpoint(path)
     state = model_state_from(obj, path)
@@ -330,7 +331,7 @@ def load_init_weights(model: nn.Module, path: str) -> Dict[str, Any]:
         found = (f"missing ({len(refused)}): {_clip(refused)}; unexpected ({len(unexpected)}): {_clip(unexpected)}; "
                  f"mis-shaped ({len(shapes)}): {_clip(shapes)}")
         new = ", ".join(f"{p}*" for p in prefixes) or "none"
-        raise InputError(f"{INIT_KEY} {path}", f"weights for every parameter of the model but its new ones ({new})",
+        raise InputError(f"{key} {path}", f"weights for every parameter of the model but its new ones ({new})",
                          found, "start from a stage-1 run with the same perception settings (its config is in the "
                          "checkpoint under 'config'), or convert the weights explicitly")
     weights = _weights(state)

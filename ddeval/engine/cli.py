@@ -1,4 +1,5 @@
-"""Arguments and entry points of ``ddeval train`` and ``ddeval test`` (wired into :mod:`ddeval.cli`)."""
+"""Arguments and entry points of ``ddeval train``, ``ddeval test`` and ``ddeval cache-features`` (wired into
+:mod:`ddeval.cli`)."""
 from __future__ import annotations
 
 import argparse
@@ -56,11 +57,11 @@ def run_train(args: argparse.Namespace) -> int:
     """Load the config (with --set overrides) and train; 0 on success (errors are DdevalErrors)."""
     from ddeval.engine.train import train
 
-    from ddeval.engine.loaders import infos_path
+    from ddeval.engine.loaders import check_split
 
     check_output_folder(args.work_dir, "--work-dir")
     experiment = _load_experiment(args.config, args.set)
-    infos_path(experiment.data.infos_dir, experiment.data.train_split)  # before the work dir is made
+    check_split(experiment.data, experiment.data.train_split)  # before the work dir is made
     _set_threads(args)
     result = train(experiment, args.work_dir, resume=args.resume, overwrite=args.overwrite, device=args.device,
                    progress=not getattr(args, "quiet", False))
@@ -83,7 +84,7 @@ def add_test_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_test(args: argparse.Namespace) -> int:
     """Load the config (with --set overrides) and write the predictions file; 0 on success."""
-    from ddeval.engine.loaders import infos_path
+    from ddeval.engine.loaders import check_split
     from ddeval.engine.test import run_test as _run
 
     check_output_file(args.out, "--out", args.overwrite)
@@ -93,11 +94,54 @@ def run_test(args: argparse.Namespace) -> int:
         raise InputError(f"--checkpoint {args.checkpoint}", "a checkpoint file or a training work dir",
                          "nothing there", "pass WORK_DIR/iter_*.pt (or the work dir) from `ddeval train`")
     experiment = _load_experiment(args.config, args.set)
-    infos_path(args.data or experiment.data.infos_dir, args.split or experiment.data.test_split)
+    check_split(experiment.data, args.split or experiment.data.test_split, args.data)
     _set_threads(args)
     summary = _run(experiment, args.out, checkpoint=args.checkpoint, infos_dir=args.data, split=args.split,
                    config_path=args.config, overwrite=args.overwrite, device=args.device,
                    progress=not getattr(args, "quiet", False))
     if "path" in summary:
         print(f"wrote {summary['samples']} predictions ({summary['split']} split) to {summary['path']}")
+    return 0
+
+
+def add_cache_features_arguments(p: argparse.ArgumentParser) -> None:
+    """``ddeval cache-features CONFIG --checkpoint S1 --data INFOS_DIR --split S --out DIR [--overwrite]``."""
+    _add_common(p)
+    p.add_argument("--checkpoint", required=True,
+                   help="the stage-1 checkpoint file or training work dir (its latest) whose perception is cached")
+    p.add_argument("--data", default=None, help="folder with <split>.pkl info files (default: data.infos_dir)")
+    p.add_argument("--split", default=None, help="info split to cache (default: data.train_split)")
+    p.add_argument("--out", required=True, help="feature cache folder; the split goes to OUT/<split>/ (set "
+                   "data.features_dir=OUT to train or test on it)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT/<split>/")
+
+
+def run_cache_features(args: argparse.Namespace) -> int:
+    """Load the config, check the inputs, write the feature cache; 0 on success."""
+    import dataclasses
+
+    from ddeval.data.feature_cache import split_dir
+    from ddeval.engine.features import cache_features
+    from ddeval.engine.loaders import infos_path
+    from ddeval.errors import OutputExistsError
+
+    check_output_folder(args.out, "--out")
+    if args.data is not None:
+        check_input_folder(args.data, "--data", "pass the folder `ddeval create-data` wrote (it holds <split>.pkl)")
+    if not os.path.exists(args.checkpoint):
+        raise InputError(f"--checkpoint {args.checkpoint}", "a stage-1 checkpoint file or training work dir",
+                         "nothing there", "train stage 1 first (`ddeval train CONFIG --work-dir W`) or fix the path")
+    experiment = _load_experiment(args.config, args.set)
+    split = args.split or experiment.data.train_split
+    if args.data is not None:
+        experiment = dataclasses.replace(experiment, data=dataclasses.replace(experiment.data, infos_dir=args.data))
+    target = split_dir(args.out, split)
+    if os.path.isdir(target) and os.listdir(target) and not args.overwrite:
+        raise OutputExistsError(target)
+    infos_path(experiment.data.infos_dir, split)
+    _set_threads(args)
+    s = cache_features(experiment, args.checkpoint, split, args.out, overwrite=args.overwrite, device=args.device,
+                       progress=not getattr(args, "quiet", False))
+    print(f"wrote the feature cache of {s['samples']} samples ({split} split) to {s['path']}: {s['bytes']} bytes, "
+          f"{s['bytes_per_sample']:.0f} bytes per sample")
     return 0

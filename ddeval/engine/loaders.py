@@ -3,13 +3,15 @@ scenes per rank), for both loaders of ``DataConfig.loader``.
 
 * ``"infos"``: image-free batches from the info records (:class:`ddeval.data.info_batches.InfoBatches`), plus
   ``index`` (B,) int64 and ``new_sequence`` (B,) bool;
-* ``"images"``: the camera dataset (:class:`ddeval.data.dataset.NuScenesE2EDataset`) and its collate.
+* ``"images"``: the camera dataset (:class:`ddeval.data.dataset.NuScenesE2EDataset`) and its collate;
+* ``"features"``: a stage-2 model's cached planner inputs (:class:`ddeval.data.feature_cache.FeatureDataset`, from
+  ``data.features_dir``), in the images dataset's sample order, so the sequences and scenes are the same.
 
 Training: ``SequenceStreamSampler`` over the sequences of the split (scenes cut in ``sequences_split_num``
 chunks), with ``batch_size / world_size`` slots per rank; the batch of iteration ``it`` is a pure function of
 ``(seed, it)``, which is what makes resuming exact. Testing: each rank takes a contiguous block of whole scenes
 (``shard_scenes``); "infos" batches never cross a scene boundary (so a sample's batch, hence its prediction, does
-not depend on the number of processes), "images" batches hold one frame (temporal models).
+not depend on the number of processes), "images" and "features" batches hold one frame (temporal models).
 """
 from __future__ import annotations
 
@@ -23,7 +25,8 @@ from torch.utils.data import DataLoader, Dataset
 
 from ddeval.data.info_file import load_infos
 from ddeval.data.info_batches import InfoBatches
-from ddeval.data.sampler import SampleKey, SequenceStreamSampler, scene_ids, scene_starts, sequence_groups, shard_scenes
+from ddeval.data.sampler import (SequenceStreamSampler, key_index, scene_ids, scene_starts, sequence_groups,
+                                 shard_scenes)
 from ddeval.errors import InputError
 
 
@@ -55,11 +58,7 @@ class KeyedInfoBatches(Dataset):
         return len(self.base)
 
     def __getitem__(self, key: Any) -> Dict[str, object]:
-        if isinstance(key, SampleKey):
-            index, new = key.index, key.new_sequence
-        else:
-            index = int(key)
-            new = bool(self.scene_start[index])
+        index, new = key_index(key, self.scene_start)
         item = self.base[index]
         item["index"] = torch.tensor(index, dtype=torch.int64)
         item["new_sequence"] = torch.tensor(bool(new))
@@ -84,9 +83,15 @@ class Source:
 
 
 def build_source(data_cfg: Any, split: str, train: bool, seed: int = 0) -> Source:
-    """The dataset of ``split`` for ``data_cfg.loader`` ("infos" or "images")."""
-    path = infos_path(data_cfg.infos_dir, split)
+    """The dataset of ``split`` for ``data_cfg.loader`` ("infos", "images" or "features")."""
     split_num = int(getattr(data_cfg, "sequences_split_num", 2))
+    if data_cfg.loader == "features":
+        from ddeval.data.feature_cache import FeatureDataset, open_feature_cache
+
+        fds = FeatureDataset(open_feature_cache(data_cfg.features_dir, split), split_num)
+        return Source(fds, fds.collate, fds.scene_id, fds.groups, [i["token"] for i in fds.cache.infos],
+                      fds.cache.infos)
+    path = infos_path(data_cfg.infos_dir, split)
     if data_cfg.loader == "infos":
         infos, _ = load_infos(path)
         if not infos:
@@ -96,7 +101,17 @@ def build_source(data_cfg: Any, split: str, train: bool, seed: int = 0) -> Sourc
                       ds.base.infos)
     if data_cfg.loader == "images":
         return _image_source(data_cfg, path, train, seed, split_num)
-    raise InputError("data.loader", "'infos' or 'images'", repr(data_cfg.loader))
+    raise InputError("data.loader", "'infos', 'images' or 'features'", repr(data_cfg.loader))
+
+
+def check_split(data_cfg: Any, split: str, infos_dir: Optional[str] = None) -> None:
+    """Refuse a missing split before any work: its info file, or its feature cache for loader 'features'."""
+    if data_cfg.loader == "features":
+        from ddeval.data.feature_cache import open_feature_cache
+
+        open_feature_cache(data_cfg.features_dir, split)
+    else:
+        infos_path(infos_dir or data_cfg.infos_dir, split)
 
 
 def _image_source(data_cfg: Any, path: str, train: bool, seed: int, split_num: int) -> Source:

@@ -16,11 +16,14 @@ at most 500 boxes by score; ``map`` -> the map polylines; ``motion`` -> ``Predic
 sample trajectories (D, K, 12, 2) and probabilities (D, K), row i for box i), through the same selection and order
 as the boxes. ``meta.tasks`` records the model's tasks, so a perception-only model (stage 1) writes a file without
 plans. Each scene starts with ``model.reset()`` and the RNGs seeded by :func:`scene_seed` (``train.seed``, scene
-token), so a stochastic model writes the same file for any number of processes.
+token), so a stochastic model writes the same file for any number of processes. With ``data.loader="features"`` the
+batches are the cached planner inputs of ``data.features_dir`` (checked against the model's config and perception
+weights first), and the detection / map rows are decoded from the cached perception.
 
 ``meta`` (beyond the required fields): ``config`` = the config file's path, ``config_resolved`` = the resolved
 config (``config_to_dict``), ``checkpoint`` (absolute path) and ``checkpoint_sha256``, ``checkpoint_iteration``,
 ``init_from`` (the checkpoint's record of the stage-1 checkpoint it started from, with its sha256, or None),
+``feature_cache`` (loader "features": the cache's folder, split, stage-1 checkpoint and perception digest, else None),
 ``inputs`` = ``model.inputs.to_dict()`` (``command_source`` "gt_future" / "navigation" / "none"), ``model_class``,
 ``split``, ``num_samples``, ``world_size``, ``ddeval_version``, ``tasks``.
 """
@@ -31,7 +34,7 @@ import hashlib
 import json
 import logging
 import os
-from typing import Any, Dict, List, Mapping, Optional, Tuple
+from typing import Any, Dict, Iterator, List, Mapping, Optional, Tuple
 
 import numpy as np
 import torch
@@ -207,30 +210,38 @@ def scene_seed(seed: int, scene_token: str) -> int:
     return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
 
 
-def predict(model: Any, source: Source, batches: List[List[int]], ctx: D.DistContext, workers: int = 0,
-            progress: bool = True, seed: int = 0) -> Dict[str, Dict[str, Any]]:
-    """Run ``model`` over this rank's batches; token -> result (the fields of ``model.tasks``). At every scene's
-    first frame the model is reset and python / numpy / torch are seeded with :func:`scene_seed`."""
+def scene_stream(model: Any, source: Source, batches: List[List[int]], ctx: D.DistContext, workers: int = 0,
+                 progress: bool = True, seed: int = 0, desc: str = "test") -> Iterator[Tuple[List[int], Any]]:
+    """This rank's (indices, batch) in order (a tqdm bar on rank 0); at every scene's first frame the model is reset
+    and python / numpy / torch are seeded with :func:`scene_seed` (batches never cross scenes: ``scene_batches``)."""
     from ddeval.engine.train import seed_everything
 
-    results: Dict[str, Dict[str, Any]] = {}
     loader = infer_loader(source, batches, workers)
     if loader is None:
-        return results
+        return
+    bar = tqdm(loader, total=len(batches), desc=desc, unit="batch", disable=not (progress and ctx.is_main))
+    scene_of = [str(i["scene_token"]) for i in source.infos]
+    current_scene = None
+    for indices, batch in zip(batches, bar):
+        if scene_of[indices[0]] != current_scene:
+            current_scene = scene_of[indices[0]]
+            model.reset()
+            seed_everything(scene_seed(seed, current_scene))
+        yield indices, batch
+
+
+def predict(model: Any, source: Source, batches: List[List[int]], ctx: D.DistContext, workers: int = 0,
+            progress: bool = True, seed: int = 0) -> Dict[str, Dict[str, Any]]:
+    """Run ``model`` over this rank's batches; token -> result (the fields of ``model.tasks``), through
+    :func:`scene_stream` (reset and seeding at every scene start)."""
+    results: Dict[str, Dict[str, Any]] = {}
     tasks = model_tasks(model)
     perception = any(t != "planning" for t in tasks)
     infos = {str(i["token"]): i for i in source.infos} if perception else {}
     class_range = _detection_class_range() if "detection" in tasks else None
     uses_command = bool(getattr(model.inputs, "command", False))
-    bar = tqdm(loader, total=len(batches), desc="test", unit="batch", disable=not (progress and ctx.is_main))
-    scene_of = [str(i["scene_token"]) for i in source.infos]
-    current_scene = None
     with torch.inference_mode():
-        for indices, batch in zip(batches, bar):
-            if scene_of[indices[0]] != current_scene:  # batches never cross scenes (scene_batches)
-                current_scene = scene_of[indices[0]]
-                model.reset()
-                seed_everything(scene_seed(seed, current_scene))
+        for _, batch in scene_stream(model, source, batches, ctx, workers, progress, seed):
             tokens = [str(t) for t in batch["token"]]
             pred = infer_batch(model, to_device(batch, ctx.device), tasks)
             part = (perception_results(pred, tokens, infos, class_range, "motion" in tasks) if perception
@@ -271,7 +282,7 @@ def make_test_meta(experiment: Any, model: Any, info: Dict[str, Any], config_pat
                      command=bool(inputs.get("command")), command_source=source, tasks=list(model_tasks(model)))
     meta["inputs"] = {**inputs, "command_source": source}
     meta.update(checkpoint_sha256=info["sha256"], checkpoint_iteration=info["iteration"],
-                init_from=info.get("init_from"),
+                init_from=info.get("init_from"), feature_cache=info.get("feature_cache"),
                 config_resolved=config_to_dict(experiment), model_class=f"{type(model).__module__}:"
                 f"{type(model).__qualname__}", split=split, num_samples=n, world_size=ctx.world_size,
                 ddeval_version=__version__)
@@ -297,6 +308,11 @@ def run_test(experiment: Any, out: str, checkpoint: Optional[str] = None, infos_
         split = split or experiment.data.test_split
         info = build_model(experiment, checkpoint, ctx.device)
         source = build_source(experiment.data, split, train=False)
+        if experiment.data.loader == "features":
+            from ddeval.data.feature_cache import check_compatible, feature_record
+
+            check_compatible(source.dataset.cache, experiment, info["model"])
+            info["feature_cache"] = feature_record(source.dataset.cache)
         batches = scene_batches(source, experiment.data.batch_size, ctx.rank, ctx.world_size)
         mine = predict(info["model"], source, batches, ctx, int(experiment.data.num_workers), progress,
                        seed=int(getattr(getattr(experiment, "train", None), "seed", 0)))

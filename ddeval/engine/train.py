@@ -13,6 +13,11 @@ non-finite norm on any process skips the step on all), optimiser step. Checkpoin
 (:mod:`ddeval.engine.checkpoint`); ``resume=True`` continues from the latest one exactly: same weights, optimiser,
 loss scale, RNG streams, sampler position and skip counter, so the final weights are bit-identical to those of an
 uninterrupted run (deterministic mode, same hardware and process count).
+
+With ``data.loader="features"`` (a ``ddeval cache-features`` output) the batches are cached perception outputs: the
+model's perception is loaded from the cache's stage-1 checkpoint (or ``model.init_from``), frozen
+(``freeze_perception``: only the planner's parameters reach the optimiser), checked against the cache (config and
+weights digest, :func:`ddeval.data.feature_cache.check_compatible`), and only the planner runs.
 """
 from __future__ import annotations
 
@@ -32,6 +37,7 @@ from ddeval import __version__
 from ddeval.config import ConfigError, config_to_dict
 from ddeval.engine import checkpoint as ck
 from ddeval.engine import distributed as D
+from ddeval.engine.features import check_training_cache, features_init_from, freeze_for_features
 from ddeval.engine.loaders import build_source, make_train_sampler, to_device
 from ddeval.engine.train_log import JsonlLog, Meter, Progress, eta_seconds
 from ddeval.engine.optim import Schedule, WarmupCosineLR, build_optimizer, clip_gradients, trainable_parameters
@@ -127,6 +133,8 @@ class Trainer:
         self.init_record: Optional[Dict[str, Any]] = None  # the log record of the loading (fresh runs)
         if init_from is not None:  # before DDP's broadcast of rank 0's weights
             self.init_from = self._init_weights(init_from)
+        if experiment.data.loader == "features":  # planner only: the optimiser gets the planner's parameters
+            freeze_for_features(self.module)
         self.module = self.module.to(ctx.device)
         if not getattr(self.module, "trainable", True) or not hasattr(self.module, "loss"):
             raise ConfigError(f"model {type(self.module).__name__} has nothing to train (no loss); evaluate it "
@@ -386,7 +394,10 @@ def train(experiment: Any, work_dir: str, resume: bool = False, overwrite: bool 
 
     Under torchrun the process group is joined here (gloo on CPU, NCCL on CUDA) unless ``ctx`` is given.
     """
-    init_from = ck.init_from_setting(experiment.model)  # refuses an unset model.init_from before any file is made
+    if experiment.data.loader == "features":  # the cache's stage-1 weights (or model.init_from naming them)
+        init_from = features_init_from(experiment)
+    else:  # refuses an unset model.init_from before any file is made
+        init_from = ck.init_from_setting(experiment.model)
     own = ctx is None
     ctx = ctx or D.init_distributed(device)
     try:
@@ -402,6 +413,9 @@ def train(experiment: Any, work_dir: str, resume: bool = False, overwrite: bool 
                                      "device": str(ctx.device)})
                 if trainer.init_record is not None:
                     trainer.jsonl.write(trainer.init_record)
+            cache = check_training_cache(trainer.source, experiment, trainer.module)  # fresh or resumed weights
+            if cache is not None:
+                trainer.jsonl.write({"event": "feature_cache", "iter": trainer.iteration, **cache})
             if ctx.is_main:
                 atomic_write_text(trainer.dir.config_json,
                                   json.dumps(trainer.config_dict, indent=1, sort_keys=True) + "\n")

@@ -3,8 +3,8 @@
 interaction layers, queue 4, 6 agent modes x 12 steps, 3 commands x 6 ego modes x 6 steps."""
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import List, Optional, Tuple
+from dataclasses import dataclass, fields
+from typing import Any, Dict, List, Optional, Tuple
 
 from ddeval.config import in_range, positive
 from ddeval_plugins.sparse_perception.configs import SparsePerceptionConfig
@@ -13,6 +13,11 @@ from .head import build_motion_plan_head
 from .mode_queries import (expected_motion_shape, expected_plan_shape, init_motion_anchors, init_plan_anchors,
                            load_mode_anchors)
 from .model import SparseDrivePlanner
+
+#: Stage-1 fields that do not change what `planner_inputs` gives in eval mode for given weights (training-only
+#: switches, anchor files whose anchors are in the weights): a feature cache stays valid when they change.
+NOT_IN_FEATURE_KEY = ("pretrained", "with_cp", "frozen_stages", "norm_eval", "dropout", "attn_drop", "det_anchors",
+                      "map_anchors", "depth_loss_weight", "grid_mask_prob", "anchor_seed")
 
 
 @dataclass(frozen=True)
@@ -55,6 +60,13 @@ class SparseDriveConfig(SparsePerceptionConfig):
             if getattr(self, name) > getattr(self, cap):
                 problems.append(f"{name}: expected at most {cap} ({getattr(self, cap)}), found {getattr(self, name)}")
         return problems
+
+    def feature_cache_key(self) -> Dict[str, Any]:
+        """The perception settings that decide a feature cache's values (`ddeval cache-features` records them; a
+        loader-"features" run with other values is refused): the stage-1 fields but `NOT_IN_FEATURE_KEY`, with this
+        config's `num_map_temp_instances`."""
+        return {f.name: getattr(self, f.name) for f in fields(SparsePerceptionConfig)
+                if f.name not in NOT_IN_FEATURE_KEY}
 
     def build(self) -> SparseDrivePlanner:  # type: ignore[override]
         stage1 = super().build()

@@ -5,21 +5,48 @@
 `Prediction` with the plan (the GT command's row, collision-rescored), its candidates and scores, detection, map,
 and in `extras` the motion forecasts of the decoded boxes ({"motion": B {"trajectories", "probabilities"}}, task
 "motion": `ddeval test` writes them) and all 3 x K plan candidates. Lidar frame, metres, absolute waypoints 0.5 s apart.
+
+Frozen perception (loader "features", docs/stage2.md): `planner_inputs(batch)` runs perception once and returns
+what the planner, its losses and the decoding consume (`ddeval cache-features` stores it); a batch of those
+(`batch["cached_features"]`) makes `model(batch)` run only `motion_plan_head` on them.
 """
 from __future__ import annotations
 
-from typing import Any, Dict, Mapping, Optional, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 import torch
 from torch import nn
 
 from ddeval.errors import InputError
-from ddeval.interfaces import InputSpec, PlanOutput, Prediction
+from ddeval.interfaces import CACHED_FEATURES, InputSpec, PlanOutput, Prediction
+from ddeval_plugins.sparse_perception.head import HeadOutput
 from ddeval_plugins.sparse_perception.model import PerceptionOutput, SparsePerception
 
 from .decode import decode_motion, decode_planning
 from .head import MotionPlanningHead, MotionPlanOutput
 from .losses import head_losses
+
+#: The batch fields the planner's losses read, stored next to the features by `planner_inputs`.
+TARGET_FIELDS = ("agent_fut_offsets", "agent_fut_masks", "ego_fut_trajs", "ego_fut_masks", "command", "ego_status")
+#: `HeadOutput` fields of the last decoder layer in `planner_inputs` (`det_*`, `map_*`; None ones are left out).
+HEAD_FIELDS = ("classification", "prediction", "quality", "instance_feature", "anchor_embed", "instance_id")
+
+
+def head_fields(prefix: str, out: HeadOutput) -> Dict[str, torch.Tensor]:
+    """`{prefix}_{field}`: the last layer's logits (B, A, C), anchors (B, A, S), quality (B, A, 2), features and
+    anchor embeds (B, A, D) and ids (B, A) of a head (the fields that are not None)."""
+    values = {"classification": out.classification[-1], "prediction": out.prediction[-1],
+              "quality": out.quality[-1], "instance_feature": out.instance_feature,
+              "anchor_embed": out.anchor_embed, "instance_id": out.instance_id}
+    return {f"{prefix}_{k}": v for k, v in values.items() if v is not None}
+
+
+def cached_head(prefix: str, batch: Mapping[str, Any]) -> HeadOutput:
+    """The `HeadOutput` (last layer only) of `head_fields` read back from a batch."""
+    get = {k: batch.get(f"{prefix}_{k}") for k in HEAD_FIELDS}
+    return HeadOutput(classification=[get["classification"]], prediction=[get["prediction"]],
+                      quality=[get["quality"]], instance_feature=get["instance_feature"],
+                      anchor_embed=get["anchor_embed"], instance_id=get["instance_id"])
 
 
 class SparseDrivePlanner(SparsePerception):
@@ -35,8 +62,12 @@ class SparseDrivePlanner(SparsePerception):
     """
 
     inputs = InputSpec(camera=True, command=True)
-    #: what a stage-1 checkpoint lacks (`model.init_from` may leave exactly these keys missing)
+    #: what a stage-1 checkpoint lacks (`model.init_from` may leave exactly these keys missing); also the only
+    #: parameters that train on cached features (`freeze_perception`)
     init_new_prefixes = ("motion_plan_head.",)
+    #: the FPN maps the planner reads, as (level, cameras): the stride-32 level (-1 = the last) of CAM_FRONT;
+    #: `planner_inputs` stores exactly these (a planner that pools more levels or cameras lists them)
+    feature_levels: Tuple[Tuple[int, Tuple[int, ...]], ...] = ((-1, (0,)),)
 
     def __init__(self, stage1: SparsePerception, motion_plan_head: MotionPlanningHead, use_rescore: bool = True,
                  rescore_reference_bug: bool = True, anchor_metadata: Optional[Dict[str, Any]] = None,
@@ -68,20 +99,91 @@ class SparseDrivePlanner(SparsePerception):
         self.motion_plan_head.reset()
 
     def run(self, batch: Mapping[str, Any]) -> Tuple[PerceptionOutput, MotionPlanOutput]:
-        """One perception pass and the motion planner on it."""
-        out = self.perceive(batch)
-        mp = self.motion_plan_head(out.det, out.map, out.feature_maps, self.metas(batch), self.det_head.anchor_encoder,
-                                   self.det_head.instance_bank.mask)
+        """One perception pass (or the cached one of a loader-"features" batch) and the motion planner on it."""
+        if batch.get(CACHED_FEATURES):
+            out, mask = self.cached_perception(batch)
+            metas = {k: batch[k] for k in ("T_global", "T_global_inv")}
+        else:
+            out, metas = self.perceive(batch), self.metas(batch)
+            mask = self.det_head.instance_bank.mask
+        mp = self.motion_plan_head(out.det, out.map, out.feature_maps, metas, self.det_head.anchor_encoder, mask)
         return out, mp
 
     def loss(self, batch: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
         """Stage-1 losses + `loss_motion_*` / `loss_plan_*` (motion targets through the det head's last-layer
-        Hungarian indices of this call)."""
+        Hungarian indices of this call); on cached features only the planner's losses (indices from the cache)."""
         out, mp = self.run(batch)
-        losses = self.perception_losses(out, batch)
+        if batch.get(CACHED_FEATURES):
+            losses: Dict[str, torch.Tensor] = {}
+            indices = [(idx[0], idx[1]) for idx in batch["det_indices"]]
+        else:
+            losses, indices = self.perception_losses(out, batch), self.det_head.last_indices
         losses.update(head_losses(mp.motion_classification, mp.motion_prediction, mp.plan_classification,
-                                  mp.plan_prediction, mp.plan_status, self.det_head.last_indices, batch))
+                                  mp.plan_prediction, mp.plan_status, indices, batch))
         return losses
+
+    # -- frozen perception: cached planner inputs ----------------------------------------------------------------
+    @torch.no_grad()
+    def planner_inputs(self, batch: Mapping[str, Any]) -> Dict[str, Any]:
+        """One perception pass (eval mode, frames in scene order after `reset()`) -> what the planner consumes.
+
+        Returns (B leading; lists hold B variable-size tensors): `det_*` / `map_*` (`head_fields`: last-layer
+        logits, anchors, quality, instance features, anchor embeds, ids), `feature_map_<level>` (B, n_cam, D, h, w)
+        of `feature_levels`, `T_global` / `T_global_inv` (B, 4, 4) float64, `timestamp` (B,) float64 s, the
+        `TARGET_FIELDS` the batch has and, with GT boxes, `det_indices`: B (2, n) int64 [prediction, GT] rows of the
+        det head's last-layer Hungarian match (the motion targets; fixed, since perception is frozen).
+        """
+        out = self.perceive(batch)
+        fields: Dict[str, Any] = {**head_fields("det", out.det), **head_fields("map", out.map)}
+        n = len(out.feature_maps)
+        for level, cams in self.feature_levels:
+            fields[f"feature_map_{level % n}"] = out.feature_maps[level % n][:, list(cams)]
+        fields.update(T_global=batch["T_global"], T_global_inv=batch["T_global_inv"],
+                      timestamp=torch.as_tensor(batch["timestamp"], dtype=torch.float64))
+        if "gt_bboxes_3d" in batch:
+            self.det_head.loss(out.det, batch["gt_labels_3d"], batch["gt_bboxes_3d"])
+            fields["det_indices"] = [_index_pair(idx, out.det.instance_feature.device)
+                                     for idx in self.det_head.last_indices]
+        fields.update({k: batch[k] for k in TARGET_FIELDS if k in batch})
+        return fields
+
+    def cached_perception(self, batch: Mapping[str, Any]) -> Tuple[PerceptionOutput, Optional[torch.Tensor]]:
+        """The `PerceptionOutput` of a cached batch (maps back in float32, levels in order) and the history mask
+        the detection bank would give this frame (`stream_mask`); where it says the history breaks, the agent queue
+        forgets its tracks (previous ids -1), as the fresh instance ids of a live pass make it do."""
+        levels = sorted((int(k.rsplit("_", 1)[1]), k) for k in batch if k.startswith("feature_map_"))
+        maps = [batch[k].float() for _, k in levels]
+        mask = self.stream_mask(batch["timestamp"])
+        queue = self.motion_plan_head.instance_queue
+        prev = queue.prev_instance_id
+        if prev is not None and mask is not None and prev.shape[0] == mask.shape[0]:
+            queue.prev_instance_id = torch.where(mask[:, None].to(prev.device), prev, prev.new_tensor(-1))
+        return PerceptionOutput(maps, cached_head("det", batch), cached_head("map", batch)), mask
+
+    def stream_mask(self, timestamp: torch.Tensor) -> Optional[torch.Tensor]:
+        """(B,) bool "history usable" (|dt| <= the bank's max interval to this slot's previous frame) or None (no
+        previous frame, or another batch size), by the detection bank's rule; its previous timestamps are kept in
+        the bank (so they are in the state dict), which the cached path does not run otherwise."""
+        bank = self.det_head.instance_bank
+        t, prev = timestamp.double(), bank.cached_timestamp
+        mask = None
+        if prev is not None and prev.shape == t.shape:
+            mask = (t - prev.to(t.device)).abs() <= bank.max_time_interval
+        if bank.num_temp_instances > 0:  # the live bank keeps a history only then
+            bank.cached_timestamp = t
+        bank.mask = mask
+        return mask
+
+    def freeze_perception(self) -> List[str]:
+        """Turn off the gradients of every parameter outside `init_new_prefixes` (planner-only training on cached
+        features); returns the names of the parameters that still train."""
+        names = []
+        for name, p in self.named_parameters():
+            if not name.startswith(self.init_new_prefixes):
+                p.requires_grad_(False)
+            elif p.requires_grad:
+                names.append(name)
+        return names
 
     @torch.no_grad()
     def infer(self, batch: Mapping[str, Any]) -> Prediction:
@@ -109,3 +211,10 @@ class SparseDrivePlanner(SparsePerception):
                                          if p.requires_grad or not trainable_only)
         counts["total"] += counts["motion_plan_head"]
         return counts
+
+
+def _index_pair(idx: Optional[Tuple[torch.Tensor, torch.Tensor]], device: torch.device) -> torch.Tensor:
+    """A Hungarian (pred_idx, gt_idx) pair (or None: no GT) as one (2, n) int64 tensor."""
+    if idx is None:
+        return torch.zeros(2, 0, dtype=torch.int64, device=device)
+    return torch.stack([torch.as_tensor(idx[0]).long(), torch.as_tensor(idx[1]).long().to(device)])
