@@ -1,8 +1,11 @@
 """Instance queue of the motion planner: re-indexing by id, periods, masks, ego queue, projection, exact resume."""
+import dataclasses
 import math
 
+import pytest
 import torch
 
+from ddeval.errors import InputError
 from ddeval_plugins.motion_planning.instance_queue import EGO_ANCHOR, InstanceQueue, period_mask
 
 D = 4
@@ -99,3 +102,34 @@ def test_state_dict_resume_is_exact():
     for x, y in zip((a.temp_feature, a.temp_anchor, a.temp_mask, a.ego_anchor), (b.temp_feature, b.temp_anchor,
                                                                                    b.temp_mask, b.ego_anchor)):
         assert torch.equal(x, y)
+
+
+def test_can_bus_ego_anchor_speed_reads_this_frames_status():
+    """ego_anchor_speed="can_bus": VY = this frame's CAN-bus speed (status index 6) from the first frame on and
+    across a sequence break, whatever the previous prediction; without the field, one clear error."""
+    torch.manual_seed(0)
+    q = InstanceQueue(D, 4, 0.2, feature_map_scale=(2, 2), ego_anchor_speed="can_bus").eval()
+    status = torch.zeros(1, 10)
+    f, a, T = torch.ones(1, 2, D), _anchors([0, 0]), _pose(0.0)
+    for mask, speed in ((None, 4.5), (torch.tensor([True]), 6.25), (torch.tensor([False]), 1.5)):
+        status[0, 6] = speed
+        out = q.get(f, a, torch.tensor([[0, 1]]), torch.randn(1, D, 2, 2), torch.linalg.inv(T), mask, status)
+        assert out.ego_anchor[0, 0, 9].item() == speed
+        assert torch.equal(out.ego_anchor[0, 0, :9], torch.tensor(EGO_ANCHOR[:9]))
+        q.cache(torch.tensor([[0.9, 0.9]]), torch.tensor([[0, 1]]), T, out.ego_feature, torch.full((1, 1, 10), 9.0))
+    with pytest.raises(InputError, match="ego_status"):
+        q.get(f, a, torch.tensor([[0, 1]]), torch.randn(1, D, 2, 2), torch.linalg.inv(T), None)
+    with pytest.raises(InputError, match="ego_anchor_speed"):
+        InstanceQueue(D, ego_anchor_speed="gps")
+
+
+def test_can_bus_config_declares_the_ego_status_input():
+    from ddeval.config import load_config
+
+    exp = load_config("configs/tiny_stage2_sparsedrive_ego.py")
+    assert exp.model.ego_anchor_speed == "can_bus" and exp.model.validate() == []
+    bad = dataclasses.replace(exp.model, ego_anchor_speed="gps").validate()
+    assert any(p.startswith("ego_anchor_speed: expected one of ['predicted', 'can_bus']") for p in bad)
+    model = dataclasses.replace(load_config("configs/tiny_stage2.py").model, ego_anchor_speed="can_bus").build()
+    assert model.inputs.ego_status and model.inputs.camera and model.inputs.command
+    assert not load_config("configs/tiny_stage2.py").model.build().inputs.ego_status

@@ -3,6 +3,7 @@
 interaction layers, queue 4, 6 agent modes x 12 steps, 3 commands x 6 ego modes x 6 steps."""
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, fields
 from typing import Any, Dict, List, Optional, Tuple
 
@@ -10,6 +11,7 @@ from ddeval.config import in_range, positive
 from ddeval_plugins.sparse_perception.configs import SparsePerceptionConfig
 
 from .head import build_motion_plan_head
+from .instance_queue import EGO_ANCHOR_SPEEDS
 from .mode_queries import (expected_motion_shape, expected_plan_shape, init_motion_anchors, init_plan_anchors,
                            load_mode_anchors)
 from .model import SparseDrivePlanner
@@ -28,7 +30,9 @@ class SparseDriveConfig(SparsePerceptionConfig):
     fut_mode, fut_ts, 2) / (3, ego_fut_mode, ego_fut_ts, 2) (None: generated arcs, for tiny runs).
     `motion_layers` interaction layers, `queue_length`, `tracking_threshold`, `num_det` / `num_map` attended
     instances, `ego_feature_map_scale` (h, w) of the stride-32 map (input H / 32, W / 32), `use_rescore`,
-    `rescore_reference_bug` (reproduce the reference's ego-box shift bug).
+    `rescore_reference_bug` (reproduce the reference's ego-box shift bug). `ego_anchor_speed`: "predicted" (the
+    reference: the ego anchor's VY is the previous frame's predicted speed) or "can_bus" (this frame's CAN-bus speed:
+    the planner then reads the ego status, `inputs.ego_status`, like the field's "w/ ego status" rows).
     `init_from`: the stage-1 checkpoint (file, or work dir: its latest) whose weights `ddeval train` loads before
     the first iteration (only `motion_plan_head.*` may be missing; not applied on `--resume`). Unset (None),
     `ddeval train` refuses to start; `"none"` trains from scratch on purpose. `ddeval test` ignores it.
@@ -49,6 +53,7 @@ class SparseDriveConfig(SparsePerceptionConfig):
     ego_feature_map_scale: Tuple[int, int] = (8, 22)
     use_rescore: bool = True
     rescore_reference_bug: bool = True
+    ego_anchor_speed: str = "predicted"
     init_from: Optional[str] = None
 
     def validate(self) -> List[str]:
@@ -56,6 +61,9 @@ class SparseDriveConfig(SparsePerceptionConfig):
         problems += positive(self, "fut_mode", "fut_ts", "ego_fut_mode", "ego_fut_ts", "motion_layers",
                              "queue_length", "num_det", "num_map")
         problems += in_range(self, "tracking_threshold", 0.0, 1.0)
+        if self.ego_anchor_speed not in EGO_ANCHOR_SPEEDS:
+            problems.append(f"ego_anchor_speed: expected one of {list(EGO_ANCHOR_SPEEDS)}, found "
+                            f"{self.ego_anchor_speed!r}")
         for name, cap in (("num_det", "num_det_anchors"), ("num_map", "num_map_anchors")):
             if getattr(self, name) > getattr(self, cap):
                 problems.append(f"{name}: expected at most {cap} ({getattr(self, cap)}), found {getattr(self, name)}")
@@ -78,6 +86,9 @@ class SparseDriveConfig(SparsePerceptionConfig):
                                             lambda: init_plan_anchors(self.ego_fut_mode, self.ego_fut_ts))
         head = build_motion_plan_head(motion, plan, self.embed_dims, self.num_groups, self.dropout, self.motion_layers,
                                       self.queue_length, self.tracking_threshold, self.ego_feature_map_scale,
-                                      self.num_det, self.num_map)
+                                      self.num_det, self.num_map, ego_anchor_speed=self.ego_anchor_speed)
         meta = {**stage1.anchor_metadata, "motion": motion_meta, "plan": plan_meta}
-        return SparseDrivePlanner(stage1, head, self.use_rescore, self.rescore_reference_bug, meta, self.norm_eval)
+        planner = SparseDrivePlanner(stage1, head, self.use_rescore, self.rescore_reference_bug, meta, self.norm_eval)
+        if self.ego_anchor_speed == "can_bus":
+            planner.inputs = dataclasses.replace(planner.inputs, ego_status=True)
+        return planner

@@ -24,6 +24,9 @@ EGO_ANCHOR = (0.0, 0.5, -1.84 + EGO_SIZE[2] / 2, float(np.log(EGO_SIZE[0])), flo
               float(np.log(EGO_SIZE[2])), 1.0, 0.0, 0.0, 0.0, 0.0)
 #: Index of the longitudinal velocity in the 10-d ego status (spec §0.5).
 STATUS_VELOCITY = 6
+#: Where the ego anchor's VY comes from: "predicted" = the previous frame's predicted ego status (the reference),
+#: "can_bus" = this frame's CAN-bus speed (an ego-status input, as the "w/ ego status" planners of the field).
+EGO_ANCHOR_SPEEDS = ("predicted", "can_bus")
 
 
 @dataclass
@@ -33,7 +36,8 @@ class QueueOutput:
 
     Attributes:
         ego_feature: (B, 1, D) the ego query of this frame (from CAM_FRONT's stride-32 map).
-        ego_anchor: (B, 1, 11) the ego box state; VY = the previous frame's predicted speed (0 after a break).
+        ego_anchor: (B, 1, 11) the ego box state; VY = the previous frame's predicted speed (0 after a break), or
+            this frame's CAN-bus speed with `ego_anchor_speed="can_bus"`.
         temp_feature: (B, N, L, D) queued features (re-indexed to the current agents; zeros where untracked).
         temp_anchor: (B, N, L, 11) queued box states, ego-motion projected into the current frame.
         temp_mask: (B, N, L) bool key padding mask, True = ignore (older than the tracked period).
@@ -80,13 +84,19 @@ class InstanceQueue(nn.Module):
         feature_map_scale: (h, w) of the stride-32 map (8, 22 for 256 x 704 input); the average pool is
             (h // 2, w // 2), i.e. the whole map after the stride-2 conv.
         ego_anchor: the 11-d ego box state.
+        ego_anchor_speed: "predicted" (the reference) or "can_bus" (see `EGO_ANCHOR_SPEEDS`).
     """
 
     def __init__(self, embed_dims: int = 256, queue_length: int = 4, tracking_threshold: float = 0.2,
-                 feature_map_scale: Tuple[int, int] = (8, 22), ego_anchor: Sequence[float] = EGO_ANCHOR):
+                 feature_map_scale: Tuple[int, int] = (8, 22), ego_anchor: Sequence[float] = EGO_ANCHOR,
+                 ego_anchor_speed: str = "predicted"):
         super().__init__()
         if queue_length < 1:
             raise InputError("instance_queue.queue_length", "at least 1", str(queue_length))
+        if ego_anchor_speed not in EGO_ANCHOR_SPEEDS:
+            raise InputError("instance_queue.ego_anchor_speed", f"one of {list(EGO_ANCHOR_SPEEDS)}",
+                             repr(ego_anchor_speed))
+        self.ego_anchor_speed = ego_anchor_speed
         self.embed_dims, self.queue_length, self.tracking_threshold = embed_dims, queue_length, tracking_threshold
         kernel = tuple(max(int(s) // 2, 1) for s in feature_map_scale)
         self.ego_feature_encoder = nn.Sequential(
@@ -142,7 +152,8 @@ class InstanceQueue(nn.Module):
         return out.flatten(1)[:, None]
 
     def get(self, instance_feature: torch.Tensor, det_anchor: torch.Tensor, instance_id: torch.Tensor,
-            feature_map: torch.Tensor, T_global_inv: torch.Tensor, mask: Optional[torch.Tensor]) -> QueueOutput:
+            feature_map: torch.Tensor, T_global_inv: torch.Tensor, mask: Optional[torch.Tensor],
+            ego_status: Optional[torch.Tensor] = None) -> QueueOutput:
         """Start a frame.
 
         Args:
@@ -150,6 +161,7 @@ class InstanceQueue(nn.Module):
                 predicted box states. instance_id: (B, A) long ids. feature_map: (B, D, h, w) CAM_FRONT stride 32.
             T_global_inv: (B, 4, 4) global -> current lidar. mask: (B,) bool, the detection bank's "history usable"
                 (None = no history: a sequence break for every sample).
+            ego_status: (B, 10) this frame's CAN-bus ego status (needed with `ego_anchor_speed="can_bus"`).
         """
         b = instance_feature.shape[0]
         if self.period is not None and self.period.shape[0] == b:
@@ -159,7 +171,7 @@ class InstanceQueue(nn.Module):
         keep = torch.zeros(b, dtype=torch.bool, device=instance_feature.device) if mask is None else mask.bool()
         self._push_agents(instance_feature, det_anchor, instance_id)
         ego_feature = self.ego_feature(feature_map)
-        ego_anchor = self._ego_anchor(b, keep)
+        ego_anchor = self._ego_anchor(b, keep, ego_status)
         self._push_ego(ego_feature, ego_anchor, keep)
         period = torch.cat([self.period, self.ego_period], dim=1)
         temp_feature = torch.cat([torch.stack(self.feature_queue, 2), torch.stack(self.ego_feature_queue, 2)], 1)
@@ -184,9 +196,14 @@ class InstanceQueue(nn.Module):
             self.period = torch.einsum("bij,bj->bi", m, self.period.float()).round().long()
         self.period = self._enqueue(self.feature_queue, self.anchor_queue, self.period, feature, anchor)
 
-    def _ego_anchor(self, b: int, keep: torch.Tensor) -> torch.Tensor:
+    def _ego_anchor(self, b: int, keep: torch.Tensor, ego_status: Optional[torch.Tensor]) -> torch.Tensor:
         anchor = self.ego_anchor[None].repeat(b, 1, 1)
-        if self.prev_ego_status is not None:
+        if self.ego_anchor_speed == "can_bus":
+            if ego_status is None:
+                raise InputError("motion planner batch", "field 'ego_status' (B, 10) CAN bus (ego_anchor_speed="
+                                 "'can_bus')", "none", "use the images loader, or ego_anchor_speed='predicted'")
+            anchor[..., VY] = ego_status[:, None, STATUS_VELOCITY].to(anchor)
+        elif self.prev_ego_status is not None:
             speed = torch.where(keep[:, None], self.prev_ego_status[..., STATUS_VELOCITY], 0.0)
             anchor[..., VY] = speed.to(anchor)
         return anchor

@@ -102,7 +102,7 @@ class SparseDrivePlanner(SparsePerception):
         """One perception pass (or the cached one of a loader-"features" batch) and the motion planner on it."""
         if batch.get(CACHED_FEATURES):
             out, mask = self.cached_perception(batch)
-            metas = {k: batch[k] for k in ("T_global", "T_global_inv")}
+            metas = {k: batch[k] for k in ("T_global", "T_global_inv", "ego_status") if k in batch}
         else:
             out, metas = self.perceive(batch), self.metas(batch)
             mask = self.det_head.instance_bank.mask

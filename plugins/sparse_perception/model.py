@@ -26,6 +26,8 @@ from .resnet import ResNet
 
 
 META_KEYS = ("projection_mat", "image_wh", "timestamp", "T_global", "T_global_inv")
+#: Batch fields passed on in the metas when present (the CAN-bus ego status for a planner that reads it).
+OPTIONAL_META_KEYS = ("ego_status",)
 
 
 @dataclass
@@ -102,7 +104,7 @@ class SparsePerception(DrivingModel):
         if missing:
             raise InputError("SparsePerception batch", f"fields {list(META_KEYS)} (data.loader='images')",
                              f"missing {missing}", "train / test with DataConfig(loader='images')")
-        return {k: batch[k] for k in META_KEYS}
+        return {k: batch[k] for k in META_KEYS + OPTIONAL_META_KEYS if k in batch}
 
     def perceive(self, batch: Mapping[str, Any]) -> PerceptionOutput:
         """Run the network on one frame per sample: FPN levels and both heads' outputs (temporal banks advance)."""
