@@ -204,3 +204,25 @@ def test_test_on_features_matches_the_live_test(infos, cache, features_run, tmp_
     gt, card = load_gt_cache(infos, "val"), get_protocol("sparsedrive")
     a_l2, b_l2 = (score_planning(load_predictions(p), gt, [card])["sparsedrive"].table()["L2"] for p in (feats, live))
     assert np.allclose(a_l2, b_l2, atol=1e-3)
+
+
+def test_resume_on_features_is_exact(infos, cache, features_run, tmp_path):
+    """Resumed from its first checkpoint (the cache moved: data.features_dir may change), the run ends bit-identical,
+    the planner's queue and the cached stream's timestamps included."""
+    import shutil
+
+    moved, cut = str(tmp_path / "moved"), str(tmp_path / "cut")
+    shutil.copytree(cache, moved)
+    os.makedirs(cut)
+    shutil.copy(ck.WorkDir(features_run).checkpoint(1), cut)
+    ck.WorkDir(cut).mark_latest(ck.WorkDir(cut).checkpoint(1), 1)
+    with torch_threads(1):
+        train(_features(infos, moved, "train.iterations=3"), cut, device="cpu", progress=False, resume=True)
+    a = torch.load(ck.WorkDir(features_run).latest(), weights_only=True)["model"]
+    b = torch.load(ck.WorkDir(cut).latest(), weights_only=True)["model"]
+    tensors = [k for k in a if isinstance(a[k], torch.Tensor)]
+    assert len(tensors) > 200 and all(torch.equal(a[k], b[k]) for k in tensors)
+    bank = "det_head.instance_bank._extra_state"
+    assert torch.equal(a[bank]["cached_timestamp"], b[bank]["cached_timestamp"])
+    queue = "motion_plan_head.instance_queue._extra_state"
+    assert torch.equal(a[queue]["feature_queue"][-1], b[queue]["feature_queue"][-1])

@@ -49,7 +49,8 @@ log = logging.getLogger("ddeval")
 #: Config keys that may change between a run and its resume (bookkeeping); anything else is refused.
 RESUME_MAY_CHANGE = ("train.checkpoint_interval", "train.log_interval", "train.max_nonfinite_steps",
                      "data.num_workers", "data.infos_dir", "train.iterations", "train.find_unused_parameters",
-                     "model.init_from")  # init_from: applied at iteration 0 only, never on resume
+                     "model.init_from",  # init_from: applied at iteration 0 only, never on resume
+                     "data.features_dir")  # where the feature cache lies (its content is checked on every start)
 
 
 class NonFiniteLossError(DdevalError):
@@ -395,7 +396,8 @@ def train(experiment: Any, work_dir: str, resume: bool = False, overwrite: bool 
     Under torchrun the process group is joined here (gloo on CPU, NCCL on CUDA) unless ``ctx`` is given.
     """
     if experiment.data.loader == "features":  # the cache's stage-1 weights (or model.init_from naming them)
-        init_from = features_init_from(experiment)
+        resuming = resume and ck.WorkDir(work_dir).latest() is not None
+        init_from = None if resuming else features_init_from(experiment)
     else:  # refuses an unset model.init_from before any file is made
         init_from = ck.init_from_setting(experiment.model)
     own = ctx is None

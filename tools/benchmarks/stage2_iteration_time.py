@@ -74,6 +74,7 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     work = args.work or tempfile.mkdtemp(prefix="stage2-bench-")
+    os.makedirs(work, exist_ok=True)
     infos = args.infos or tiny_infos(work)
     common = list(args.set) + [f"data.infos_dir={infos}", f"train.iterations={args.iterations}", "train.log_interval=1",
                                f"train.checkpoint_interval={args.iterations}"]
