@@ -22,6 +22,7 @@ from ddeval.engine.convert_checkpoint import (SPARSEDRIVE, WEIGHTS_FORMAT, Uncon
 from ddeval.engine.test import build_model
 from ddeval.errors import InputError
 from ddeval.fileio import sha256_file
+from test_architecture_parity import ram_dir  # noqa: F401  (fixture: a folder in /dev/shm for the 300 MB files)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY1 = os.path.join(ROOT, "configs", "tiny_stage1.py")
@@ -262,3 +263,64 @@ def test_converted_stage1_is_a_model_init_from_for_stage2(tmp_path):
     assert info["sha256"] == sha256_file(out) and info["iteration"] is None and info["missing"] == head
     state = model.state_dict()
     assert all(torch.equal(state[SPARSEDRIVE.model_key(k)], v) for k, v in ref1.items() if k != FIX_SCALE)
+
+
+# ------------------------------------------------------------------------------------------------ DiffusionDrive
+TINY_DD = os.path.join(ROOT, "configs", "tiny_stage2_diffusion.py")
+DD_CONFIG = os.path.join(ROOT, "configs", "diffusiondrive_small_stage2.py")
+DD_MANIFEST = os.path.join(ROOT, "tests", "data", "reference_checkpoints", "diffusiondrive_small_stage2.json")
+
+
+def test_diffusiondrive_tiny_converts_loads_into_ddeval_test_and_keeps_every_value(tmp_path, capsys):
+    ref = _reference_state(TINY_DD, seed=3)
+    assert any(".diff_layers." in k for k in ref) and any(".interact_layers." in k for k in ref)
+    src = _save_mmcv(tmp_path / "dd.pth", ref)
+    out = str(tmp_path / "dd.pt")
+    assert main(["--quiet", "convert-checkpoint", "--from", "diffusiondrive", src, "--config", TINY_DD,
+                 "--out", out]) == 0
+    line = capsys.readouterr().out
+    n = len(ref)
+    assert line.startswith(f"wrote {out}: DiffusionDrivePlanner ") and f"from {n - 1} of {n} reference" in line
+    assert "assumed: head.motion_plan_head.diff_layers.*.weights_fc" in line and "waypoint-major" in line
+    prov = json.loads(ck.load_checkpoint(out)["converted_from"])
+    assert prov["source"] == "diffusiondrive" and prov["dropped"] == [FIX_SCALE] and len(prov["assumptions"]) == 1
+    state = build_model(load_config(TINY_DD), out, torch.device("cpu"))["model"].state_dict()
+    assert all(torch.equal(state[SPARSEDRIVE.model_key(k)], v) for k, v in ref.items() if k != FIX_SCALE)
+
+
+def test_a_sparsedrive_stage2_checkpoint_is_refused_by_the_diffusiondrive_config(tmp_path, stage2_ref):
+    with pytest.raises(InputError) as info:
+        convert("diffusiondrive", _save_mmcv(tmp_path / "sd.pth", stage2_ref), TINY_DD, str(tmp_path / "o.pt"))
+    text = str(info.value)
+    assert "--from diffusiondrive" in text and "unmatched reference keys (" in text
+    assert "head.motion_plan_head.layers." in text and "motion_plan_head.diff_layers." in text
+    assert not os.path.exists(tmp_path / "o.pt")
+
+
+def test_the_released_diffusiondrive_manifest_converts_loads_strictly_and_keeps_its_values(ram_dir):  # noqa: F811
+    """A state dict of the released model's 1,434 keys and shapes (random fp16 values: half the bytes, cast to
+    float32 exactly) converts for configs/diffusiondrive_small_stage2.py: 1,433 of 1,434 tensors mapped, the one
+    dropped the key-point constant; the output (loaded strictly by `convert`) holds every value. The manifest
+    cannot tell whether weights_fc's 30 key points are waypoint- or height-major (the same shape either way)."""
+    manifest = json.load(open(DD_MANIFEST))
+    both = {**manifest["params"], **manifest["buffers"]}
+    g = torch.Generator().manual_seed(7)
+    ref: "OrderedDict[str, torch.Tensor]" = OrderedDict()
+    for key in manifest["state_dict_key_order"]:
+        shape = tuple(both[key])
+        ref[key] = (torch.randint(0, 9, shape, generator=g) if key.endswith("num_batches_tracked")
+                    else torch.randn(shape, generator=g).half())
+    src = _save_mmcv(ram_dir / "dd_small.pth", ref)
+    out = str(ram_dir / "dd_small.pt")
+    summary = convert("diffusiondrive", src, DD_CONFIG, out)
+    assert (summary["mapped"], summary["reference_tensors"], summary["dropped"]) == (1433, 1434, [FIX_SCALE])
+    assert summary["model"] == "DiffusionDrivePlanner"
+    os.unlink(src)
+    # convert() loaded it strictly into the config's model; the file holds exactly that model's tensors
+    converted = ck.model_state_from(ck.load_checkpoint(out), out)
+    tensors = {k: v for k, v in converted.items() if isinstance(v, torch.Tensor)}
+    assert len(tensors) == summary["model_tensors"] == 1433 and summary["parameters"] == 92_043_562 - 129
+    for key, value in ref.items():
+        if key != FIX_SCALE:
+            ours = tensors[SPARSEDRIVE.model_key(key)]
+            assert torch.equal(ours, value.to(ours.dtype)), key

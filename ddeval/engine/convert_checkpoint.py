@@ -1,14 +1,16 @@
 """``ddeval convert-checkpoint``: a released reference checkpoint -> a ddeval weights file, strictly.
 
-``ddeval convert-checkpoint --from sparsedrive IN.pth --config CONFIG --out OUT.pt [--overwrite] [--set k=v ...]``
+``ddeval convert-checkpoint --from {sparsedrive,diffusiondrive} IN.pth --config CONFIG --out OUT.pt [--overwrite]
+[--set k=v ...]``
 
 The source is an mmcv-layout file (``{"state_dict": ..., "meta": ..., "optimizer": ...}``) written by the
 reference code. Its ``state_dict`` keys are renamed by a prefix map (:data:`LAYOUTS`) onto the model that CONFIG
 builds, and the conversion succeeds only when every reference tensor lands on exactly one model tensor of the same
 shape and every model tensor is filled. The documented exceptions are the only ones:
 
-* reference keys in ``LAYOUTS[...].dropped`` (SparseDrive: the instance bank's key-point generator constant
-  ``head.det_head.instance_bank.anchor_handler.fix_scale``, which the model here does not hold) are dropped;
+* reference keys in ``LAYOUTS[...].dropped`` (SparseDrive and DiffusionDrive: the instance bank's key-point
+  generator constant ``head.det_head.instance_bank.anchor_handler.fix_scale``, which the model here does not hold)
+  are dropped;
 * model entries that are not tensors (``*._extra_state``: the instance banks' and the motion queue's run-time
   caches) are taken from the freshly built model (empty caches), as a fresh training run starts.
 
@@ -29,7 +31,8 @@ The output is a ddeval *weights* file (no optimiser, so ``ddeval train --resume`
     config                   JSON text of the resolved config CONFIG (``ddeval test`` compares it with its own)
     anchors                  JSON text: the anchors are the checkpoint's (kind, count, source sha256)
     converted_from           JSON text: source kind, path, sha256, how it was read, the objects not constructed,
-                             mapped / dropped / run-time keys, the mmcv meta (non-JSON values as text)
+                             mapped / dropped / run-time keys, the layout's assumptions (``Layout.assumptions``),
+                             the mmcv meta (non-JSON values as text)
     torch_version, ddeval_version, created
 
 ``ddeval test CONFIG --checkpoint OUT.pt`` and ``model.init_from`` read it through
@@ -74,12 +77,14 @@ SHOWN = 10  # keys listed per kind of difference in an error
 class Layout:
     """How a reference code base names its tensors: ``prefixes`` (reference prefix -> model prefix, tried in
     order), ``dropped`` (reference keys with no counterpart here, by design), ``stage_prefixes`` (reference
-    prefix -> the stage that adds it, for the error hints)."""
+    prefix -> the stage that adds it, for the error hints), ``assumptions`` (what the names and shapes cannot
+    check about a tensor's meaning: recorded in the output's provenance)."""
 
     name: str
     prefixes: Tuple[Tuple[str, str], ...]
     dropped: Tuple[str, ...] = ()
     stage_prefixes: Tuple[Tuple[str, str], ...] = ()
+    assumptions: Tuple[str, ...] = ()
 
     def model_key(self, ref_key: str) -> Optional[str]:
         """The model key a reference key maps to (None: no prefix of the map fits)."""
@@ -108,7 +113,16 @@ SPARSEDRIVE = Layout(
     stage_prefixes=(("head.motion_plan_head.", "stage 2"),),
 )
 
-LAYOUTS: Dict[str, Layout] = {"sparsedrive": SPARSEDRIVE}
+#: DiffusionDrive (hustvl/DiffusionDrive, nuScenes branch): SparseDrive's detector with its own ``motion_plan_head``
+#: (``interact_layers``, ``diff_layers``, ``plan_pos_encoder``, ``time_mlp``; the names here are the reference's), so
+#: the same prefixes and the same dropped constant; its stage 1 is SparseDrive's (convert that with either name).
+DIFFUSIONDRIVE = dataclasses.replace(
+    SPARSEDRIVE, name="diffusiondrive",
+    assumptions=("head.motion_plan_head.diff_layers.*.weights_fc (8 groups x 4 levels x 30 key points): the 30 "
+                 "trajectory key points taken waypoint-major (waypoint 0 at its 5 heights, then waypoint 1, ...); "
+                 "the state dict's shapes cannot tell this from height-major (docs/diffusiondrive.md)",))
+
+LAYOUTS: Dict[str, Layout] = {"sparsedrive": SPARSEDRIVE, "diffusiondrive": DIFFUSIONDRIVE}
 
 
 # ------------------------------------------------------------------------------------------------ key matching
@@ -421,7 +435,8 @@ def convert(layout_name: str, in_path: str, config_path: str, out_path: str, ove
     provenance = {"source": layout.name, "path": os.path.abspath(in_path), "sha256": sha,
                   "read_with": src.read_with, "not_constructed": src.not_constructed,
                   "mapped": len(m.mapping), "reference_tensors": len(src.state_dict), "dropped": m.dropped,
-                  "runtime_state_from_fresh_model": m.runtime, "meta": _jsonable(src.meta)}
+                  "runtime_state_from_fresh_model": m.runtime, "assumptions": list(layout.assumptions),
+                  "meta": _jsonable(src.meta)}
     obj = {"format": WEIGHTS_FORMAT, "format_version": WEIGHTS_FORMAT_VERSION, "state_dict": state,
            "config": json.dumps(config_to_dict(experiment), sort_keys=True),
            "anchors": json.dumps(anchors, sort_keys=True), "converted_from": json.dumps(provenance, sort_keys=True),
@@ -430,7 +445,8 @@ def convert(layout_name: str, in_path: str, config_path: str, out_path: str, ove
     n_params = sum(p.numel() for p in model.parameters())
     return {"out": out_path, "mapped": len(m.mapping), "reference_tensors": len(src.state_dict),
             "dropped": m.dropped, "runtime": m.runtime, "model_tensors": len(state) - len(m.runtime),
-            "parameters": n_params, "sha256": sha, "read_with": src.read_with, "model": type(model).__name__}
+            "parameters": n_params, "sha256": sha, "read_with": src.read_with, "model": type(model).__name__,
+            "assumptions": list(layout.assumptions)}
 
 
 # ------------------------------------------------------------------------------------------------ CLI
@@ -440,7 +456,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--from", dest="source", required=True, choices=sorted(LAYOUTS),
                    help="the code base that wrote IN (its tensor names)")
     p.add_argument("--config", required=True, help="ddeval config of the same model (e.g. "
-                   "configs/sparsedrive_small_stage1.py); the output loads into the model it builds")
+                   "configs/sparsedrive_small_stage1.py, configs/diffusiondrive_small_stage2.py); the output loads "
+                   "into the model it builds")
     p.add_argument("--out", required=True, help="ddeval weights file to write (.pt)")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -453,5 +470,6 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {s['out']}: {s['model']} {s['model_tensors']} tensors ({s['parameters']:,} parameters) from "
           f"{s['mapped']} of {s['reference_tensors']} reference tensors ({len(s['dropped'])} dropped: "
           f"{', '.join(s['dropped']) or 'none'}; {len(s['runtime'])} run-time states from the fresh model); "
-          f"source sha256 {s['sha256']}; read with {s['read_with']}")
+          f"source sha256 {s['sha256']}; read with {s['read_with']}"
+          + "".join(f"; assumed: {a}" for a in s["assumptions"]))
     return 0
