@@ -1,20 +1,19 @@
 """Config dataclass of DiffusionDrive (nuScenes) stage 2 (SparseDrive's stage-2 settings + the diffusion planner);
 `build()` makes a `DiffusionDrivePlanner`. Defaults are the released model (spec/model.md §3): 2 cascade layers,
-training noise t < 40, the GT command's 6 anchors, inference from t = 8 with labels [20, 0] ("reference")."""
+training noise t < 40, the GT command's 6 anchors, inference from t = 8 with labels [20, 0] ("reference").
+`prior="gaussian"` is the vanilla diffusion policy on the same decoder and inputs (docs/diffusiondrive.md)."""
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, List, Optional
+from typing import Any, Dict, List, Optional
 
 from ddeval.config import positive
 from ddeval.errors import InputError
 from ddeval_plugins.motion_planning.configs import SparseDriveConfig
-from ddeval_plugins.motion_planning.mode_queries import (expected_motion_shape, expected_plan_shape,
-                                                          init_motion_anchors, init_plan_anchors, load_mode_anchors)
 
-from .head import ANCHOR_MODES, build_diffusion_head
-from .model import DiffusionDrivePlanner
+from .head import ANCHOR_MODES, PRIORS, build_diffusion_head, check_prior
+from .model import CACHED_METAS, DiffusionDrivePlanner, pooled_levels
 from .schedule import NUM_TRAIN_TIMESTEPS, SCHEDULES, InferenceSchedule, inference_schedule
 
 
@@ -30,6 +29,9 @@ class DiffusionDriveConfig(SparseDriveConfig):
     released code, labels round(arange(steps) t_trunc / steps) reversed, output the last call's raw regression;
     "ddim": labels = the actual noise levels, output the final DDIM sample), `steps` decoder calls, `t_start` noise
     level of the start sample, `n_infer` noisy samples (None: one per anchor; mode i starts from anchor i mod K).
+    `prior`: "anchors" (DiffusionDrive) or "gaussian" (the vanilla diffusion policy: training noises K copies of
+    the GT at t < t_trunc, set 1000, with an L1 loss on every mode and no classification; inference from pure noise,
+    which needs schedule "ddim" with t_start 999: steps=20, n_infer=20 are the paper's roadmap row).
     """
 
     schedule: str = "reference"
@@ -40,6 +42,7 @@ class DiffusionDriveConfig(SparseDriveConfig):
     anchors: str = "gt_command"
     num_cascade: int = 2
     map_cross_attention: bool = False
+    prior: str = "anchors"
 
     def inference_schedule(self) -> InferenceSchedule:
         """The `InferenceSchedule` of these settings (InputError when they make none)."""
@@ -58,29 +61,42 @@ class DiffusionDriveConfig(SparseDriveConfig):
             problems.append(f"t_trunc: expected at most {NUM_TRAIN_TIMESTEPS}, found {self.t_trunc}")
         if self.n_infer is not None:
             problems += positive(self, "n_infer")
+        if self.prior not in PRIORS:
+            problems.append(f"prior: expected one of {', '.join(PRIORS)}, found {self.prior!r}")
         if not problems:
-            try:
-                self.inference_schedule()
-            except InputError as exc:
-                problems.append(f"steps / t_start: {exc}")
+            problems += self._schedule_problems()
         return problems
+
+    def _schedule_problems(self) -> List[str]:
+        """The InputError of a schedule these settings make none of, or of a prior it does not fit."""
+        try:
+            schedule = self.inference_schedule()
+        except InputError as exc:
+            return [f"steps / t_start: {exc}"]
+        try:
+            check_prior(self.prior, schedule)
+        except InputError as exc:
+            return [f"prior: {exc}"]
+        return []
+
+    def feature_cache_key(self) -> Dict[str, Any]:
+        """SparseDrive's key plus what `planner_inputs` stores beyond its: every FPN level of every camera and the
+        camera matrices (a SparseDrive cache lacks them, so a DiffusionDrive run refuses it with this difference)."""
+        stored = {"feature_levels": [[lv, list(cams)] for lv, cams in pooled_levels(self.num_levels, self.num_cams)],
+                  "metas": list(CACHED_METAS)}
+        return {**super().feature_cache_key(), "planner_inputs": stored}
 
     def build(self) -> DiffusionDrivePlanner:  # type: ignore[override]
         stage1 = super(SparseDriveConfig, self).build()  # the perception only: the head is ours
-        c, k, t = self.num_det_classes, self.fut_mode, self.fut_ts
-        kinds = {"motion": (self.motion_anchors, expected_motion_shape(c, k, t), lambda: init_motion_anchors(c, k, t)),
-                 "plan": (self.plan_anchors, expected_plan_shape(self.ego_fut_mode, self.ego_fut_ts),
-                          lambda: init_plan_anchors(self.ego_fut_mode, self.ego_fut_ts))}
-        loaded = {k: load_mode_anchors(path, k, shape, make) for k, (path, shape, make) in kinds.items()}
-        (motion, motion_meta), (plan, plan_meta) = loaded["motion"], loaded["plan"]
+        motion, plan, anchor_meta = self.mode_anchors()
         head = build_diffusion_head(
             motion, plan, self.embed_dims, self.num_groups, self.dropout, self.motion_layers, self.queue_length,
             self.tracking_threshold, self.ego_feature_map_scale, self.num_det, self.num_map, self.num_groups,
             self.num_levels, self.num_cams, self.num_cascade, self.map_cross_attention, self.anchors, self.t_trunc,
-            self.inference_schedule(), self.n_infer)
-        meta = {**stage1.anchor_metadata, "motion": motion_meta, "plan": plan_meta}
-        return DiffusionDrivePlanner(stage1, head, self.use_rescore, self.rescore_reference_bug, meta,
-                                     self.norm_eval)
+            self.inference_schedule(), self.n_infer, self.prior, self.ego_anchor_speed)
+        planner = DiffusionDrivePlanner(stage1, head, self.use_rescore, self.rescore_reference_bug,
+                                        {**stage1.anchor_metadata, **anchor_meta}, self.norm_eval)
+        return self.declare_inputs(planner)
 
 
 def from_sparsedrive(experiment: Any, name: str, **diffusion: Any) -> Any:

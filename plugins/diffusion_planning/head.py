@@ -27,9 +27,25 @@ from .decoder import (WAYPOINT_EMBED_DIMS, DiffusionLayers, diffusion_layer_buil
                       plan_pos_encoder, time_mlp)
 from .interaction import EgoKeepingQueue, MotionStatusRefinement, build_interact_layers
 from .normalize import TrajectoryNormalizer
-from .schedule import InferenceSchedule, TruncatedDiffusion, inference_schedule, training_timesteps
+from .schedule import (NUM_TRAIN_TIMESTEPS, InferenceSchedule, TruncatedDiffusion, inference_schedule,
+                       training_timesteps)
 
 ANCHOR_MODES = ("gt_command", "all")
+#: Where a diffusion starts: "anchors" (DiffusionDrive: the anchors noised to a truncated level) or "gaussian" (the
+#: vanilla diffusion policy: training noises the GT over the whole schedule, inference starts from pure noise).
+PRIORS = ("anchors", "gaussian")
+
+
+def check_prior(prior: str, schedule: InferenceSchedule) -> None:
+    """InputError unless `prior` is one of PRIORS and, for "gaussian", the schedule is a genuine DDIM from the top
+    noise level (pure noise is the sample at t = 999; the labels must be the actual noise levels)."""
+    if prior not in PRIORS:
+        raise InputError("diffusion prior", f"one of {', '.join(PRIORS)}", repr(prior))
+    top = NUM_TRAIN_TIMESTEPS - 1
+    if prior == "gaussian" and (schedule.raw_output or schedule.start_t != top):
+        raise InputError("diffusion prior 'gaussian' (pure-noise start)", f"schedule 'ddim' with t_start {top}",
+                         f"schedule {schedule.name!r} with t_start {schedule.start_t}",
+                         f"set schedule='ddim', t_start={top} (e.g. steps=20 for labels 999, 949, ..., 49)")
 
 
 @dataclass
@@ -60,14 +76,18 @@ class DiffusionPlanOutput:
 
     Attributes:
         motion: part 1's output (motion, ego status; its plan lists hold None).
-        anchors: (B, K, T, 2) per-step displacements of the anchors diffused (plan_anchor[command] or all 18).
+        anchors: (B, K, T, 2) per-step displacements of the anchors diffused (plan_anchor[command] or all 18);
+            with the "gaussian" prior the anchors of the same selection, used only for their count K.
         plan_classification / plan_prediction: per cascade layer of the last decoder call, (B, N) logits and
             (B, N, T, 2) per-step displacements (m).
         trajectories, logits: the output, (B, N, T, 2) per-step displacements and (B, N) logits (training: the last
-            layer's; "reference": the last call's raw regression; "ddim": the final DDIM sample).
+            layer's; "reference": the last call's raw regression; "ddim": the final DDIM sample). With the
+            "gaussian" prior (no classification loss) the logits are zeros: no mode is preferred.
         timesteps: (B,) the training noise levels (None at inference). labels: the timestep labels of the calls.
-        noise: (B, N, T, 2) the noise added to the anchors, normalised units.
-        anchor_index: (N,) the anchor each mode starts from.
+        noise: (B, N, T, 2) the noise added to the anchors (the GT in training with "gaussian"; the start itself at
+            inference with "gaussian"), normalised units.
+        anchor_index: (N,) the anchor each mode starts from (-1: none, the "gaussian" prior).
+        prior: "anchors" or "gaussian" (what the losses supervise).
     """
 
     motion: MotionPlanOutput
@@ -80,6 +100,7 @@ class DiffusionPlanOutput:
     labels: Tuple[int, ...] = ()
     noise: Optional[torch.Tensor] = None
     anchor_index: Optional[torch.Tensor] = None
+    prior: str = "anchors"
 
 
 class DiffusionPlanningHead(MotionPlanningHead):
@@ -93,12 +114,15 @@ class DiffusionPlanningHead(MotionPlanningHead):
         anchors: "gt_command" (the GT command's K_e anchors, the released code) or "all" (the 3 K_e together).
         t_trunc: training noise levels {0, ..., t_trunc - 1}. schedule: the `InferenceSchedule`.
         n_infer: noisy samples at inference (None: one per anchor); mode i starts from anchor i mod K.
+        prior: "anchors" (DiffusionDrive) or "gaussian" (the vanilla diffusion policy: K noisy copies of the GT in
+            training, t over {0, ..., t_trunc - 1}; inference from pure noise with a "ddim" schedule from t = 999).
     """
 
     def __init__(self, motion_anchor: np.ndarray, plan_anchor: np.ndarray, instance_queue: EgoKeepingQueue,
                  interact_layers: nn.ModuleList, diff_layers: DiffusionLayers, embed_dims: int = 256,
                  num_det: int = 50, num_map: int = 10, anchors: str = "gt_command", t_trunc: int = 40,
-                 schedule: Optional[InferenceSchedule] = None, n_infer: Optional[int] = None):
+                 schedule: Optional[InferenceSchedule] = None, n_infer: Optional[int] = None,
+                 prior: str = "anchors"):
         super().__init__(motion_anchor, plan_anchor, instance_queue, interact_layers, embed_dims, num_det, num_map)
         self.interact_layers = self._modules.pop("layers")  # the reference's name; `layers` reads it (property)
         if not isinstance(self.interact_layers[-1], MotionStatusRefinement):
@@ -112,6 +136,8 @@ class DiffusionPlanningHead(MotionPlanningHead):
         self.diffusion = TruncatedDiffusion()
         self.anchors, self.t_trunc, self.n_infer = anchors, t_trunc, n_infer
         self.schedule = schedule or inference_schedule("reference", 2, 8, t_trunc)
+        check_prior(prior, self.schedule)
+        self.prior = prior
 
     @property
     def layers(self) -> nn.ModuleList:  # type: ignore[override]
@@ -187,8 +213,8 @@ class DiffusionPlanningHead(MotionPlanningHead):
     def forward(self, det: HeadOutput, map_out: HeadOutput, feature_maps: Sequence[torch.Tensor],  # type: ignore
                 metas: Mapping[str, Any], anchor_encoder: nn.Module, mask: Optional[torch.Tensor],
                 command: torch.Tensor, noise: Optional[torch.Tensor] = None,
-                generator: Optional[torch.Generator] = None,
-                timesteps: Optional[torch.Tensor] = None) -> DiffusionPlanOutput:
+                generator: Optional[torch.Generator] = None, timesteps: Optional[torch.Tensor] = None,
+                gt_trajectory: Optional[torch.Tensor] = None) -> DiffusionPlanOutput:
         """One frame: part 1's interaction (queue updated), then one noisy decoder pass (training mode) or the
         inference schedule (eval mode).
 
@@ -199,13 +225,22 @@ class DiffusionPlanningHead(MotionPlanningHead):
             noise: (B, N, T, 2) normalised noise (training N = K; inference N = n_infer), else drawn.
             generator: the CPU generator noise (and training timesteps) are drawn from (None: torch's global one).
             timesteps: (B,) training noise levels (else uniform over {0, ..., t_trunc - 1}).
+            gt_trajectory: (B, T, 2) absolute GT waypoints (m): what the "gaussian" prior noises in training.
         """
         motion = super().forward(det, map_out, feature_maps, metas, anchor_encoder, mask)
         ctx = self.take_context(det, map_out, feature_maps, metas, command)
         anchors = self.anchor_steps(command)
         if self.training:
-            return self.train_pass(motion, ctx, anchors, noise, generator, timesteps)
+            clean = anchors if self.prior == "anchors" else self.gt_copies(gt_trajectory, anchors)
+            return self.train_pass(motion, ctx, anchors, noise, generator, timesteps, clean)
         return self.sample(motion, ctx, anchors, noise, generator)
+
+    def gt_copies(self, gt_trajectory: Optional[torch.Tensor], anchors: torch.Tensor) -> torch.Tensor:
+        """(B, K, T, 2) per-step displacements of the GT, one copy per anchor slot (the "gaussian" prior's x0)."""
+        if gt_trajectory is None:
+            raise InputError("diffusion prior 'gaussian' in training", "the GT future 'ego_fut_trajs' (B, T, 2)",
+                             "none", "train with the images or features loader (both carry the GT future)")
+        return absolute_to_steps(gt_trajectory.to(anchors))[:, None].expand_as(anchors)
 
     def _noise(self, shape: Tuple[int, ...], noise: Optional[torch.Tensor], generator: Optional[torch.Generator],
                like: torch.Tensor) -> torch.Tensor:
@@ -218,29 +253,45 @@ class DiffusionPlanningHead(MotionPlanningHead):
 
     def train_pass(self, motion: MotionPlanOutput, ctx: DecoderContext, anchors: torch.Tensor,
                    noise: Optional[torch.Tensor] = None, generator: Optional[torch.Generator] = None,
-                   timesteps: Optional[torch.Tensor] = None) -> DiffusionPlanOutput:
-        """Noisy anchors clamp(add_noise(norm(a), eps, t), -1, 1), t per sample, denormalised, one decoder call."""
-        b = anchors.shape[0]
+                   timesteps: Optional[torch.Tensor] = None,
+                   clean: Optional[torch.Tensor] = None) -> DiffusionPlanOutput:
+        """Noisy trajectories clamp(add_noise(norm(x0), eps, t), -1, 1), t per sample, denormalised, one decoder
+        call; x0 = `clean` (B, K, T, 2) (the anchors, or the GT copies of the "gaussian" prior)."""
+        b, k = anchors.shape[:2]
+        x0 = anchors if clean is None else clean
         t = training_timesteps(b, self.t_trunc, anchors.device, generator) if timesteps is None else timesteps
-        eps = self._noise(tuple(anchors.shape), noise, generator, anchors)
-        noisy = self.diffusion.add_noise(self.normalizer.normalize(anchors), eps, t).clamp(-1.0, 1.0)
+        eps = self._noise(tuple(x0.shape), noise, generator, x0)
+        noisy = self.diffusion.add_noise(self.normalizer.normalize(x0), eps, t).clamp(-1.0, 1.0)
         cls, reg = self.decode(self.normalizer.denormalize(noisy), t, ctx)
-        return DiffusionPlanOutput(motion, anchors, cls, reg, reg[-1], cls[-1], t.to(anchors.device),
-                                   noise=eps, anchor_index=torch.arange(anchors.shape[1], device=anchors.device))
+        return DiffusionPlanOutput(motion, anchors, cls, reg, reg[-1], self.output_logits(cls[-1]),
+                                   t.to(anchors.device), noise=eps, anchor_index=self.start_index(k, k, anchors),
+                                   prior=self.prior)
+
+    def output_logits(self, logits: torch.Tensor) -> torch.Tensor:
+        """The logits that rank the modes: the last layer's, or zeros with the "gaussian" prior (its cls branch
+        has no loss, so no mode is preferred: top-1 is the first sample that the collision rescoring keeps)."""
+        return logits if self.prior == "anchors" else torch.zeros_like(logits)
+
+    def start_index(self, n: int, k: int, like: torch.Tensor) -> torch.Tensor:
+        """(N,) the anchor each mode starts from: i mod K, or -1 (none) with the "gaussian" prior."""
+        index = torch.arange(n, device=like.device)
+        return index % k if self.prior == "anchors" else torch.full_like(index, -1)
 
     def sample(self, motion: MotionPlanOutput, ctx: DecoderContext, anchors: torch.Tensor,
                noise: Optional[torch.Tensor] = None,
                generator: Optional[torch.Generator] = None) -> DiffusionPlanOutput:
-        """The inference schedule: N = n_infer modes (anchor i mod K each) noised to `start_t`, then one decoder call
-        per label (input: the sample clamped to [-1, 1], denormalised) and a DDIM step on the last layer's
-        normalised regression."""
+        """The inference schedule: N = n_infer modes (anchor i mod K each) noised to `start_t` (the "gaussian"
+        prior: the noise itself, whatever the anchors), then one decoder call per label (input: the sample clamped
+        to [-1, 1], denormalised) and a DDIM step on the last layer's normalised regression."""
         b, k = anchors.shape[:2]
         n = k if self.n_infer is None else self.n_infer
-        index = torch.arange(n, device=anchors.device) % k
-        start = anchors[:, index]
-        eps = self._noise((b, n) + tuple(start.shape[2:]), noise, generator, start)
+        index = self.start_index(n, k, anchors)
+        eps = self._noise((b, n) + tuple(anchors.shape[2:]), noise, generator, anchors)
         s = self.schedule
-        sample = self.diffusion.add_noise(self.normalizer.normalize(start), eps, torch.full((b,), s.start_t))
+        sample = eps
+        if self.prior == "anchors":
+            start = self.normalizer.normalize(anchors[:, index])
+            sample = self.diffusion.add_noise(start, eps, torch.full((b,), s.start_t))
         cls: List[torch.Tensor] = []
         reg: List[torch.Tensor] = []
         for label, target in zip(s.labels, s.targets):
@@ -248,8 +299,8 @@ class DiffusionPlanningHead(MotionPlanningHead):
             cls, reg = self.decode(traj, torch.full((b,), label, device=anchors.device), ctx)
             sample = self.diffusion.step(self.normalizer.normalize(reg[-1]), label, sample, target)
         out = reg[-1] if s.raw_output else self.normalizer.denormalize(sample)
-        return DiffusionPlanOutput(motion, anchors, cls, reg, out, cls[-1], labels=s.labels, noise=eps,
-                                   anchor_index=index)
+        return DiffusionPlanOutput(motion, anchors, cls, reg, out, self.output_logits(cls[-1]), labels=s.labels,
+                                   noise=eps, anchor_index=index, prior=self.prior)
 
 
 def build_diffusion_head(motion_anchor: np.ndarray, plan_anchor: np.ndarray, embed_dims: int = 256,
@@ -258,7 +309,8 @@ def build_diffusion_head(motion_anchor: np.ndarray, plan_anchor: np.ndarray, emb
                          num_map: int = 10, num_groups: int = 8, num_levels: int = 4, num_cams: int = 6,
                          num_cascade: int = 2, map_cross_attention: bool = False, anchors: str = "gt_command",
                          t_trunc: int = 40, schedule: Optional[InferenceSchedule] = None,
-                         n_infer: Optional[int] = None) -> DiffusionPlanningHead:
+                         n_infer: Optional[int] = None, prior: str = "anchors",
+                         ego_anchor_speed: str = "predicted") -> DiffusionPlanningHead:
     """DiffusionDrive's `motion_plan_head` (defaults: the released nuScenes model); anchors already shape-checked."""
     fut_mode, fut_ts = motion_anchor.shape[1:3]
     ego_fut_ts = plan_anchor.shape[2]
@@ -267,6 +319,7 @@ def build_diffusion_head(motion_anchor: np.ndarray, plan_anchor: np.ndarray, emb
     builders = diffusion_layer_builders(embed_dims, num_heads, dropout, num_groups, num_levels, num_cams,
                                         ego_fut_ts)
     diff = DiffusionLayers(diffusion_operation_order(num_cascade, map_cross_attention), builders)
-    queue = EgoKeepingQueue(embed_dims, queue_length, tracking_threshold, feature_map_scale)
+    queue = EgoKeepingQueue(embed_dims, queue_length, tracking_threshold, feature_map_scale,
+                            ego_anchor_speed=ego_anchor_speed)
     return DiffusionPlanningHead(motion_anchor, plan_anchor, queue, interact, diff, embed_dims, num_det, num_map,
-                                 anchors, t_trunc, schedule, n_infer)
+                                 anchors, t_trunc, schedule, n_infer, prior)

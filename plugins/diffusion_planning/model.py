@@ -4,7 +4,9 @@
 to a stage-1 checkpoint) whose head plans by denoising anchors. Training mode: stage-1 losses + motion, status and
 diffusion losses. Eval mode: one `Prediction` per frame: plan = the top mode after part 1's collision rescoring,
 candidates / scores = every mode (n_infer), detection, map, and in `extras` the motion forecasts and ego status.
-The planning parts take an existing perception pass (`PerceptionOutput`), so a cached-features path can reuse them.
+The planning parts take an existing perception pass (`PerceptionOutput`): on a loader-"features" batch it is the
+cached one (`planner_inputs` then stores every FPN level of every camera, `feature_levels`, and the cameras'
+`projection_mat` / `image_wh`, `cached_metas`, which the trajectory pooler reads).
 
 Start noise: `batch["plan_noise"]` (B, n_infer, T, 2) in normalised units when given (to repeat a run exactly or
 feed another implementation the same noise); else drawn from the model's CPU generator, seeded at its first use
@@ -13,7 +15,7 @@ metres, absolute waypoints 0.5 s apart.
 """
 from __future__ import annotations
 
-from typing import Any, Dict, Mapping, Optional
+from typing import Any, Dict, Mapping, Optional, Tuple
 
 import torch
 
@@ -28,6 +30,13 @@ from .losses import diffusion_head_losses
 
 #: Seeds of the noise generator are drawn below this bound from torch's global generator.
 _SEED_BOUND = 2 ** 62
+#: The metas a cached batch must give the head: part 1's poses and the cameras the trajectory pooler projects into.
+CACHED_METAS = ("T_global", "T_global_inv", "projection_mat", "image_wh")
+
+
+def pooled_levels(num_levels: int, num_cams: int) -> Tuple[Tuple[int, Tuple[int, ...]], ...]:
+    """`feature_levels` of the trajectory pooler: every FPN level (0 .. num_levels - 1) of every camera."""
+    return tuple((level, tuple(range(num_cams))) for level in range(num_levels))
 
 
 class DiffusionDrivePlanner(SparseDrivePlanner):
@@ -37,11 +46,15 @@ class DiffusionDrivePlanner(SparseDrivePlanner):
     Args: as `SparseDrivePlanner`, with a `DiffusionPlanningHead`.
     """
 
+    cached_metas = CACHED_METAS
+
     def __init__(self, stage1: SparsePerception, motion_plan_head: DiffusionPlanningHead, use_rescore: bool = True,
                  rescore_reference_bug: bool = True, anchor_metadata: Optional[Dict[str, Any]] = None,
                  norm_eval: bool = False):
         super().__init__(stage1, motion_plan_head, use_rescore, rescore_reference_bug, anchor_metadata, norm_eval)
         self._noise_generator: Optional[torch.Generator] = None
+        pooler = motion_plan_head.diff_layers[0]  # validated: every cascade layer starts with the pooler
+        self.feature_levels = pooled_levels(pooler.num_levels, pooler.num_cams)
 
     def reset(self) -> None:
         """Forget the banks and queues; the next frame seeds a new noise generator."""
@@ -63,29 +76,28 @@ class DiffusionDrivePlanner(SparseDrivePlanner):
                              "none", "use the images loader, which derives it from the GT future")
         return batch["command"]
 
-    def plan_head(self, out: PerceptionOutput, batch: Mapping[str, Any]) -> DiffusionPlanOutput:
-        """The planning head on an existing perception pass of `batch` (noise: `batch["plan_noise"]` or drawn)."""
+    def plan_head(self, out: PerceptionOutput, batch: Mapping[str, Any], metas: Mapping[str, Any],
+                  mask: Optional[torch.Tensor]) -> DiffusionPlanOutput:
+        """The planning head on a perception pass of `batch` with its metas and history mask (noise:
+        `batch["plan_noise"]` or drawn)."""
         noise = batch.get("plan_noise")
         generator = None if self.training or noise is not None else self.noise_generator()
-        return self.motion_plan_head(out.det, out.map, out.feature_maps, self.metas(batch),
-                                     self.det_head.anchor_encoder, self.det_head.instance_bank.mask,
-                                     self.command(batch), noise=noise, generator=generator)
+        return self.motion_plan_head(out.det, out.map, out.feature_maps, metas, self.det_head.anchor_encoder, mask,
+                                     self.command(batch), noise=noise, generator=generator,
+                                     gt_trajectory=batch.get("ego_fut_trajs"))
 
     def run(self, batch: Mapping[str, Any]):  # type: ignore[override]
-        """One perception pass and the planning head on it."""
-        out = self.perceive(batch)
-        return out, self.plan_head(out, batch)
+        """One perception pass (or the cached one of a loader-"features" batch) and the planning head on it."""
+        out, metas, mask = self.perception_pass(batch)
+        return out, self.plan_head(out, batch, metas, mask)
 
     def loss(self, batch: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
-        """Stage-1 losses + `loss_motion_*`, `loss_plan_status_*` and `loss_diff_{cls,reg}_{k}`."""
+        """Stage-1 losses + `loss_motion_*`, `loss_plan_status_*` and `loss_diff_{cls,reg}_{k}`; on cached features
+        only the planner's (motion targets through the cached Hungarian indices)."""
         out, dp = self.run(batch)
-        losses = self.perception_losses(out, batch)
-        losses.update(self.planning_losses(dp, batch))
+        losses, indices = self.stage1_losses(out, batch)
+        losses.update(diffusion_head_losses(dp, indices, batch))
         return losses
-
-    def planning_losses(self, dp: DiffusionPlanOutput, batch: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
-        """The head's losses (motion targets through the det head's last-layer Hungarian indices of this call)."""
-        return diffusion_head_losses(dp, self.det_head.last_indices, batch)
 
     @torch.no_grad()
     def infer(self, batch: Mapping[str, Any]) -> Prediction:

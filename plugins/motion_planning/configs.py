@@ -7,6 +7,8 @@ import dataclasses
 from dataclasses import dataclass, fields
 from typing import Any, Dict, List, Optional, Tuple
 
+import numpy as np
+
 from ddeval.config import in_range, positive
 from ddeval_plugins.sparse_perception.configs import SparsePerceptionConfig
 
@@ -76,19 +78,30 @@ class SparseDriveConfig(SparsePerceptionConfig):
         return {f.name: getattr(self, f.name) for f in fields(SparsePerceptionConfig)
                 if f.name not in NOT_IN_FEATURE_KEY}
 
-    def build(self) -> SparseDrivePlanner:  # type: ignore[override]
-        stage1 = super().build()
-        motion, motion_meta = load_mode_anchors(
-            self.motion_anchors, "motion", expected_motion_shape(self.num_det_classes, self.fut_mode, self.fut_ts),
-            lambda: init_motion_anchors(self.num_det_classes, self.fut_mode, self.fut_ts))
+    def mode_anchors(self) -> Tuple[np.ndarray, np.ndarray, Dict[str, Any]]:
+        """The motion (num_det_classes, fut_mode, fut_ts, 2) and plan (3, ego_fut_mode, ego_fut_ts, 2) anchors
+        (cumulative metres, lidar frame; loaded and shape-checked, or generated when the field is None) and their
+        metadata {"motion", "plan"}; shared by every planner built on this config."""
+        c, k, t = self.num_det_classes, self.fut_mode, self.fut_ts
+        motion, motion_meta = load_mode_anchors(self.motion_anchors, "motion", expected_motion_shape(c, k, t),
+                                                lambda: init_motion_anchors(c, k, t))
         plan, plan_meta = load_mode_anchors(self.plan_anchors, "plan",
                                             expected_plan_shape(self.ego_fut_mode, self.ego_fut_ts),
                                             lambda: init_plan_anchors(self.ego_fut_mode, self.ego_fut_ts))
-        head = build_motion_plan_head(motion, plan, self.embed_dims, self.num_groups, self.dropout, self.motion_layers,
-                                      self.queue_length, self.tracking_threshold, self.ego_feature_map_scale,
-                                      self.num_det, self.num_map, ego_anchor_speed=self.ego_anchor_speed)
-        meta = {**stage1.anchor_metadata, "motion": motion_meta, "plan": plan_meta}
-        planner = SparseDrivePlanner(stage1, head, self.use_rescore, self.rescore_reference_bug, meta, self.norm_eval)
+        return motion, plan, {"motion": motion_meta, "plan": plan_meta}
+
+    def declare_inputs(self, planner: SparseDrivePlanner) -> SparseDrivePlanner:
+        """The planner with the ego status declared as an input when its ego anchor reads the CAN bus."""
         if self.ego_anchor_speed == "can_bus":
             planner.inputs = dataclasses.replace(planner.inputs, ego_status=True)
         return planner
+
+    def build(self) -> SparseDrivePlanner:  # type: ignore[override]
+        stage1 = super().build()
+        motion, plan, anchor_meta = self.mode_anchors()
+        head = build_motion_plan_head(motion, plan, self.embed_dims, self.num_groups, self.dropout, self.motion_layers,
+                                      self.queue_length, self.tracking_threshold, self.ego_feature_map_scale,
+                                      self.num_det, self.num_map, ego_anchor_speed=self.ego_anchor_speed)
+        meta = {**stage1.anchor_metadata, **anchor_meta}
+        planner = SparseDrivePlanner(stage1, head, self.use_rescore, self.rescore_reference_bug, meta, self.norm_eval)
+        return self.declare_inputs(planner)

@@ -20,7 +20,7 @@ from torch import nn
 from ddeval.errors import InputError
 from ddeval.interfaces import CACHED_FEATURES, InputSpec, PlanOutput, Prediction
 from ddeval_plugins.sparse_perception.head import HeadOutput
-from ddeval_plugins.sparse_perception.model import PerceptionOutput, SparsePerception
+from ddeval_plugins.sparse_perception.model import OPTIONAL_META_KEYS, PerceptionOutput, SparsePerception
 
 from .decode import decode_motion, decode_planning
 from .head import MotionPlanningHead, MotionPlanOutput
@@ -68,6 +68,9 @@ class SparseDrivePlanner(SparsePerception):
     #: the FPN maps the planner reads, as (level, cameras): the stride-32 level (-1 = the last) of CAM_FRONT;
     #: `planner_inputs` stores exactly these (a planner that pools more levels or cameras lists them)
     feature_levels: Tuple[Tuple[int, Tuple[int, ...]], ...] = ((-1, (0,)),)
+    #: the metas the planner reads besides the ego status (a `TARGET_FIELDS` one): `planner_inputs` stores them and
+    #: a cached batch passes them to the head (a planner that projects into the cameras adds its matrices)
+    cached_metas: Tuple[str, ...] = ("T_global", "T_global_inv")
 
     def __init__(self, stage1: SparsePerception, motion_plan_head: MotionPlanningHead, use_rescore: bool = True,
                  rescore_reference_bug: bool = True, anchor_metadata: Optional[Dict[str, Any]] = None,
@@ -98,26 +101,34 @@ class SparseDrivePlanner(SparsePerception):
         super().reset()
         self.motion_plan_head.reset()
 
-    def run(self, batch: Mapping[str, Any]) -> Tuple[PerceptionOutput, MotionPlanOutput]:
-        """One perception pass (or the cached one of a loader-"features" batch) and the motion planner on it."""
+    def perception_pass(self, batch: Mapping[str, Any]) -> Tuple[PerceptionOutput, Dict[str, Any],
+                                                                  Optional[torch.Tensor]]:
+        """The perception output of a frame (a live pass, or the cached one of a loader-"features" batch), the
+        metas the head reads and the detection bank's history mask (B,) (None without history)."""
         if batch.get(CACHED_FEATURES):
             out, mask = self.cached_perception(batch)
-            metas = {k: batch[k] for k in ("T_global", "T_global_inv", "ego_status") if k in batch}
-        else:
-            out, metas = self.perceive(batch), self.metas(batch)
-            mask = self.det_head.instance_bank.mask
+            return out, {k: batch[k] for k in self.cached_metas + OPTIONAL_META_KEYS if k in batch}, mask
+        out = self.perceive(batch)
+        return out, self.metas(batch), self.det_head.instance_bank.mask
+
+    def run(self, batch: Mapping[str, Any]) -> Tuple[PerceptionOutput, MotionPlanOutput]:
+        """One perception pass (or the cached one of a loader-"features" batch) and the motion planner on it."""
+        out, metas, mask = self.perception_pass(batch)
         mp = self.motion_plan_head(out.det, out.map, out.feature_maps, metas, self.det_head.anchor_encoder, mask)
         return out, mp
+
+    def stage1_losses(self, out: PerceptionOutput, batch: Mapping[str, Any]) -> Tuple[Dict[str, torch.Tensor], List]:
+        """The perception losses of a live pass and the det head's last-layer Hungarian (pred, GT) indices (the
+        motion targets); on cached features no losses (perception is frozen) and the cached indices."""
+        if batch.get(CACHED_FEATURES):
+            return {}, [(idx[0], idx[1]) for idx in batch["det_indices"]]
+        return self.perception_losses(out, batch), self.det_head.last_indices
 
     def loss(self, batch: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
         """Stage-1 losses + `loss_motion_*` / `loss_plan_*` (motion targets through the det head's last-layer
         Hungarian indices of this call); on cached features only the planner's losses (indices from the cache)."""
         out, mp = self.run(batch)
-        if batch.get(CACHED_FEATURES):
-            losses: Dict[str, torch.Tensor] = {}
-            indices = [(idx[0], idx[1]) for idx in batch["det_indices"]]
-        else:
-            losses, indices = self.perception_losses(out, batch), self.det_head.last_indices
+        losses, indices = self.stage1_losses(out, batch)
         losses.update(head_losses(mp.motion_classification, mp.motion_prediction, mp.plan_classification,
                                   mp.plan_prediction, mp.plan_status, indices, batch))
         return losses
@@ -129,7 +140,8 @@ class SparseDrivePlanner(SparsePerception):
 
         Returns (B leading; lists hold B variable-size tensors): `det_*` / `map_*` (`head_fields`: last-layer
         logits, anchors, quality, instance features, anchor embeds, ids), `feature_map_<level>` (B, n_cam, D, h, w)
-        of `feature_levels`, `T_global` / `T_global_inv` (B, 4, 4) float64, `timestamp` (B,) float64 s, the
+        of `feature_levels`, the `cached_metas` (`T_global` / `T_global_inv` (B, 4, 4) float64; DiffusionDrive adds
+        `projection_mat` (B, n_cam, 4, 4), `image_wh` (B, n_cam, 2)), `timestamp` (B,) float64 s, the
         `TARGET_FIELDS` the batch has and, with GT boxes, `det_indices`: B (2, n) int64 [prediction, GT] rows of the
         det head's last-layer Hungarian match (the motion targets; fixed, since perception is frozen).
         """
@@ -138,8 +150,8 @@ class SparseDrivePlanner(SparsePerception):
         n = len(out.feature_maps)
         for level, cams in self.feature_levels:
             fields[f"feature_map_{level % n}"] = out.feature_maps[level % n][:, list(cams)]
-        fields.update(T_global=batch["T_global"], T_global_inv=batch["T_global_inv"],
-                      timestamp=torch.as_tensor(batch["timestamp"], dtype=torch.float64))
+        fields.update({k: batch[k] for k in self.cached_metas})
+        fields["timestamp"] = torch.as_tensor(batch["timestamp"], dtype=torch.float64)
         if "gt_bboxes_3d" in batch:
             self.det_head.loss(out.det, batch["gt_labels_3d"], batch["gt_bboxes_3d"])
             fields["det_indices"] = [_index_pair(idx, out.det.instance_feature.device)
