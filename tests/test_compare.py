@@ -303,3 +303,74 @@ def test_score_writes_the_data_block_and_compare_shows_it(tiny_root, tmp_path, c
                            "preset tiny) v1.0-mini val, 10 samples (1 row).\n")
     line = next(x for x in text.splitlines() if x.startswith("| cv |"))
     assert line.split(" | ")[1] == "B" and "**" not in line and "<u>" not in line
+
+
+def _mm(avg, d, ks, proto="sparsedrive"):
+    """A metrics.json ``multimode`` block with a min-over-K L2 avg under ``proto``, D (fraction) and K values."""
+    return {"K": ks[0] if len(ks) == 1 else None, "K_values": ks, "diversity": {"D": d},
+            "min_over_k_l2": {"protocols": {proto: {"table": [0.0, 0.0, 0.0, avg]}}}}
+
+
+TIMING = {"schema": "ddeval.planning_module_time", "schema_version": 1,
+          "settings": {"device": "cpu", "threads": 1, "batch_size": 1, "warmup": 10, "runs": 60,
+                       "statistic": "median"},
+          "models": {"dd": {"time_ms": {"median": 5.2}, "parameters": 1234567},
+                     "cv": {"time_ms": {"median": 0.05}, "parameters": 0}}}
+
+
+def test_multimode_and_timing_columns():
+    plain = [_hand_run("dd", (0.1, 0.2, 0.3, 0.2), (0.001, 0.002, 0.003, 0.002)),
+             _hand_run("sd", (0.2, 0.2, 0.4, 0.3), (0.0, 0.004, 0.003, 0.0023)),
+             _hand_run("cv", (0.3, 0.5, 0.5, 0.4), (0.002, 0.001, 0.009, 0.005))]
+    before = compare(plain, published_rows(("DiffusionDrive",)), protocol="sparsedrive")
+    assert "minL2" not in before and "D (%)" not in before and "Other columns" not in before
+    runs = [dict(plain[0], multimode=_mm(0.12, 0.43, [20])), dict(plain[1], multimode=_mm(0.15, 0.2, [6])),
+            plain[2]]
+    md = compare(runs, published_rows(("DiffusionDrive",)), protocol="sparsedrive", timing=TIMING)
+    head = md.split("\n\n")[1].splitlines()[0]
+    assert head.endswith("| minL2 avg (m) [sparsedrive] | D (%) | K | plan time (ms) | plan params (M) | FPS |")
+    rows = {k: v for k, (_, v) in _md_rows(md).items()}
+    assert rows["dd"][8:] == ["**0.12**", "**43.0**", "20", "<u>5.200</u>", "<u>1.235</u>", "–"]
+    assert rows["sd"][8:] == ["<u>0.15</u>", "<u>20.0</u>", "6", "–", "–", "–"]
+    assert rows["cv"][8:] == ["–", "–", "–", "**0.050**", "**0.000**", "–"]  # a baseline: time and params only
+    assert rows["DiffusionDrive [1]"][8:] == ["–"] * 5 + ["8.2"]
+    # the columns before the new ones are those of the table without them
+    assert [v[:8] for v in rows.values()] == [v[:8] for v in {k: v for k, (_, v) in _md_rows(before).items()}
+                                              .values()]
+    assert "- D: mode diversity of all K candidates, DiffusionDrive Eq. 1" in md and "median of 60 runs" in md
+    plain_csv = _csv(compare(runs, fmt="csv", timing=TIMING))
+    assert (plain_csv[0]["minL2_avg[sparsedrive]"], plain_csv[0]["D_pct"], plain_csv[0]["K"],
+            plain_csv[2]["plan_time_ms"], plain_csv[2]["plan_params_M"]) == ("0.12", "43.0", "20", "0.050", "0.000")
+    tex = compare(runs, fmt="latex", timing=TIMING)
+    assert r"\mathcal{D}" in tex and "lc|cccc|cccc|c|c|c|c|c}" in tex
+
+
+def test_bad_timing_is_one_clear_error(tmp_path, capsys):
+    from ddeval.cli import main
+
+    run = _hand_run("m", (0.2, 0.4, 0.7, 0.43), (0.0, 0.001, 0.002, 0.001))
+    with pytest.raises(InputError, match=r"--timing: expected models named like the runs \(m\), found models cv, "
+                                         r"dd; name each benchmark model"):
+        compare([run], timing=TIMING)
+    metrics = tmp_path / "metrics.json"
+    metrics.write_text(json.dumps({"schema": "ddeval.metrics", "model": "m", "data": SYNTH,
+                                   "planning": {"sparsedrive": run}}))
+    cases = {"not json {": "a planning-module timing JSON, found JSONDecodeError",
+             json.dumps({"schema": "ddeval.metrics"}): "schema: expected 'ddeval.planning_module_time'",
+             json.dumps(dict(TIMING, settings=dict(TIMING["settings"], runs=20))): r"settings.runs: expected an "
+                                                                                   r"integer >= 50",
+             json.dumps(dict(TIMING, models={"m": {"time_ms": {"median": -1}, "parameters": 3}})):
+                 r"models.m.time_ms.median: expected a positive number of milliseconds, found -1",
+             json.dumps(dict(TIMING, models={"m": {"time_ms": {"median": 1.0}, "parameters": 2.5}})):
+                 r"models.m.parameters: expected a non-negative integer, found 2.5"}
+    for i, (text, message) in enumerate(cases.items()):
+        bad = tmp_path / f"timing{i}.json"
+        bad.write_text(text)
+        assert main(["compare", str(metrics), "--timing", str(bad)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"--timing {bad}" in err[0], err
+        assert __import__("re").search(message, err[0]), (message, err[0])
+    good = tmp_path / "timing.json"
+    good.write_text(json.dumps(dict(TIMING, models={"m": {"time_ms": {"median": 1.0}, "parameters": 3}})))
+    assert main(["compare", str(metrics), "--timing", str(good)]) == 0
+    assert "| m | A |" in capsys.readouterr().out

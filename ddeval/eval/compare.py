@@ -28,13 +28,14 @@ import csv
 import io
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 from ddeval.argtypes import non_negative_int
 from ddeval.errors import InputError
 from ddeval.eval.data_ref import DataRef
 from ddeval.eval.published import PUBLISHED_ONLY_PROTOCOLS, PUBLISHED_PLANNING, PublishedRow, known_protocol
+from ddeval.eval.timing import load_timing, timing_entries, timing_note
 from ddeval.metrics.protocols import PROTOCOLS
 
 __all__ = ["compare", "table_rows", "FORMATS"]
@@ -54,6 +55,32 @@ class _Row:
     note: str = ""
     fps: Optional[float] = None
     data: DataRef = DataRef()
+    min_l2: Dict[str, float] = field(default_factory=dict)  # protocol -> min-over-K L2 avg (m)
+    diversity: Optional[float] = None  # mode diversity D, fraction
+    k: Optional[str] = None  # candidates per sample ("18", or "3-4" when it varies)
+    time_ms: Optional[float] = None  # planning-module time per sample (benchmark file)
+    params: Optional[float] = None  # planning-module parameters
+
+
+@dataclass(frozen=True)
+class _Extra:
+    """One column after the protocol groups: headers, the row's value, how it is ranked and shown."""
+
+    md: str
+    tex: str
+    csv: str
+    value: Any  # _Row -> Optional[float | str]
+    higher: Optional[bool]  # None: not ranked
+    digits: int
+    note: str = ""  # what the column is, listed under the table
+
+
+#: What the multi-mode columns are (listed under a table that shows them).
+MIN_L2_NOTE = ("minL2 avg: min-over-K L2, avg of 1 / 2 / 3 s: per sample the candidate with the lowest ADE, scored "
+               "by the protocol's own L2 (ddeval score's multimode block)")
+D_NOTE = ("D: mode diversity of all K candidates, DiffusionDrive Eq. 1 (1 - mean IoU of each mode with the union; "
+          "modes buffered by half the ego width), mean over samples, higher = more diverse")
+K_NOTE = "K: candidates per sample"
 
 
 def _card_json(card: Mapping[str, Any]) -> str:
@@ -127,6 +154,7 @@ def table_rows(results: Sequence[Any] = (), published: Union[None, str, Sequence
         row = runs.setdefault((name, data), _Row(name, "run", "this run", {}, data=data))
         if res.get("fps") is not None:
             row.fps = float(res["fps"])
+        _take_multimode(row, proto, res.get("multimode"))
         for qty, key, scale in (("L2", "L2", 1.0), ("Col", col_key, 100.0)):
             if key not in table:
                 continue
@@ -139,6 +167,43 @@ def table_rows(results: Sequence[Any] = (), published: Union[None, str, Sequence
     return rows + list(runs.values())
 
 
+def _take_multimode(row: _Row, proto: str, block: Optional[Mapping[str, Any]]) -> None:
+    """A run's min-over-K L2 avg under ``proto``, D and K from its metrics.json ``multimode`` block (if any)."""
+    if not block:
+        return
+    entry = (block.get("min_over_k_l2") or {}).get("protocols", {}).get(proto)
+    if entry is not None:
+        row.min_l2[proto] = float(entry["table"][3])
+    if block.get("diversity") is not None:
+        row.diversity = float(block["diversity"]["D"])
+    ks = block.get("K_values") or []
+    row.k = str(ks[0]) if len(ks) == 1 else (f"{ks[0]}-{ks[-1]}" if ks else None)
+
+
+def _extras(rows: Sequence[_Row], groups: Sequence[Tuple[str, str]], digits: int, time_note: str = ""
+            ) -> List[_Extra]:
+    """The columns after the protocol groups that some row has: min-over-K L2 avg per protocol (in group order),
+    D, K, planning-module time and parameters (``time_note`` says how they were measured), FPS."""
+    protos = [p for p in dict.fromkeys(p for _, p in groups) if any(p in r.min_l2 for r in rows)]
+    protos += sorted({p for r in rows for p in r.min_l2} - set(protos))
+    out = [_Extra(f"minL2 avg (m) [{p}]", rf"min$_K$ L2 avg (m), \texttt{{{_latex_escape(p)}}}", f"minL2_avg[{p}]",
+                  lambda r, p=p: r.min_l2.get(p), False, digits, MIN_L2_NOTE) for p in protos]
+    if any(r.diversity is not None for r in rows):
+        out.append(_Extra("D (%)", r"$\mathcal{D}$ (\%)", "D_pct",
+                          lambda r: None if r.diversity is None else 100 * r.diversity, True, 1, D_NOTE))
+    if any(r.k is not None for r in rows):
+        out.append(_Extra("K", "K", "K", lambda r: r.k, None, 0, K_NOTE))
+    if any(r.time_ms is not None for r in rows):
+        out.append(_Extra("plan time (ms)", "Plan time (ms)", "plan_time_ms", lambda r: r.time_ms, False, 3,
+                          time_note))
+    if any(r.params is not None for r in rows):
+        out.append(_Extra("plan params (M)", "Plan para. (M)", "plan_params_M",
+                          lambda r: None if r.params is None else r.params / 1e6, False, 3, time_note))
+    if any(r.fps is not None for r in rows):
+        out.append(_Extra("FPS", "FPS", "fps", lambda r: r.fps, True, 1))
+    return out
+
+
 def _groups(rows: Sequence[_Row]) -> List[Tuple[str, str]]:
     """Column groups present, ordered by protocol (registry order, published-only, custom) then L2 before Col."""
     present = {k for r in rows for k in r.values}
@@ -147,7 +212,9 @@ def _groups(rows: Sequence[_Row]) -> List[Tuple[str, str]]:
     return [(q, p) for p in protos for q in QUANTITIES if (q, p) in present]
 
 
-def _fmt(v: Optional[float], digits: int) -> str:
+def _fmt(v: Any, digits: int) -> str:
+    if isinstance(v, str):
+        return v
     return "" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
 
 
@@ -235,17 +302,19 @@ def data_line(rows: Sequence[_Row]) -> str:
 
 
 def _cells(rows: Sequence[_Row], groups: Sequence[Tuple[str, str]], digits: int, fmt: str,
-           with_fps: bool) -> List[List[str]]:
-    """Formatted cells (group values, then FPS), with best / second marks for Markdown and LaTeX (each column
-    ranked within each set of rows on the same data)."""
-    values = [[v for g in groups for v in (r.values.get(g) or (None,) * 4)] + ([r.fps] if with_fps else [])
+           extras: Sequence[_Extra]) -> List[List[str]]:
+    """Formatted cells (group values, then the extra columns), with best / second marks for Markdown and LaTeX
+    (each ranked column ranked within each set of rows on the same data)."""
+    values = [[v for g in groups for v in (r.values.get(g) or (None,) * 4)] + [e.value(r) for e in extras]
               for r in rows]
-    cells = [[_fmt(v, digits if j < 4 * len(groups) else 1) for j, v in enumerate(vals)] for vals in values]
+    higher = [False] * (4 * len(groups)) + [e.higher for e in extras]
+    digit_per_col = [digits] * (4 * len(groups)) + [e.digits for e in extras]
+    cells = [[_fmt(v, digit_per_col[j]) for j, v in enumerate(vals)] for vals in values]
     if fmt in _MARK and rows:
-        higher = [False] * (4 * len(groups)) + ([True] if with_fps else [])
-        digit_per_col = [digits] * (4 * len(groups)) + ([1] if with_fps else [])
         for members in _rank_groups(rows):
             for j in range(len(higher)):
+                if higher[j] is None:
+                    continue
                 marks = _ranks([[values[i][j] for i in members]], [higher[j]], digit_per_col[j])
                 for i, mark in zip(members, marks):
                     if mark[0]:
@@ -262,45 +331,49 @@ def _split_published(rows: Sequence[_Row], protocol: str) -> Tuple[List[_Row], L
         else:
             kept = {k: v for k, v in r.values.items() if k[1] == protocol}
             if kept or r.kind == "published":
-                main.append(_Row(r.name, r.kind, r.source, kept, r.note, r.fps, r.data))
+                main.append(replace(r, values=kept, min_l2={p: v for p, v in r.min_l2.items() if p == protocol}))
     return main, other
 
 
-def _render(rows: Sequence[_Row], fmt: str, digits: int) -> str:
-    """One Markdown / LaTeX table: its data line, then method, data marker, column groups per protocol, FPS when
-    known; then the protocol notes and sources."""
+def _render(rows: Sequence[_Row], fmt: str, digits: int, time_note: str = "") -> str:
+    """One Markdown / LaTeX table: its data line, then method, data marker, column groups per protocol, the extra
+    columns some row has (min-over-K L2, D, K, plan time / parameters, FPS); then the protocol notes, what the
+    extra columns are, and the sources."""
     groups = _groups(rows)
-    with_fps = any(r.fps is not None for r in rows)
-    cells = _cells(rows, groups, digits, fmt, with_fps)
+    extras = _extras(rows, groups, digits, time_note)
+    cells = _cells(rows, groups, digits, fmt, extras)
     sources = list(dict.fromkeys(r.source for r in rows if r.kind == "published"))
     labels = [r.name + (f" [{sources.index(r.source) + 1}]" if r.kind == "published" else "")
               + (" (unverified protocol)" if r.note else "") for r in rows]
     markers, _ = data_markers(rows)
     notes = _protocol_notes(groups)
+    shown = list(dict.fromkeys(e.note for e in extras if e.note))
     if fmt == "markdown":
-        head = ["method", "data"] + [f"{q} {s} ({UNITS[q]}) [{p}]" for q, p in groups for s in STEPS] + (
-            ["FPS"] if with_fps else [])
+        head = ["method", "data"] + [f"{q} {s} ({UNITS[q]}) [{p}]" for q, p in groups for s in STEPS] + [
+            e.md for e in extras]
         lines = [data_line(rows), "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         lines += ["| " + " | ".join([lab, m] + [c or "–" for c in cs]) + " |"
                   for lab, m, cs in zip(labels, markers, cells)]
         lines += ["", "Column groups are protocols:"] + [f"- {n}" for n in notes]
+        lines += ["", "Other columns:"] + [f"- {n}" for n in shown] if shown else []
         lines += ["", "Sources:"] + [f"[{i + 1}] {s}" for i, s in enumerate(sources)] if sources else []
         return "\n".join(lines) + "\n"
-    spec = "lc" + "".join("|cccc" for _ in groups) + ("|c" if with_fps else "")
+    spec = "lc" + "".join("|cccc" for _ in groups) + "|c" * len(extras)
     top = " & ".join(["", ""] + [rf"\multicolumn{{4}}{{c}}{{{q} ({_latex_escape(UNITS[q])}), "
                                  rf"\texttt{{{_latex_escape(p)}}}}}" for q, p in groups]
-                     + (["FPS"] if with_fps else []))
-    sub = " & ".join(["Method", "Data"] + list(STEPS) * len(groups) + ([""] if with_fps else []))
+                     + [e.tex for e in extras])
+    sub = " & ".join(["Method", "Data"] + list(STEPS) * len(groups) + [""] * len(extras))
     body = [" & ".join([_latex_escape(lab), m] + [c or "--" for c in cs]) + r" \\"
             for lab, m, cs in zip(labels, markers, cells)]
     lines = ["% " + data_line(rows), rf"\begin{{tabular}}{{{spec}}}", r"\hline", top + r" \\",
              sub + r" \\", r"\hline", *body, r"\hline", r"\end{tabular}", "", "% Column groups are protocols:"]
-    lines += [f"% {n}" for n in notes] + [f"% [{i + 1}] {s}" for i, s in enumerate(sources)]
+    lines += [f"% {n}" for n in notes] + [f"% {n}" for n in shown] + [f"% [{i + 1}] {s}" for i, s in
+                                                                        enumerate(sources)]
     return "\n".join(lines) + "\n"
 
 
 def compare(results: Sequence[Any] = (), published: Union[None, str, Sequence[Any]] = None, fmt: str = "markdown",
-            digits: int = 2, protocol: Optional[str] = None) -> str:
+            digits: int = 2, protocol: Optional[str] = None, timing: Optional[Mapping[str, Any]] = None) -> str:
     """A comparison table of runs and published rows.
 
     Args:
@@ -315,46 +388,70 @@ def compare(results: Sequence[Any] = (), published: Union[None, str, Sequence[An
         protocol: restrict the main table to this protocol (the runs' columns of it and the published rows wholly
             under it); published rows of other protocols are listed separately (Markdown / LaTeX: a second table
             under their own protocol columns; CSV: ``kind`` = ``published (other protocol)``).
+        timing: a planning-module timing document (``tools/benchmarks/planning_module_time.py``, read by
+            :func:`ddeval.eval.timing.load_timing`): its per-model median time and parameters become the
+            ``plan time (ms)`` / ``plan params (M)`` columns of the runs of the same name.
+
+    A run whose dict has ``"multimode"`` (metrics.json's block) gets ``minL2 avg`` (per protocol), ``D (%)`` and
+    ``K`` columns; without any such run or timing the table is what it was before those columns existed.
 
     Returns:
         The table as text; Markdown and LaTeX start with the data line (the data of the rows, or every data group
         when they differ) and end with the protocol of every column group and the row sources.
 
     Raises:
-        InputError: an unknown format, a malformed result, or a card that reuses a protocol name with different
-            settings (its numbers would share a column with another protocol's).
+        InputError: an unknown format, a malformed result, a card that reuses a protocol name with different
+            settings (its numbers would share a column with another protocol's), or a timing document naming
+            none of the runs.
     """
     if fmt not in FORMATS:
         raise InputError("compare: fmt", f"one of {FORMATS}", repr(fmt))
     rows = table_rows(results, published)
+    note = _apply_timing(rows, timing) if timing is not None else ""
     other: List[_Row] = []
     if protocol is not None:
         if not known_protocol(protocol):
             raise InputError("compare: protocol", "a known protocol name", repr(protocol))
         rows, other = _split_published(rows, protocol)
     if fmt == "csv":
-        every = rows + [_Row(r.name, "published (other protocol)", r.source, r.values, r.note, r.fps, r.data)
-                        for r in other]
+        every = rows + [replace(r, kind="published (other protocol)") for r in other]
         groups = _groups(every)
-        with_fps = any(r.fps is not None for r in every)
-        cells = _cells(every, groups, digits, fmt, with_fps)
+        extras = _extras(every, groups, digits)
+        cells = _cells(every, groups, digits, fmt, extras)
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(["method", "kind", "source", "data"] + [f"{q}_{s}[{p}]" for q, p in groups for s in STEPS]
-                   + (["fps"] if with_fps else []))
+                   + [e.csv for e in extras])
         for r, c in zip(every, cells):
             w.writerow([r.name, r.kind, r.source, r.data.label()] + c)
         return buf.getvalue()
-    text = _render(rows, fmt, digits)
+    text = _render(rows, fmt, digits, note)
     if other:
         title = f"Published rows under other protocols than {protocol!r} (their own columns):"
         text += ("\n" + title + "\n\n" if fmt == "markdown" else "\n% " + title + "\n") + _render(other, fmt, digits)
     return text
 
 
+def _apply_timing(rows: Sequence[_Row], timing: Mapping[str, Any]) -> str:
+    """Set each run row's plan time / parameters from the timing document's model of the same name; returns the
+    note saying how they were measured. A document naming none of the runs is refused (wrong file or names)."""
+    entries = timing_entries(timing)
+    runs = [r for r in rows if r.kind == "run"]
+    matched = [r for r in runs if r.name in entries]
+    if runs and not matched:
+        names = ", ".join(sorted({r.name for r in runs}))
+        raise InputError("compare: --timing", f"models named like the runs ({names})",
+                         f"models {', '.join(sorted(entries))}",
+                         "name each benchmark model NAME=CONFIG[:CHECKPOINT] with the run's metrics.json 'model'")
+    for r in matched:
+        r.time_ms, r.params = entries[r.name]
+    return timing_note(timing)
+
+
 def load_metrics_runs(paths: Sequence[str], protocol: Optional[str] = None) -> List[Tuple[str, Mapping[str, Any]]]:
     """(run name, planning result dict) pairs from `ddeval score` metrics.json files, optionally one protocol; each
-    result carries the file's ``data`` block (None in files written before it existed) and ``meta.fps``."""
+    result carries the file's ``data`` block (None in files written before it existed), ``meta.fps`` and the
+    ``multimode`` block when the predictions had candidates."""
     runs: List[Tuple[str, Mapping[str, Any]]] = []
     for path in paths:
         try:
@@ -366,7 +463,8 @@ def load_metrics_runs(paths: Sequence[str], protocol: Optional[str] = None) -> L
             raise InputError(path, "schema 'ddeval.metrics' (a `ddeval score` output)",
                              repr(doc.get("schema") if isinstance(doc, dict) else type(doc).__name__))
         fps = (doc.get("meta") or {}).get("fps")
-        extra = {"data": doc.get("data"), **({"fps": fps} if fps is not None else {})}
+        extra = {"data": doc.get("data"), **({"fps": fps} if fps is not None else {}),
+                 **({"multimode": doc["multimode"]} if doc.get("multimode") else {})}
         for name, result in doc.get("planning", {}).items():
             if protocol is None or name == protocol:
                 runs.append((str(doc.get("model") or path), dict(result, **extra)))
@@ -383,12 +481,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--protocol", default=None, help="only this protocol's columns from the runs")
     p.add_argument("--format", dest="fmt", default="md", choices=["md", "latex", "csv"], help="table format")
     p.add_argument("--digits", type=non_negative_int, default=2, help="decimals shown")
+    p.add_argument("--timing", default=None, metavar="FILE",
+                   help="planning-module time / parameters JSON of tools/benchmarks/planning_module_time.py, merged "
+                        "by run name")
 
 
 def run(args: argparse.Namespace) -> int:
     if not args.metrics and not args.published:
         raise InputError("ddeval compare", "metrics.json files and/or --published", "neither")
     runs = load_metrics_runs(args.metrics, args.protocol)
+    timing = load_timing(args.timing) if args.timing else None
     fmt = {"md": "markdown"}.get(args.fmt, args.fmt)
-    print(compare(runs, "all" if args.published else None, fmt, args.digits, args.protocol), end="")
+    print(compare(runs, "all" if args.published else None, fmt, args.digits, args.protocol, timing), end="")
     return 0

@@ -6,8 +6,9 @@ that `ddeval create-data` wrote. Map AP (SparseDrive's Chamfer AP) and the motio
 minFDE / MR / EPA) read their GT from the cache; detection (mAP / NDS) runs the devkit's ``DetectionEval`` and so
 needs the nuScenes tables: the dataroot / version recorded in the cache index (``source``), or ``--dataroot``.
 Each part is scored over the samples that carry it; planning only when the file's tasks include it (a
-perception-only file, ``meta.tasks`` = ["detection", "map"], gets no planning tables). Every number is computed
-under a named protocol card, recorded in metrics.json.
+perception-only file, ``meta.tasks`` = ["detection", "map"], gets no planning tables). Plans with ``candidates``
+also get the ``multimode`` block (min-over-K L2 per protocol, mode diversity D: ``ddeval.eval.multimode``). Every
+number is computed under a named protocol card, recorded in metrics.json.
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ from ddeval.errors import InputError, OutputExistsError
 from ddeval.argtypes import check_output_folder
 from ddeval.fileio import atomic_write_json, atomic_write_text, staged_folder
 from ddeval.eval.data_ref import data_block
+from ddeval.eval.multimode import format_multimode, score_multimode
 from ddeval.eval.predictions import Predictions, load_predictions
 from ddeval.metrics.map_ap import evaluate_map, map_predictions_from
 from ddeval.metrics.motion import evaluate_motion, motion_gt_from_cache, motion_predictions_from
@@ -239,7 +241,11 @@ def score(pred_path: str, gt_dir: str, protocols: Sequence[str] = ("all",), out_
     planning = score_planning(preds, cache, cards) if "planning" in preds.tasks else {}
     parts = {"detection": score_detection(preds, cache, dataroot), "map": score_map(preds, cache),
              "motion": score_motion(preds, cache)}
-    doc = metrics_document(pred_path, preds, cache, gt_dir, planning, {k: v for k, v in parts.items() if v})
+    multimode = score_multimode(preds, cache, cards) if "planning" in preds.tasks else None
+    per_mode = multimode.pop("per_sample") if multimode else None
+    extra = {k: v for k, v in parts.items() if v}
+    doc = metrics_document(pred_path, preds, cache, gt_dir, planning,
+                           dict(extra, multimode=multimode) if multimode else extra)
     doc["gt"]["scored_parts"] = {k: (v["protocol"]["num_samples"] if v else 0) for k, v in parts.items()}
     doc["gt"]["missing"] = len(preds.missing)
     doc["tables"] = {name: format_table(r) for name, r in planning.items()}
@@ -248,6 +254,8 @@ def score(pred_path: str, gt_dir: str, protocols: Sequence[str] = ("all",), out_
         with staged_folder(out_dir, "score", last=["metrics.json"]) as stage:
             for name, r in planning.items():
                 _write_csv(os.path.join(stage, f"per_sample_{name}.csv"), r)
+            if per_mode is not None:
+                atomic_write_text(os.path.join(stage, "per_sample_multimode.csv"), per_mode.to_csv(index=False))
             atomic_write_json(os.path.join(stage, "metrics.json"), doc, indent=2, default=float)
     return doc
 
@@ -273,6 +281,8 @@ def run(args: argparse.Namespace) -> int:
     for name, table in doc["tables"].items():
         print("\n" + table)
         print("\n" + doc["breakdown_tables"][name])
+    if doc.get("multimode"):
+        print("\n" + format_multimode(doc["multimode"]))
     lines = format_perception(doc)
     if lines:
         print("\n" + "\n".join(lines))

@@ -33,12 +33,15 @@ def trajectory_areas(trajs: np.ndarray, radius: float = HALF_EGO_WIDTH) -> np.nd
 def mode_diversity(candidates: np.ndarray, radius: float = HALF_EGO_WIDTH) -> np.ndarray:
     """Mode diversity D = 1 - mean_i Area(tau_i ∩ U) / Area(tau_i ∪ U), U = union of the K modes (Eq. 1).
 
-    Since every tau_i lies inside U this is 1 - mean_i Area(tau_i) / Area(U). A trajectory's area is its polyline
-    (origin first) buffered by half the ego width (:func:`trajectory_areas`).
+    The paper's N is every sampled mode (all K candidates, whatever their score). Since every tau_i lies inside U
+    this is 1 - mean_i Area(tau_i) / Area(U). The paper does not say what a trajectory's area is; here it is its
+    polyline (origin first) buffered by half the ego width (:func:`trajectory_areas`), so a standing ego's modes
+    are one disc (D = 0) and one mode alone gives D = 0 (the paper's single-mode Transfuser: 0 %). Floating-point
+    unions can exceed a member's area by ~1e-16; D is clipped to [0, 1].
 
     Args:
-        candidates: (N, K, T, 2) multi-mode predictions, lidar frame.
-        radius: buffer radius in metres.
+        candidates: (N, K, T, 2) multi-mode predictions, lidar frame, K >= 1, finite.
+        radius: buffer radius in metres (> 0).
 
     Returns:
         (N,) float64 scores in [0, 1); 0 when all modes coincide.
@@ -46,12 +49,18 @@ def mode_diversity(candidates: np.ndarray, radius: float = HALF_EGO_WIDTH) -> np
     candidates = np.asarray(candidates, dtype=np.float64)
     if candidates.ndim != 4 or candidates.shape[-1] != 2:
         raise InputError("mode_diversity candidates", "shape (N, K, T, 2)", f"shape {candidates.shape}")
+    if candidates.shape[1] == 0:
+        raise InputError("mode_diversity candidates", "at least one mode (K >= 1)", f"shape {candidates.shape}")
+    if not np.isfinite(candidates).all():
+        raise InputError("mode_diversity candidates", "finite waypoints", "NaN or infinite values")
+    if not radius > 0:
+        raise InputError("mode_diversity radius", "a positive buffer radius in metres", repr(radius))
     if candidates.shape[0] == 0:
         return np.zeros(0)
     polys = trajectory_areas(candidates, radius)  # (N, K)
     union = shapely.union_all(polys, axis=1)  # (N,)
     ratio = shapely.area(polys) / shapely.area(union)[:, None]
-    return 1.0 - ratio.mean(axis=1)
+    return np.clip(1.0 - ratio.mean(axis=1), 0.0, 1.0)
 
 
 def min_over_k_l2(candidates: np.ndarray, gt_traj: np.ndarray, gt_mask: Optional[np.ndarray] = None

@@ -28,7 +28,7 @@ from ddeval.metrics.planning_grid import (boundary_segments, flags_from_grids, r
 from ddeval.metrics.planning_results import PlanningResult, aggregate, breakdown, l2_errors, per_sample_frame
 from ddeval.metrics.protocols import PROTOCOLS, PlanningProtocol, get_protocol, select_obstacles
 
-__all__ = ["evaluate_planning", "PROTOCOLS", "PlanningResult", "select_obstacles", "sparsedrive_yaw",
+__all__ = ["evaluate_planning", "evaluate_l2", "PROTOCOLS", "PlanningResult", "select_obstacles", "sparsedrive_yaw",
            "box_corners_bev", "rasterise_obstacles", "rasterise_boundaries", "FlatBoxes"]
 
 # earlier private names, kept importable
@@ -186,3 +186,37 @@ def evaluate_planning(pred_traj: Any, gt_traj: Any, gt_mask: Any, future_boxes: 
     result.breakdown = breakdown(card, err, flags, gt[idx].numpy(), None if cmd is None else cmd[idx],
                                  stationary_threshold)
     return result
+
+
+def evaluate_l2(pred_traj: Any, gt_traj: Any, gt_mask: Any, protocol: "str | PlanningProtocol" = "sparsedrive",
+                lidar2ego: Optional[Any] = None) -> Dict[str, Any]:
+    """The L2 part of :func:`evaluate_planning` alone (no obstacles): the card's sample rule, frame, masking,
+    accumulator and convention, the same numbers as ``evaluate_planning(...).table()["L2"]`` on the same inputs.
+
+    Args:
+        pred_traj / gt_traj: (N, T, 2) lidar frame, metres; gt_mask: (N, T) 0/1; protocol: a name or a card;
+            lidar2ego: optional (N, 4, 4), read by ego-frame cards only (see :func:`evaluate_planning`).
+
+    Returns:
+        ``{"table": [1 s, 2 s, 3 s, avg], "per_step": (T,) float64, "num_samples", "num_skipped",
+        "evaluated": (N,) bool}``.
+    """
+    card = get_protocol(protocol)
+    pred, gt = _as_tensor(pred_traj), _as_tensor(gt_traj)
+    check_input(pred.ndim == 3 and pred.shape[1:] == (card.horizon, 2), "pred_traj", f"(N, {card.horizon}, 2)",
+                tuple(pred.shape))
+    check_input(tuple(gt.shape) == tuple(pred.shape), "gt_traj", f"{tuple(pred.shape)} (same as pred_traj)",
+                tuple(gt.shape))
+    mask = torch.as_tensor(np.asarray(gt_mask) if not isinstance(gt_mask, torch.Tensor) else gt_mask).clone()
+    check_input(tuple(mask.shape) == (len(pred), card.horizon), "gt_mask", f"({len(pred)}, {card.horizon})",
+                tuple(mask.shape))
+    l2e = check_lidar2ego(lidar2ego, len(pred))
+    keep = _sample_keep(card, mask)
+    idx = np.nonzero(keep)[0]
+    p_sel, g_sel = pred[idx], gt[idx]
+    if card.collision_test == "grid_footprint":
+        l2e_sel = None if l2e is None else l2e[idx]
+        p_sel, g_sel = lidar_to_grid_xy(p_sel, card, l2e_sel), lidar_to_grid_xy(g_sel, card, l2e_sel)
+    per_step, native = aggregate(card, l2_errors(p_sel, g_sel, mask[idx], card), {})
+    return {"table": [float(v) for v in native["L2"]], "per_step": np.asarray(per_step["L2"], dtype=np.float64),
+            "num_samples": int(len(idx)), "num_skipped": int(len(pred) - len(idx)), "evaluated": keep}
