@@ -84,3 +84,13 @@ def test_reference_size_model_maps_onto_the_released_state_dict():
     assert (len(shapes), len(m.mapping), m.mis_shaped, m.unmatched, m.unfilled) == (1434, 1433, [], [], [])
     assert m.dropped == ["head.det_head.instance_bank.anchor_handler.fix_scale"]
     assert sum(p.numel() for p in model.parameters()) == manifest["total_params"] - 129
+
+
+def test_ego_anchor_speed_reaches_the_queue_and_declares_the_ego_status_input():
+    with torch_threads(1):
+        model = load_config(TINY, ["model.ego_anchor_speed=can_bus"]).model.build()
+        assert model.motion_plan_head.instance_queue.ego_anchor_speed == "can_bus" and model.inputs.ego_status
+        plain = load_config(TINY).model.build()
+    assert plain.motion_plan_head.instance_queue.ego_anchor_speed == "predicted" and not plain.inputs.ego_status
+    assert plain.motion_plan_head.num_modes == 6 and model.feature_levels == tuple((i, (0, 1, 2, 3, 4, 5))
+                                                                                  for i in range(4))

@@ -140,6 +140,13 @@ class DiffusionPlanningHead(MotionPlanningHead):
         self.prior = prior
 
     @property
+    def num_modes(self) -> int:
+        """N, the modes of an inference: `n_infer`, else one per anchor used (K_e, or 3 K_e with "all")."""
+        if self.n_infer is not None:
+            return self.n_infer
+        return self.ego_fut_mode * (NUM_COMMANDS if self.anchors == "all" else 1)
+
+    @property
     def layers(self) -> nn.ModuleList:  # type: ignore[override]
         """Part 1's forward iterates `self.layers`: the interaction layers."""
         return self.interact_layers
