@@ -41,3 +41,18 @@ def test_the_example_plans_one_frame_fresh_and_from_a_weights_file(tmp_path, cap
         direct = ex.plan_frame(model, ex.frame_batch(**ex.demo_arrays(size), noise=noise.numpy()))
     assert torch.equal(loaded["candidates"], direct["candidates"]) and torch.equal(loaded["plan"], direct["plan"])
     assert not torch.equal(loaded["candidates"], fresh["candidates"])  # other weights, same noise
+
+
+def test_the_python_snippet_of_docs_diffusiondrive_runs(monkeypatch):
+    """The doc's ```python block, with the tiny config and fresh weights in place of the released checkpoint."""
+    text = open(os.path.join(ROOT, "docs", "diffusiondrive.md")).read()
+    block = text.split("```python\n", 1)[1].split("```", 1)[0]
+    released = '"configs/diffusiondrive_small_stage2.py", "ckpt/diffusiondrive_stage2.pt"'
+    assert released in block
+    monkeypatch.syspath_prepend(ROOT)  # `docs.examples` imports as a namespace package from the repository root
+    scope: dict = {}
+    with torch_threads(1):
+        torch.manual_seed(0)
+        exec(block.replace(released, f"{TINY!r}, None, {SMALL!r}"), scope)
+    out = scope["out"]
+    assert out["plan"].shape == (6, 2) and out["candidates"].shape == (6, 6, 2) and out["noise"].shape == (6, 6, 2)
