@@ -168,6 +168,8 @@ def _parse_value(text: str, annotation: Any, key: str) -> Any:
         value = ast.literal_eval(text)
     except (ValueError, SyntaxError):
         value = text  # a bare word is a string
+    if isinstance(value, str) and value.lower() in ("true", "false") and not _matches(value, annotation):
+        value = value.lower() == "true"  # JSON / YAML spelling of a bool, where the field takes no string
     if not _matches(value, annotation):
         raise ConfigError(f"--set {key}: expected {_type_name(annotation)}, found {value!r}")
     if annotation is float and isinstance(value, int):

@@ -35,6 +35,16 @@ def test_overrides_are_typed_and_suggest_names():
         apply_override(config, "data.loader='video'")
 
 
+def test_bool_overrides_take_json_spellings_but_strings_stay_strings():
+    stage2 = load_config(os.path.join(ROOT, "configs", "tiny_stage2.py"))
+    for text, want in (("False", False), ("false", False), ("FALSE", False), ("true", True), ("True", True)):
+        assert apply_override(stage2, f"model.use_rescore={text}").model.use_rescore is want
+    with pytest.raises(ConfigError, match="expected bool, found 'no'"):
+        apply_override(stage2, "model.use_rescore=no")
+    assert apply_override(stage2, "model.init_from=none").model.init_from == "none"  # the documented opt-out
+    assert apply_override(stage2, "model.init_from=true").model.init_from == "true"  # a str field keeps the word
+
+
 def test_bad_config_files(tmp_path):
     (tmp_path / "none.py").write_text("x = 1\n")
     with pytest.raises(ConfigError, match="module-level `config"):
