@@ -68,14 +68,15 @@ def sha256_file(path: PathLike, block: int = 1 << 20) -> str:
 
 # ------------------------------------------------------------------------------------------------ staged folders
 @contextlib.contextmanager
-def staged_folder(out: PathLike, tag: str, last: Sequence[str] = ()) -> Iterator[Path]:
+def staged_folder(out: PathLike, tag: str, last: Sequence[str] = (), prune: Sequence[str] = ()) -> Iterator[Path]:
     """Yield an empty temporary folder next to ``out``; when the block succeeds, publish its content as ``out``.
 
     The temporary folder is ``<parent>/.<name>.<tag>-tmp-XXXX`` (a hidden name no reader accepts, so a run killed
     mid-way leaves nothing that looks complete). Publishing (:func:`publish_folder`) is one rename when ``out`` is
     absent or empty; otherwise the files replace their namesakes in ``out`` one by one, the completion markers
-    ``last`` (relative paths, e.g. ``gt_cache/index.json``) removed first and moved in last. On an exception the
-    temporary folder is removed.
+    ``last`` (relative paths, e.g. ``gt_cache/index.json``) removed first and moved in last; in the subfolders
+    ``prune`` (relative paths the writer owns wholly, e.g. ``samples``) the files the new content lacks are deleted
+    once the markers are gone. On an exception the temporary folder is removed.
     """
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -83,12 +84,12 @@ def staged_folder(out: PathLike, tag: str, last: Sequence[str] = ()) -> Iterator
     os.chmod(stage, 0o777 & ~_umask())  # mkdtemp's 0700 would become the published folder's mode
     try:
         yield stage
-        publish_folder(stage, out, last)
+        publish_folder(stage, out, last, prune)
     finally:
         shutil.rmtree(stage, ignore_errors=True)
 
 
-def publish_folder(stage: Path, out: Path, last: Sequence[str] = ()) -> None:
+def publish_folder(stage: Path, out: Path, last: Sequence[str] = (), prune: Sequence[str] = ()) -> None:
     """Move the files of ``stage`` into ``out`` (see :func:`staged_folder`)."""
     if not out.exists() or (out.is_dir() and not any(out.iterdir())):
         os.replace(stage, out)  # one atomic step (an empty folder is replaced on POSIX)
@@ -98,6 +99,10 @@ def publish_folder(stage: Path, out: Path, last: Sequence[str] = ()) -> None:
     for rel in markers:  # an old marker goes first: the folder reads as incomplete while its files change
         if (out / rel).is_file():
             os.unlink(out / rel)
+    for sub in prune:  # stale files of a folder the writer owns (an overwrite with fewer samples)
+        for old in (out / sub).rglob("*") if (out / sub).is_dir() else ():
+            if old.is_file() and old.relative_to(out) not in files:
+                os.unlink(old)
     for rel in [f for f in files if f not in markers] + markers:
         (out / rel).parent.mkdir(parents=True, exist_ok=True)
         os.replace(stage / rel, out / rel)

@@ -33,10 +33,10 @@ def atomic_write(path, write, overwrite=False):
         if str(path).endswith(target):
             hold()
     return write_file(path, held, overwrite)
-def publish_folder(stage, out, last=()):
+def publish_folder(stage, out, last=(), prune=()):
     if str(out).endswith(target):
         hold()
-    return publish(stage, out, last)
+    return publish(stage, out, last, prune)
 fileio.atomic_write, fileio.publish_folder = atomic_write, publish_folder
 if target.endswith(".pt"):  # checkpoints: atomic_torch_save holds its own reference
     import ddeval.engine.checkpoint as ck

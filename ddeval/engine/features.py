@@ -60,7 +60,7 @@ def cache_features(experiment: Any, checkpoint: str, split: str, out: str, overw
               "checkpoint": {k: init[k] for k in ("path", "sha256", "iteration")},
               "model_class": f"{type(model).__module__}:{type(model).__qualname__}", "ddeval_version": __version__,
               "torch_version": str(torch.__version__), "created": time.time()}
-    with staged_folder(target, "cache-features", last=(fc.MANIFEST,)) as stage:
+    with staged_folder(target, "cache-features", last=(fc.MANIFEST,), prune=(fc.SAMPLES,)) as stage:
         manifest = _write_samples(model, source, ctx, fc.CacheWriter(stage), header, experiment, progress)
     summary = {"path": target, "samples": manifest["num_samples"], "bytes": manifest["bytes"],
                "bytes_per_sample": manifest["bytes_per_sample"], "seconds": round(time.time() - t0, 2)}
