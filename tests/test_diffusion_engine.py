@@ -1,0 +1,39 @@
+"""The engine on a reduced DiffusionDrive model (`test_two_stage.SMALL + HEAD` on `configs/tiny_stage2_diffusion.py`,
+from scratch): exact resume after SIGKILL, the diffusion noise and timesteps included (they come from torch's
+global RNG in training, whose state travels in the checkpoint), with the queue and both instance banks."""
+from __future__ import annotations
+
+import os
+from typing import List
+
+import torch
+from engine_utils import ddeval_cmd, kill_mid_run, run
+from test_two_stage import HEAD, ROOT, SMALL
+from test_two_stage_engine import BANKS, QUEUE, TOTAL, _curve, _equal, _load, _sets
+
+DIFFUSION = os.path.join(ROOT, "configs", "tiny_stage2_diffusion.py")
+
+
+def _train(infos: str, wd: str, *more: str) -> List[str]:
+    return ddeval_cmd("train", DIFFUSION, "--work-dir", wd, "--device", "cpu",
+                      *_sets(SMALL + HEAD + [f"data.infos_dir={infos}", f"train.iterations={TOTAL}",
+                                             "train.checkpoint_interval=2", "model.init_from=none"]), *more)
+
+
+def test_diffusiondrive_resume_after_sigkill_is_bit_identical(infos, tmp_path):
+    ref, cut = str(tmp_path / "ref"), str(tmp_path / "cut")
+    run(_train(infos, ref), timeout=300)
+    killed_at = kill_mid_run(_train(infos, cut), cut, at_least=5)
+    saved = _load(cut)
+    assert saved["iteration"] == 4 and 5 <= killed_at < TOTAL and len(saved["model"][QUEUE]["feature_queue"]) == 4
+    run(_train(infos, cut, "--resume"), timeout=300)
+    a, b = _load(ref), _load(cut)
+    assert a["iteration"] == b["iteration"] == TOTAL
+    tensors = [k for k in a["model"] if isinstance(a["model"][k], torch.Tensor)]
+    assert any(k.startswith("motion_plan_head.diff_layers.") for k in tensors)
+    assert all(_equal(a["model"][k], b["model"][k]) for k in tensors)
+    assert _equal(a["optimizer"], b["optimizer"])
+    for k in (QUEUE, *BANKS):
+        assert _equal(a["model"][k], b["model"][k]), k
+    curve = _curve(ref)
+    assert _curve(cut) == curve and len(curve) == TOTAL
