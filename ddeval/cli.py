@@ -25,7 +25,8 @@ class _Parser(argparse.ArgumentParser):
 # name: (module, function adding the arguments, function running it, one-line help)
 COMMANDS: Dict[str, tuple] = {
     "make-synthetic": ("ddeval.synthetic.generate", "add_arguments", "run",
-                       "write a synthetic dataset in the exact nuScenes v1.0-mini format"),
+                       "write a synthetic dataset in the exact nuScenes format (v1.0-mini; v1.0-trainval with "
+                       "--preset trainval)"),
     "create-data": ("ddeval.data.convert", "add_arguments", "run",
                     "convert nuScenes into SparseDrive info pickles + a GT cache (npz/JSON) for scoring; info "
                     "pickles can run code when loaded: trusted sources only"),

@@ -199,8 +199,8 @@ def test_tiny_training_loss_falls_on_one_sample(tiny_root, tmp_path_factory):
             total.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 25.0)
             opt.step()
-            totals.append(float(total))
-            cls_depth.append(sum(float(v) for k, v in losses.items() if "_cls_" in k or k == "loss_depth"))
+            totals.append(float(total.detach()))
+            cls_depth.append(sum(float(v.detach()) for k, v in losses.items() if "_cls_" in k or k == "loss_depth"))
             cpu.append(time.process_time() - t0)
     print(f"tiny_stage1 losses {totals[0]:.3f} -> max {max(totals):.3f} -> {totals[-1]:.3f}; cls + depth "
           f"{cls_depth[0]:.3f} -> {cls_depth[-1]:.3f}; CPU s/iter {np.median(cpu):.3f}")
