@@ -105,6 +105,18 @@ def last_logged_iter(wd: str) -> int:
         return -1
 
 
+def start(cmd: List[str]) -> subprocess.Popen:
+    """Start `cmd` in the background (e.g. an uninterrupted reference run beside the run a test kills: each is one
+    thread, so on 2 cores they overlap without changing each other's numbers); `finish` waits for it."""
+    return subprocess.Popen(cmd, cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def finish(proc: subprocess.Popen, timeout: float = 300) -> None:
+    """Wait for a `start`ed command; it must exit 0 (its output is shown otherwise)."""
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, f"{' '.join(proc.args)} exited {proc.returncode}\n{out[-2000:]}\n{err[-4000:]}"
+
+
 def kill_mid_run(cmd: List[str], wd: str, at_least: int) -> int:
     """Start `cmd` and SIGKILL it once its log shows iteration >= at_least; returns the last logged iteration."""
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

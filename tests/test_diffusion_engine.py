@@ -7,7 +7,7 @@ import os
 from typing import List
 
 import torch
-from engine_utils import ddeval_cmd, kill_mid_run, run
+from engine_utils import ddeval_cmd, finish, kill_mid_run, run, start
 from test_two_stage import HEAD, ROOT, SMALL
 from test_two_stage_engine import BANKS, QUEUE, TOTAL, _curve, _equal, _load, _sets
 
@@ -22,11 +22,12 @@ def _train(infos: str, wd: str, *more: str) -> List[str]:
 
 def test_diffusiondrive_resume_after_sigkill_is_bit_identical(infos, tmp_path):
     ref, cut = str(tmp_path / "ref"), str(tmp_path / "cut")
-    run(_train(infos, ref), timeout=300)
+    reference = start(_train(infos, ref))  # runs beside the killed one
     killed_at = kill_mid_run(_train(infos, cut), cut, at_least=5)
     saved = _load(cut)
     assert saved["iteration"] == 4 and 5 <= killed_at < TOTAL and len(saved["model"][QUEUE]["feature_queue"]) == 4
     run(_train(infos, cut, "--resume"), timeout=300)
+    finish(reference)
     a, b = _load(ref), _load(cut)
     assert a["iteration"] == b["iteration"] == TOTAL
     tensors = [k for k in a["model"] if isinstance(a["model"][k], torch.Tensor)]

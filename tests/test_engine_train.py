@@ -10,8 +10,8 @@ from dataclasses import dataclass
 import pytest
 import torch
 from ddeval_plugins.baselines.planners import EgoMLP
-from engine_utils import (EGO_MLP, GT_ORACLE, ddeval_cmd, final_weights, kill_mid_run, model_config_file,
-                          run, torch_threads)
+from engine_utils import (EGO_MLP, GT_ORACLE, ddeval_cmd, final_weights, finish, kill_mid_run, model_config_file,
+                          run, start, torch_threads)
 
 from ddeval.config import ConfigError, load_config
 from ddeval.engine import checkpoint as ck
@@ -119,11 +119,12 @@ def _train_args(infos, wd, iterations, extra=()):
 def test_resume_after_sigkill_is_bit_identical(infos, tmp_path):
     total = 400
     ref, cut = str(tmp_path / "ref"), str(tmp_path / "cut")
-    run(_train_args(infos, ref, total))
+    reference = start(_train_args(infos, ref, total))  # runs beside the killed one
     killed_at = kill_mid_run(_train_args(infos, cut, total), cut, at_least=60)  # checkpoints every 25
     saved_at = torch.load(ck.WorkDir(cut).latest(), weights_only=True)["iteration"]
     assert saved_at <= killed_at < total  # iterations past the last checkpoint are lost and are redone
     run(_train_args(infos, cut, total, ["--resume"]))
+    finish(reference)
     a, b = final_weights(ref), final_weights(cut)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     def curve(wd):

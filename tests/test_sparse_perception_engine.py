@@ -8,7 +8,7 @@ import os
 
 import pytest
 import torch
-from engine_utils import ROOT, ddeval_cmd, final_weights, kill_mid_run, run
+from engine_utils import ROOT, ddeval_cmd, final_weights, finish, kill_mid_run, run, start
 
 from ddeval.engine import checkpoint as ck
 from ddeval.engine.train_log import read_jsonl
@@ -41,13 +41,14 @@ def test_stage1_resume_after_sigkill_is_bit_identical(infos, tmp_path):
     """GridMask, dropout, augmentation and the temporal instance bank all on: the resumed run ends bit-identical."""
     total = 8
     ref, cut = str(tmp_path / "ref"), str(tmp_path / "cut")
-    run(_train(infos, ref, total), timeout=300)
+    reference = start(_train(infos, ref, total))  # runs beside the killed one
     killed_at = kill_mid_run(_train(infos, cut, total), cut, at_least=5)
     saved = torch.load(ck.WorkDir(cut).latest(), weights_only=True)
     assert saved["iteration"] <= killed_at < total
     bank = saved["model"]["det_head.instance_bank._extra_state"]
     assert bank["cached_feature"] is not None and bank["cached_feature"].shape == (2, 12, 32)
     run(_train(infos, cut, total, more=["--resume"]), timeout=300)
+    finish(reference)
     a, b = final_weights(ref), final_weights(cut)
     tensors = [k for k in a if isinstance(a[k], torch.Tensor)]
     assert len(tensors) > 100 and all(torch.equal(a[k], b[k]) for k in tensors)

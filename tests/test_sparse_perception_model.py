@@ -185,7 +185,7 @@ def test_tiny_training_loss_falls_on_one_sample(tiny_root, tmp_path_factory):
                             train=True, seed=0)
     batch = collate([ds[{"index": 3, "aug_seed": 0}]])
     assert len(batch["gt_labels_3d"][0]) > 0 and len(batch["gt_map_labels"][0]) > 0
-    with torch_threads(1):
+    with torch_threads(2):
         torch.manual_seed(0)
         model = dataclasses.replace(exp.model, grid_mask_prob=0.0).build().train()
         opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=0.0)

@@ -9,7 +9,7 @@ from typing import Any, Dict, List, Sequence
 
 import pytest
 import torch
-from engine_utils import ddeval_cmd, kill_mid_run, run
+from engine_utils import ddeval_cmd, finish, kill_mid_run, run, start
 from test_two_stage import HEAD, SMALL, STAGE2
 
 from ddeval.engine import checkpoint as ck
@@ -31,12 +31,23 @@ def _train(infos: str, wd: str, *more: str) -> List[str]:
                                              "train.checkpoint_interval=2", "model.init_from=none"]), *more)
 
 
+class Reference:
+    """The uninterrupted run, started in the background (it overlaps the run a test kills); `wd()` waits for it."""
+
+    def __init__(self, cmd: List[str], wd: str):
+        self.proc, self.path, self.done = start(cmd), wd, False
+
+    def wd(self) -> str:
+        if not self.done:
+            finish(self.proc)
+            self.done = True
+        return self.path
+
+
 @pytest.fixture(scope="module")
-def reference(infos, tmp_path_factory) -> str:
-    """The uninterrupted run's work dir."""
+def reference(infos, tmp_path_factory) -> Reference:
     wd = str(tmp_path_factory.mktemp("stage2_engine") / "ref")
-    run(_train(infos, wd), timeout=300)
-    return wd
+    return Reference(_train(infos, wd), wd)
 
 
 def _curve(wd: str) -> List[tuple]:
@@ -69,7 +80,7 @@ def test_stage2_resume_after_sigkill_is_bit_identical(infos, reference, tmp_path
     assert len(queue["feature_queue"]) == 4 and queue["feature_queue"][0].shape == (2, 24, 32)
     assert int(queue["ego_period"].min()) == 4 and saved["model"][BANKS[0]]["cached_feature"].shape == (2, 12, 32)
     run(_train(infos, cut, "--resume"), timeout=300)
-    a, b = _load(reference), _load(cut)
+    a, b = _load(reference.wd()), _load(cut)
     assert a["iteration"] == b["iteration"] == TOTAL
     tensors = [k for k in a["model"] if isinstance(a["model"][k], torch.Tensor)]
     assert len(tensors) > 300 and all(_equal(a["model"][k], b["model"][k]) for k in tensors)
@@ -77,7 +88,7 @@ def test_stage2_resume_after_sigkill_is_bit_identical(infos, reference, tmp_path
     for k in (QUEUE, *BANKS):
         assert _equal(a["model"][k], b["model"][k]), k
     assert a["model"][QUEUE]["ego_period"].tolist() == [[1], [1]]  # iteration 6 started new sequences
-    assert _curve(cut) == _curve(reference) and len(_curve(reference)) == TOTAL
+    assert _curve(cut) == _curve(reference.wd()) and len(_curve(reference.wd())) == TOTAL
 
 
 def test_stage2_test_two_processes_write_what_one_writes(infos, reference, tmp_path):
@@ -85,7 +96,7 @@ def test_stage2_test_two_processes_write_what_one_writes(infos, reference, tmp_p
     results (plans, candidates, detection, map and motion rows) equal the 1-process file's exactly."""
 
     def test(out: str, nproc: int) -> Dict[str, Any]:
-        args = ["test", STAGE2, "--data", infos, "--checkpoint", reference, "--split", "both", "--out", out,
+        args = ["test", STAGE2, "--data", infos, "--checkpoint", reference.wd(), "--split", "both", "--out", out,
                 "--device", "cpu", *_sets(SMALL + HEAD + ["model.init_from=none"])]
         run(ddeval_cmd(*args, nproc=nproc), timeout=400)
         with open(out) as f:
