@@ -15,12 +15,12 @@ from __future__ import annotations
 from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 import torch
-from torch import nn
 
 from ddeval.errors import InputError
 from ddeval.interfaces import CACHED_FEATURES, InputSpec, PlanOutput, Prediction
 from ddeval_plugins.sparse_perception.head import HeadOutput
 from ddeval_plugins.sparse_perception.model import OPTIONAL_META_KEYS, PerceptionOutput, SparsePerception
+from ddeval_plugins.sparse_perception.resnet import freeze_norms
 
 from .decode import decode_motion, decode_planning
 from .head import MotionPlanningHead, MotionPlanOutput
@@ -87,9 +87,7 @@ class SparseDrivePlanner(SparsePerception):
         """nn.Module.train, with the motion head's BatchNorms kept in eval mode under `norm_eval`."""
         super().train(mode)
         if mode and self.norm_eval:
-            for m in self.motion_plan_head.modules():
-                if isinstance(m, nn.modules.batchnorm._BatchNorm):
-                    m.eval()
+            freeze_norms(self.motion_plan_head)
         return self
 
     @property

@@ -66,6 +66,13 @@ ARCHS: Dict[int, Tuple[Type[nn.Module], Tuple[int, int, int, int]]] = {
 }
 
 
+def freeze_norms(module: nn.Module) -> None:
+    """Put every BatchNorm in `module` in eval mode (running statistics fixed; `norm_eval` while training)."""
+    for m in module.modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm):
+            m.eval()
+
+
 class ResNet(nn.Module):
     """ResNet backbone returning the outputs of the stages in `out_indices`.
 
@@ -121,9 +128,7 @@ class ResNet(nn.Module):
         super().train(mode)
         self._freeze()
         if mode and self.norm_eval:
-            for m in self.modules():
-                if isinstance(m, nn.modules.batchnorm._BatchNorm):
-                    m.eval()
+            freeze_norms(self)
         return self
 
     def forward(self, x: torch.Tensor) -> List[torch.Tensor]:
