@@ -17,7 +17,7 @@ from torch import nn
 from ddeval.errors import InputError
 from ddeval_plugins.sparse_perception.blocks import graph_attention
 from ddeval_plugins.sparse_perception.head import HeadOutput
-from ddeval_plugins.sparse_perception.instance_bank import _topk
+from ddeval_plugins.sparse_perception.instance_bank import topk_gather
 
 from .instance_queue import InstanceQueue
 from .layers import build_motion_layers, motion_operation_order
@@ -94,9 +94,10 @@ class MotionPlanningHead(nn.Module):
         feat, embed = det.instance_feature, det.anchor_embed
         det_logits, det_boxes = det.classification[-1], det.prediction[-1]
         det_conf = det_logits.sigmoid().max(dim=-1).values
-        _, (feat_sel, embed_sel) = _topk(det_conf, self.num_det, feat, embed)
+        _, (feat_sel, embed_sel) = topk_gather(det_conf, self.num_det, feat, embed)
         map_conf = map_out.classification[-1].sigmoid().max(dim=-1).values
-        _, (map_sel, map_embed_sel) = _topk(map_conf, self.num_map, map_out.instance_feature, map_out.anchor_embed)
+        _, (map_sel, map_embed_sel) = topk_gather(map_conf, self.num_map, map_out.instance_feature,
+                                                  map_out.anchor_embed)
         b, a, d = feat.shape
         q = self.instance_queue.get(feat, det_boxes, det.instance_id, feature_maps[-1][:, 0], metas["T_global_inv"],
                                     mask, metas.get("ego_status"))

@@ -47,12 +47,15 @@ def project_point_anchors(anchor: torch.Tensor, T_prev2cur: torch.Tensor, dt: to
     return pts.flatten(-2)
 
 
-def _topk(score: torch.Tensor, k: int, *tensors: torch.Tensor) -> Tuple[torch.Tensor, List[torch.Tensor]]:
+def topk_gather(score: torch.Tensor, k: int, *tensors: torch.Tensor) -> Tuple[torch.Tensor, List[torch.Tensor]]:
     """Top-k of (B, N) scores; gathers each (B, N, ...) tensor at the same indices along dim 1."""
     score, idx = score.topk(k, dim=1)
     out = [x.gather(1, idx.reshape(idx.shape + (1,) * (x.dim() - 2)).expand(-1, -1, *x.shape[2:])) for x in tensors]
     return score, out
 
+
+
+_topk = topk_gather  # the old private name, still imported by plugins/diffusion_planning/head.py
 
 class InstanceBank(nn.Module):
     """Anchors, instance features and the temporal cache of one head (detection or map).
@@ -158,7 +161,7 @@ class InstanceBank(nn.Module):
         if self.cached_feature is None:
             return instance_feature, anchor
         n_cur = self.num_anchor - self.num_temp_instances
-        _, (sel_feat, sel_anchor) = _topk(cls_logits.max(dim=-1).values, n_cur, instance_feature, anchor)
+        _, (sel_feat, sel_anchor) = topk_gather(cls_logits.max(dim=-1).values, n_cur, instance_feature, anchor)
         m = self.mask[:, None, None]
         instance_feature = torch.where(m, torch.cat([self.cached_feature, sel_feat], dim=1), instance_feature)
         anchor = torch.where(m, torch.cat([self.cached_anchor, sel_anchor], dim=1), anchor)
@@ -182,7 +185,7 @@ class InstanceBank(nn.Module):
             t = self.num_temp_instances
             conf = torch.cat([torch.maximum(self.confidence * self.confidence_decay, conf[:, :t]), conf[:, t:]], 1)
         self.temp_confidence = conf
-        self.confidence, (self.cached_feature, self.cached_anchor) = _topk(
+        self.confidence, (self.cached_feature, self.cached_anchor) = topk_gather(
             conf, self.num_temp_instances, instance_feature.detach(), anchor.detach())
         self.cached_timestamp, self.cached_T_global = timestamp.double(), T_global.double()
 
@@ -202,6 +205,6 @@ class InstanceBank(nn.Module):
         ids[new] = torch.arange(n_new, device=ids.device) + self.prev_id
         self.prev_id += n_new
         temp = self.temp_confidence if self.temp_confidence is not None else conf
-        _, (kept,) = _topk(temp, self.num_temp_instances, ids[..., None])
+        _, (kept,) = topk_gather(temp, self.num_temp_instances, ids[..., None])
         self.instance_id = F.pad(kept[..., 0], (0, self.num_anchor - self.num_temp_instances), value=-1)
         return ids
