@@ -17,6 +17,7 @@ import torch
 from ddeval_plugins.baselines.planners import EgoMLP
 from torch import nn
 
+from ddeval.engine.features import cache_features
 from ddeval.interfaces import PlanOutput
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -92,6 +93,14 @@ def torch_threads(n: int) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def cache_splits(exp: Any, checkpoint: str, out: str) -> str:
+    """`ddeval cache-features` of `exp`'s train and val splits from `checkpoint` into `out` (CPU, one thread)."""
+    with torch_threads(1):
+        for split in ("train", "val"):
+            cache_features(exp, checkpoint, split, out, device="cpu", progress=False)
+    return out
 
 
 def last_logged_iter(wd: str) -> int:

@@ -8,13 +8,12 @@ import os
 
 import pytest
 import torch
-from engine_utils import ROOT, torch_threads
+from engine_utils import ROOT, cache_splits, torch_threads
 
 from ddeval.config import load_config
 from ddeval.data import feature_cache as fc
 from ddeval.engine import checkpoint as ck
 from ddeval.engine.distributed import DistContext
-from ddeval.engine.features import cache_features
 from ddeval.engine.loaders import build_source, scene_batches
 from ddeval.engine.test import scene_stream
 from ddeval.engine.train import train
@@ -54,11 +53,7 @@ def stage1(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cache(infos, stage1, tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("dd_cache") / "features")
-    with torch_threads(1):
-        for split in ("train", "val"):
-            cache_features(_exp(DD, infos), stage1, split, out, device="cpu", progress=False)
-    return out
+    return cache_splits(_exp(DD, infos), stage1, str(tmp_path_factory.mktemp("dd_cache") / "features"))
 
 
 def _model(infos, stage1):

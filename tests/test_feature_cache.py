@@ -9,12 +9,11 @@ import os
 import numpy as np
 import pytest
 import torch
-from engine_utils import ROOT, torch_threads
+from engine_utils import ROOT, cache_splits, torch_threads
 
 from ddeval.config import load_config
 from ddeval.data import feature_cache as fc
 from ddeval.engine import checkpoint as ck
-from ddeval.engine.features import cache_features
 from ddeval.engine.loaders import build_source, scene_batches, to_device
 from ddeval.engine.test import run_test, scene_stream
 from ddeval.engine.distributed import DistContext
@@ -51,11 +50,7 @@ def stage1(infos, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cache(infos, stage1, tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("fc_cache") / "features")
-    with torch_threads(1):
-        for split in ("train", "val"):
-            cache_features(_exp(infos), stage1, split, out, device="cpu", progress=False)
-    return out
+    return cache_splits(_exp(infos), stage1, str(tmp_path_factory.mktemp("fc_cache") / "features"))
 
 
 @pytest.fixture(scope="module")
