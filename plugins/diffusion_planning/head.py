@@ -18,7 +18,7 @@ from torch import nn
 from ddeval.errors import InputError
 from ddeval_plugins.motion_planning.head import MotionPlanningHead, MotionPlanOutput
 from ddeval_plugins.motion_planning.layers import motion_operation_order
-from ddeval_plugins.motion_planning.losses import absolute_to_steps
+from ddeval_plugins.motion_planning.losses import absolute_to_steps, select_command
 from ddeval_plugins.motion_planning.mode_queries import NUM_COMMANDS, sine_embedding
 from ddeval_plugins.sparse_perception.head import HeadOutput
 from ddeval_plugins.sparse_perception.instance_bank import _topk
@@ -175,9 +175,7 @@ class DiffusionPlanningHead(MotionPlanningHead):
         """(B, 3 K_e, ...) ordered by command -> (B, K, ...): the GT command's row ("gt_command") or all ("all")."""
         if self.anchors == "all":
             return per_command
-        b = per_command.shape[0]
-        rows = per_command.reshape(b, NUM_COMMANDS, self.ego_fut_mode, *per_command.shape[2:])
-        return rows[torch.arange(b, device=rows.device), command.to(rows.device).long()]
+        return select_command(per_command[:, None], command, self.ego_fut_mode)
 
     def anchor_steps(self, command: torch.Tensor) -> torch.Tensor:
         """(B, K, T, 2) per-step displacements of the anchors used (zero point prepended, differenced)."""
