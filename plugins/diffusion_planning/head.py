@@ -237,7 +237,7 @@ class DiffusionPlanningHead(MotionPlanningHead):
         anchors = self.anchor_steps(command)
         if self.training:
             clean = anchors if self.prior == "anchors" else self.gt_copies(gt_trajectory, anchors)
-            return self.train_pass(motion, ctx, anchors, noise, generator, timesteps, clean)
+            return self.train_pass(motion, ctx, anchors, clean, noise, generator, timesteps)
         return self.sample(motion, ctx, anchors, noise, generator)
 
     def gt_copies(self, gt_trajectory: Optional[torch.Tensor], anchors: torch.Tensor) -> torch.Tensor:
@@ -256,14 +256,12 @@ class DiffusionPlanningHead(MotionPlanningHead):
                              "normalised units)", f"shape {tuple(noise.shape)}")
         return noise.to(like)
 
-    def train_pass(self, motion: MotionPlanOutput, ctx: DecoderContext, anchors: torch.Tensor,
+    def train_pass(self, motion: MotionPlanOutput, ctx: DecoderContext, anchors: torch.Tensor, x0: torch.Tensor,
                    noise: Optional[torch.Tensor] = None, generator: Optional[torch.Generator] = None,
-                   timesteps: Optional[torch.Tensor] = None,
-                   clean: Optional[torch.Tensor] = None) -> DiffusionPlanOutput:
+                   timesteps: Optional[torch.Tensor] = None) -> DiffusionPlanOutput:
         """Noisy trajectories clamp(add_noise(norm(x0), eps, t), -1, 1), t per sample, denormalised, one decoder
-        call; x0 = `clean` (B, K, T, 2) (the anchors, or the GT copies of the "gaussian" prior)."""
+        call; x0 (B, K, T, 2) (the anchors, or the GT copies of the "gaussian" prior)."""
         b, k = anchors.shape[:2]
-        x0 = anchors if clean is None else clean
         t = training_timesteps(b, self.t_trunc, anchors.device, generator) if timesteps is None else timesteps
         eps = self._noise(tuple(x0.shape), noise, generator, x0)
         noisy = self.diffusion.add_noise(self.normalizer.normalize(x0), eps, t).clamp(-1.0, 1.0)
