@@ -287,7 +287,7 @@ class DiffusionPlanningHead(MotionPlanningHead):
         prior: the noise itself, whatever the anchors), then one decoder call per label (input: the sample clamped
         to [-1, 1], denormalised) and a DDIM step on the last layer's normalised regression."""
         b, k = anchors.shape[:2]
-        n = k if self.n_infer is None else self.n_infer
+        n = self.num_modes
         index = self.start_index(n, k, anchors)
         eps = self._noise((b, n) + tuple(anchors.shape[2:]), noise, generator, anchors)
         s = self.schedule
