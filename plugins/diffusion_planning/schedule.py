@@ -87,10 +87,6 @@ class TruncatedDiffusion:
     def __init__(self) -> None:
         self.scheduler = build_scheduler()
 
-    def alpha_bar(self, t: int) -> float:
-        """alpha-bar_t of the training schedule (1 for t < 0)."""
-        return 1.0 if t < 0 else float(self.scheduler.alphas_cumprod[t])
-
     def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """sqrt(alpha-bar_t) x0 + sqrt(1 - alpha-bar_t) noise; x0, noise (B, ...), t (B,) int (diffusers)."""
         return self.scheduler.add_noise(x0, noise.to(x0), t.to(x0.device).long())
