@@ -113,9 +113,9 @@ def freeze_for_features(model: Any) -> List[str]:
     return names
 
 
-def check_training_cache(source: Any, experiment: Any, model: Any) -> Optional[Dict[str, Any]]:
-    """For loader "features": the cache must match the model's config and perception weights; returns its record
-    (None for other loaders)."""
+def check_feature_source(source: Any, experiment: Any, model: Any) -> Optional[Dict[str, Any]]:
+    """For loader "features" (``ddeval train`` and ``ddeval test``): the cache must match the model's config and
+    perception weights; returns its record (None for other loaders)."""
     if experiment.data.loader != "features":
         return None
     fc.check_compatible(source.dataset.cache, experiment, model)

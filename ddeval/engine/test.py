@@ -46,6 +46,7 @@ from ddeval.config import config_to_dict
 from ddeval.engine import checkpoint as ck
 from ddeval.engine import distributed as D
 from ddeval.engine.loaders import Source, build_source, infer_loader, scene_batches, to_device
+from ddeval.engine.features import check_feature_source
 from ddeval.errors import InputError, OutputExistsError
 from ddeval.interfaces import Detections, PlanOutput, Prediction
 
@@ -308,11 +309,7 @@ def run_test(experiment: Any, out: str, checkpoint: Optional[str] = None, infos_
         split = split or experiment.data.test_split
         info = build_model(experiment, checkpoint, ctx.device)
         source = build_source(experiment.data, split, train=False)
-        if experiment.data.loader == "features":
-            from ddeval.data.feature_cache import check_compatible, feature_record
-
-            check_compatible(source.dataset.cache, experiment, info["model"])
-            info["feature_cache"] = feature_record(source.dataset.cache)
+        info["feature_cache"] = check_feature_source(source, experiment, info["model"])
         batches = scene_batches(source, experiment.data.batch_size, ctx.rank, ctx.world_size)
         mine = predict(info["model"], source, batches, ctx, int(experiment.data.num_workers), progress,
                        seed=int(getattr(getattr(experiment, "train", None), "seed", 0)))

@@ -37,7 +37,7 @@ from ddeval import __version__
 from ddeval.config import ConfigError, config_to_dict
 from ddeval.engine import checkpoint as ck
 from ddeval.engine import distributed as D
-from ddeval.engine.features import check_training_cache, features_init_from, freeze_for_features
+from ddeval.engine.features import check_feature_source, features_init_from, freeze_for_features
 from ddeval.engine.loaders import build_source, make_train_sampler, to_device
 from ddeval.engine.train_log import JsonlLog, Meter, Progress, eta_seconds
 from ddeval.engine.optim import Schedule, WarmupCosineLR, build_optimizer, clip_gradients, trainable_parameters
@@ -415,7 +415,7 @@ def train(experiment: Any, work_dir: str, resume: bool = False, overwrite: bool 
                                      "device": str(ctx.device)})
                 if trainer.init_record is not None:
                     trainer.jsonl.write(trainer.init_record)
-            cache = check_training_cache(trainer.source, experiment, trainer.module)  # fresh or resumed weights
+            cache = check_feature_source(trainer.source, experiment, trainer.module)  # fresh or resumed weights
             if cache is not None:
                 trainer.jsonl.write({"event": "feature_cache", "iter": trainer.iteration, **cache})
             if ctx.is_main:
