@@ -120,24 +120,18 @@ def run_cache_features(args: argparse.Namespace) -> int:
     """Load the config, check the inputs, write the feature cache; 0 on success."""
     import dataclasses
 
-    from ddeval.data.feature_cache import split_dir
-    from ddeval.engine.features import cache_features
+    from ddeval.engine.features import cache_features, check_stage1_checkpoint, check_target
     from ddeval.engine.loaders import infos_path
-    from ddeval.errors import OutputExistsError
 
     check_output_folder(args.out, "--out")
     if args.data is not None:
         check_input_folder(args.data, "--data", "pass the folder `ddeval create-data` wrote (it holds <split>.pkl)")
-    if not os.path.exists(args.checkpoint):
-        raise InputError(f"--checkpoint {args.checkpoint}", "a stage-1 checkpoint file or training work dir",
-                         "nothing there", "train stage 1 first (`ddeval train CONFIG --work-dir W`) or fix the path")
+    check_stage1_checkpoint(args.checkpoint)
     experiment = _load_experiment(args.config, args.set)
     split = args.split or experiment.data.train_split
     if args.data is not None:
         experiment = dataclasses.replace(experiment, data=dataclasses.replace(experiment.data, infos_dir=args.data))
-    target = split_dir(args.out, split)
-    if os.path.isdir(target) and os.listdir(target) and not args.overwrite:
-        raise OutputExistsError(target)
+    check_target(args.out, split, args.overwrite)
     infos_path(experiment.data.infos_dir, split)
     _set_threads(args)
     s = cache_features(experiment, args.checkpoint, split, args.out, overwrite=args.overwrite, device=args.device,

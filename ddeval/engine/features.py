@@ -35,20 +35,31 @@ def _require(model: Any, method: str, what: str) -> None:
                          "use a stage-2 planner config (e.g. configs/tiny_stage2.py)")
 
 
+def check_stage1_checkpoint(checkpoint: str) -> None:
+    """Refuse a ``--checkpoint`` path with nothing there."""
+    if not os.path.exists(checkpoint):
+        raise InputError(f"--checkpoint {checkpoint}", "a stage-1 checkpoint file or training work dir",
+                         "nothing there", "train stage 1 first (`ddeval train CONFIG --work-dir W`) or fix the path")
+
+
+def check_target(out: str, split: str, overwrite: bool) -> str:
+    """``out/<split>``, refused when it is a non-empty folder and not ``overwrite``."""
+    target = fc.split_dir(out, split)
+    if os.path.isdir(target) and os.listdir(target) and not overwrite:
+        raise OutputExistsError(target)
+    return target
+
+
 def cache_features(experiment: Any, checkpoint: str, split: str, out: str, overwrite: bool = False,
                    device: str = "auto", progress: bool = True) -> Dict[str, Any]:
     """Write the feature cache of ``split`` to ``out/<split>``; returns {"path", "samples", "bytes",
     "bytes_per_sample", "seconds"}."""
     t0 = time.time()
-    target = fc.split_dir(out, split)
-    if os.path.isdir(target) and os.listdir(target) and not overwrite:
-        raise OutputExistsError(target)
+    target = check_target(out, split, overwrite)
     key = fc.cache_key(experiment)
     model = experiment.model.build()
     _require(model, "planner_inputs", "what its planner consumes, for the feature cache")
-    if not os.path.exists(checkpoint):
-        raise InputError(f"--checkpoint {checkpoint}", "a stage-1 checkpoint file or training work dir",
-                         "nothing there", "train stage 1 first (`ddeval train CONFIG --work-dir W`) or fix the path")
+    check_stage1_checkpoint(checkpoint)
     path = os.path.abspath(ck.resolve_checkpoint(checkpoint))
     init = ck.load_init_weights(model, path, key="--checkpoint")
     ctx = DistContext(device=resolve_device(device))
