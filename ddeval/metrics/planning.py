@@ -82,6 +82,20 @@ def _collisions(card: PlanningProtocol, pred: torch.Tensor, gt: torch.Tensor, bo
     return flags_from_grids(pred, gt, occ, boundary, card)
 
 
+def _trajectories(card: PlanningProtocol, pred_traj: Any, gt_traj: Any, gt_mask: Any
+                  ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(pred, gt, mask) as tensors, checked: (N, horizon, 2) plans and GT, (N, horizon) mask (a copy)."""
+    pred, gt = _as_tensor(pred_traj), _as_tensor(gt_traj)
+    check_input(pred.ndim == 3 and pred.shape[1:] == (card.horizon, 2), "pred_traj", f"(N, {card.horizon}, 2)",
+                tuple(pred.shape))
+    n = pred.shape[0]
+    check_input(tuple(gt.shape) == tuple(pred.shape), "gt_traj", f"{tuple(pred.shape)} (same as pred_traj)",
+                tuple(gt.shape))
+    mask = torch.as_tensor(np.asarray(gt_mask) if not isinstance(gt_mask, torch.Tensor) else gt_mask).clone()
+    check_input(tuple(mask.shape) == (n, card.horizon), "gt_mask", f"({n}, {card.horizon})", tuple(mask.shape))
+    return pred, gt, mask
+
+
 def evaluate_planning(pred_traj: Any, gt_traj: Any, gt_mask: Any, future_boxes: Optional[Sequence] = None,
                       protocol: "str | PlanningProtocol" = "sparsedrive", occupancy: Optional[Any] = None,
                       tokens: Optional[Sequence[str]] = None, commands: Optional[Any] = None,
@@ -124,14 +138,8 @@ def evaluate_planning(pred_traj: Any, gt_traj: Any, gt_mask: Any, future_boxes: 
             ``boundaries_frame``.
     """
     card = get_protocol(protocol)
-    pred, gt = _as_tensor(pred_traj), _as_tensor(gt_traj)
-    check_input(pred.ndim == 3 and pred.shape[1:] == (card.horizon, 2), "pred_traj", f"(N, {card.horizon}, 2)",
-           tuple(pred.shape))
+    pred, gt, mask = _trajectories(card, pred_traj, gt_traj, gt_mask)
     n = pred.shape[0]
-    check_input(tuple(gt.shape) == tuple(pred.shape), "gt_traj", f"{tuple(pred.shape)} (same as pred_traj)",
-           tuple(gt.shape))
-    mask = torch.as_tensor(np.asarray(gt_mask) if not isinstance(gt_mask, torch.Tensor) else gt_mask).clone()
-    check_input(tuple(mask.shape) == (n, card.horizon), "gt_mask", f"({n}, {card.horizon})", tuple(mask.shape))
     if tokens is not None:
         check_input(len(tokens) == n, "tokens", f"{n} tokens", len(tokens))
     cmd = _commands_index(commands, n) if commands is not None else None
@@ -202,14 +210,7 @@ def evaluate_l2(pred_traj: Any, gt_traj: Any, gt_mask: Any, protocol: "str | Pla
         "evaluated": (N,) bool}``.
     """
     card = get_protocol(protocol)
-    pred, gt = _as_tensor(pred_traj), _as_tensor(gt_traj)
-    check_input(pred.ndim == 3 and pred.shape[1:] == (card.horizon, 2), "pred_traj", f"(N, {card.horizon}, 2)",
-                tuple(pred.shape))
-    check_input(tuple(gt.shape) == tuple(pred.shape), "gt_traj", f"{tuple(pred.shape)} (same as pred_traj)",
-                tuple(gt.shape))
-    mask = torch.as_tensor(np.asarray(gt_mask) if not isinstance(gt_mask, torch.Tensor) else gt_mask).clone()
-    check_input(tuple(mask.shape) == (len(pred), card.horizon), "gt_mask", f"({len(pred)}, {card.horizon})",
-                tuple(mask.shape))
+    pred, gt, mask = _trajectories(card, pred_traj, gt_traj, gt_mask)
     l2e = check_lidar2ego(lidar2ego, len(pred))
     keep = _sample_keep(card, mask)
     idx = np.nonzero(keep)[0]
