@@ -17,15 +17,15 @@ from torch import nn
 
 from ddeval.errors import InputError
 from ddeval_plugins.motion_planning.head import MotionPlanningHead, MotionPlanOutput
+from ddeval_plugins.motion_planning.instance_queue import InstanceQueue
 from ddeval_plugins.motion_planning.layers import motion_operation_order
 from ddeval_plugins.motion_planning.losses import absolute_to_steps, select_command
 from ddeval_plugins.motion_planning.mode_queries import NUM_COMMANDS, sine_embedding
 from ddeval_plugins.sparse_perception.head import HeadOutput
-from ddeval_plugins.sparse_perception.instance_bank import _topk
 
 from .decoder import (WAYPOINT_EMBED_DIMS, DiffusionLayers, diffusion_layer_builders, diffusion_operation_order,
                       plan_pos_encoder, time_mlp)
-from .interaction import EgoKeepingQueue, MotionStatusRefinement, build_interact_layers
+from .interaction import MotionStatusRefinement, build_interact_layers
 from .normalize import TrajectoryNormalizer
 from .schedule import (NUM_TRAIN_TIMESTEPS, InferenceSchedule, TruncatedDiffusion, inference_schedule,
                        training_timesteps)
@@ -109,7 +109,7 @@ class DiffusionPlanningHead(MotionPlanningHead):
 
     Args:
         motion_anchor, plan_anchor: as `MotionPlanningHead` ((C, K, T_m, 2), (3, K_e, T, 2) cumulative).
-        instance_queue: an `EgoKeepingQueue`. interact_layers: `build_interact_layers(...)`.
+        instance_queue: part 1's `InstanceQueue`. interact_layers: `build_interact_layers(...)`.
         diff_layers: `DiffusionLayers`. embed_dims: D. num_det, num_map: attended detections / map elements.
         anchors: "gt_command" (the GT command's K_e anchors, the released code) or "all" (the 3 K_e together).
         t_trunc: training noise levels {0, ..., t_trunc - 1}. schedule: the `InferenceSchedule`.
@@ -118,7 +118,7 @@ class DiffusionPlanningHead(MotionPlanningHead):
             training, t over {0, ..., t_trunc - 1}; inference from pure noise with a "ddim" schedule from t = 999).
     """
 
-    def __init__(self, motion_anchor: np.ndarray, plan_anchor: np.ndarray, instance_queue: EgoKeepingQueue,
+    def __init__(self, motion_anchor: np.ndarray, plan_anchor: np.ndarray, instance_queue: InstanceQueue,
                  interact_layers: nn.ModuleList, diff_layers: DiffusionLayers, embed_dims: int = 256,
                  num_det: int = 50, num_map: int = 10, anchors: str = "gt_command", t_trunc: int = 40,
                  schedule: Optional[InferenceSchedule] = None, n_infer: Optional[int] = None,
@@ -153,23 +153,14 @@ class DiffusionPlanningHead(MotionPlanningHead):
 
     # ----- context and anchors -------------------------------------------------------------------------------------
 
-    def take_context(self, det: HeadOutput, map_out: HeadOutput, feature_maps: Sequence[torch.Tensor],
-                     metas: Mapping[str, Any], command: torch.Tensor) -> DecoderContext:
-        """The decoder's keys after part 1's forward of the same frame (clears what the queue and refine kept)."""
-        refine, queue = self.interact_layers[-1], self.instance_queue
-        if refine.navigation_query is None or queue.last is None:
-            raise RuntimeError("take_context needs the interaction forward of this frame first")
-        det_conf = det.classification[-1].sigmoid().max(dim=-1).values
-        _, (feat_sel, embed_sel) = _topk(det_conf, self.num_det, det.instance_feature, det.anchor_embed)
-        map_conf = map_out.classification[-1].sigmoid().max(dim=-1).values
-        _, (map_sel, map_embed) = _topk(map_conf, self.num_map, map_out.instance_feature, map_out.anchor_embed)
-        ego_embed = refine.ego_anchor_embed
-        feat_sel = torch.cat([feat_sel, queue.last.ego_feature], 1)
-        embed_sel = torch.cat([embed_sel, ego_embed], 1)
-        navigation = self.select(refine.navigation_query[:, 0], command)
-        refine.navigation_query = refine.ego_anchor_embed = queue.last = None
-        return DecoderContext(feat_sel, embed_sel, ego_embed, navigation, map_sel, map_embed, feature_maps,
-                              metas["projection_mat"], metas["image_wh"])
+    def take_context(self, motion: MotionPlanOutput, feature_maps: Sequence[torch.Tensor], metas: Mapping[str, Any],
+                     command: torch.Tensor) -> DecoderContext:
+        """The decoder's keys from part 1's forward of the same frame: its selected agents (top detections + this
+        frame's ego query; the ego anchor embed is the last key embed), map instances and plan queries."""
+        navigation = self.select(motion.plan_query[:, 0], command)
+        return DecoderContext(motion.agent_keys, motion.agent_key_embeds, motion.agent_key_embeds[:, -1:], navigation,
+                              motion.map_keys, motion.map_key_embeds, feature_maps, metas["projection_mat"],
+                              metas["image_wh"])
 
     def select(self, per_command: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
         """(B, 3 K_e, ...) ordered by command -> (B, K, ...): the GT command's row ("gt_command") or all ("all")."""
@@ -233,7 +224,7 @@ class DiffusionPlanningHead(MotionPlanningHead):
             gt_trajectory: (B, T, 2) absolute GT waypoints (m): what the "gaussian" prior noises in training.
         """
         motion = super().forward(det, map_out, feature_maps, metas, anchor_encoder, mask)
-        ctx = self.take_context(det, map_out, feature_maps, metas, command)
+        ctx = self.take_context(motion, feature_maps, metas, command)
         anchors = self.anchor_steps(command)
         if self.training:
             clean = anchors if self.prior == "anchors" else self.gt_copies(gt_trajectory, anchors)
@@ -322,7 +313,7 @@ def build_diffusion_head(motion_anchor: np.ndarray, plan_anchor: np.ndarray, emb
     builders = diffusion_layer_builders(embed_dims, num_heads, dropout, num_groups, num_levels, num_cams,
                                         ego_fut_ts)
     diff = DiffusionLayers(diffusion_operation_order(num_cascade, map_cross_attention), builders)
-    queue = EgoKeepingQueue(embed_dims, queue_length, tracking_threshold, feature_map_scale,
+    queue = InstanceQueue(embed_dims, queue_length, tracking_threshold, feature_map_scale,
                             ego_anchor_speed=ego_anchor_speed)
     return DiffusionPlanningHead(motion_anchor, plan_anchor, queue, interact, diff, embed_dims, num_det, num_map,
                                  anchors, t_trunc, schedule, n_infer, prior)

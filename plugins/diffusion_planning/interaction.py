@@ -10,7 +10,7 @@ from typing import Optional, Sequence, Tuple
 import torch
 from torch import nn
 
-from ddeval_plugins.motion_planning.instance_queue import InstanceQueue, QueueOutput
+
 from ddeval_plugins.motion_planning.layers import MOTION_OPS, STATUS_DIMS, _cls, _mlp, motion_layer_builders
 from ddeval_plugins.sparse_perception.decoder_layers import DecoderLayers
 
@@ -18,10 +18,9 @@ from ddeval_plugins.sparse_perception.decoder_layers import DecoderLayers
 class MotionStatusRefinement(nn.Module):
     """The motion cls / reg and ego-status branches of SparseDrive's refine, without its plan branches.
 
-    Called by `MotionPlanningHead.forward` like part 1's refine; it returns None for the plan outputs and keeps
-    the plan query it was given (Q_plan + (F + E)_ego, the reference's navigation queries) and the ego anchor
-    embed as `navigation_query` (B, 1, 3 K, D) / `ego_anchor_embed` (B, 1, D) for the diffusion decoder of the
-    same frame (`DiffusionPlanningHead.take_context` reads and clears them).
+    Called by `MotionPlanningHead.forward` like part 1's refine; it returns None for the plan outputs (the plan
+    query it is given, the reference's navigation queries, reaches the diffusion decoder as
+    `MotionPlanOutput.plan_query`).
     """
 
     def __init__(self, embed_dims: int = 256, fut_ts: int = 12, fut_mode: int = 6):
@@ -30,31 +29,15 @@ class MotionStatusRefinement(nn.Module):
         self.motion_cls_branch = _cls(embed_dims)
         self.motion_reg_branch = _mlp(embed_dims, fut_ts * 2)
         self.plan_status_branch = _mlp(embed_dims, STATUS_DIMS)
-        self.navigation_query: Optional[torch.Tensor] = None
-        self.ego_anchor_embed: Optional[torch.Tensor] = None
 
     def forward(self, motion_query: torch.Tensor, plan_query: torch.Tensor, ego_feature: torch.Tensor,
                 ego_anchor_embed: torch.Tensor) -> Tuple[Optional[torch.Tensor], ...]:
         """motion_query (B, A, K, D), plan_query (B, 1, 3 K_e, D), ego feature / embed (B, 1, D) ->
         motion_cls (B, A, K), motion_reg (B, A, K, T, 2), None, None, status (B, 1, 10)."""
         b, a = motion_query.shape[:2]
-        self.navigation_query, self.ego_anchor_embed = plan_query, ego_anchor_embed
         motion_cls = self.motion_cls_branch(motion_query).squeeze(-1)
         motion_reg = self.motion_reg_branch(motion_query).reshape(b, a, self.fut_mode, self.fut_ts, 2)
         return motion_cls, motion_reg, None, None, self.plan_status_branch(ego_feature + ego_anchor_embed)
-
-
-class EgoKeepingQueue(InstanceQueue):
-    """`InstanceQueue` whose `get` also keeps its output as `last` (the ego query, with its gradient, is a key of
-    the decoder's agent cross-attention)."""
-
-    def reset(self) -> None:
-        super().reset()
-        self.last: Optional[QueueOutput] = None
-
-    def get(self, *args, **kwargs) -> QueueOutput:  # type: ignore[override]
-        self.last = super().get(*args, **kwargs)
-        return self.last
 
 
 def build_interact_layers(operation_order: Sequence[str], embed_dims: int = 256, num_heads: int = 8,

@@ -33,6 +33,11 @@ class MotionPlanOutput:
         plan_classification: (B, 1, 3 K_e) logits ordered [command 0 x K_e, 1, 2].
         plan_prediction: (B, 1, 3 K_e, T_e, 2) per-step displacements. plan_status: (B, 1, 10) ego status.
         period: (B, A) tracked frames per detection; ego_period (B, 1).
+        agent_keys / agent_key_embeds: (B, S, D) what the agents and ego attended to (the top `num_det`
+            detections and this frame's ego query, with their anchor embeds; S = num_det + 1, the ego last).
+        map_keys / map_key_embeds: (B, M, D) the top `num_map` map instances. plan_query: (B, 1, 3 K_e, D) the
+            last refine's plan query (mode queries + the refined ego feature and embed). A later planning branch
+            (DiffusionDrive's decoder) attends to these instead of selecting them again.
     """
 
     motion_classification: List[torch.Tensor] = field(default_factory=list)
@@ -42,6 +47,11 @@ class MotionPlanOutput:
     plan_status: List[torch.Tensor] = field(default_factory=list)
     period: Optional[torch.Tensor] = None
     ego_period: Optional[torch.Tensor] = None
+    agent_keys: Optional[torch.Tensor] = None
+    agent_key_embeds: Optional[torch.Tensor] = None
+    map_keys: Optional[torch.Tensor] = None
+    map_key_embeds: Optional[torch.Tensor] = None
+    plan_query: Optional[torch.Tensor] = None
 
 
 class MotionPlanningHead(nn.Module):
@@ -108,7 +118,8 @@ class MotionPlanningHead(nn.Module):
         plan_q = plan_mode_query(self.plan_anchor_encoder, self.plan_anchor, b)
         feat_sel, embed_sel = torch.cat([feat_sel, q.ego_feature], 1), torch.cat([embed_sel, ego_embed], 1)
         feat, embed = torch.cat([feat, q.ego_feature], 1), torch.cat([embed, ego_embed], 1)
-        out = MotionPlanOutput()
+        out = MotionPlanOutput(agent_keys=feat_sel, agent_key_embeds=embed_sel, map_keys=map_sel,
+                               map_key_embeds=map_embed_sel)
         for op, layer in zip(self.layers.operation_order, self.layers):
             if op == "temp_gnn":
                 feat = self._graph(layer, feat.flatten(0, 1)[:, None], temp_feat, temp_feat,
@@ -122,7 +133,8 @@ class MotionPlanningHead(nn.Module):
                 feat = layer(feat)
             else:  # refine
                 h = feat + embed
-                preds = layer(motion_q + h[:, :a, None], plan_q + h[:, a:, None], feat[:, a:], embed[:, a:])
+                out.plan_query = plan_q + h[:, a:, None]
+                preds = layer(motion_q + h[:, :a, None], out.plan_query, feat[:, a:], embed[:, a:])
                 for lst, p in zip((out.motion_classification, out.motion_prediction, out.plan_classification,
                                    out.plan_prediction, out.plan_status), preds):
                     lst.append(p)

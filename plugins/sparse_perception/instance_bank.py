@@ -55,7 +55,7 @@ def topk_gather(score: torch.Tensor, k: int, *tensors: torch.Tensor) -> Tuple[to
 
 
 
-_topk = topk_gather  # the old private name, still imported by plugins/diffusion_planning/head.py
+
 
 class InstanceBank(nn.Module):
     """Anchors, instance features and the temporal cache of one head (detection or map).
