@@ -94,3 +94,11 @@ def test_ego_anchor_speed_reaches_the_queue_and_declares_the_ego_status_input():
     assert plain.motion_plan_head.instance_queue.ego_anchor_speed == "predicted" and not plain.inputs.ego_status
     assert plain.motion_plan_head.num_modes == 6 and model.feature_levels == tuple((i, (0, 1, 2, 3, 4, 5))
                                                                                   for i in range(4))
+
+
+def test_ego_status_embed_reaches_the_diffusion_planners_queue():
+    with torch_threads(1):
+        model = load_config(TINY, ["model.ego_status_embed=true"]).model.build()
+    assert model.motion_plan_head.instance_queue.ego_status_encoder is not None and model.inputs.ego_status
+    ego = load_config(os.path.join(ROOT, "configs", "tiny_stage2_diffusiondrive_ego.py")).model
+    assert (ego.ego_status_embed, ego.ego_anchor_speed, type(ego).__name__) == (True, "can_bus", "DiffusionDriveConfig")

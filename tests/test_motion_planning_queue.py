@@ -133,3 +133,49 @@ def test_can_bus_config_declares_the_ego_status_input():
     model = dataclasses.replace(load_config("configs/tiny_stage2.py").model, ego_anchor_speed="can_bus").build()
     assert model.inputs.ego_status and model.inputs.camera and model.inputs.command
     assert not load_config("configs/tiny_stage2.py").model.build().inputs.ego_status
+
+
+def test_ego_status_embed_adds_the_encoded_status_to_the_ego_query():
+    """ego_status_embed=True: the ego query = the CAM_FRONT encoding + ego_status_encoder(status), recomputed here
+    from the two modules; the reference queue has no such module; a missing, mis-shaped or non-finite status is one
+    clear error."""
+    assert InstanceQueue(D).ego_status_encoder is None and not InstanceQueue(D).reads_ego_status
+    torch.manual_seed(0)
+    q = InstanceQueue(D, 4, 0.2, feature_map_scale=(2, 2), ego_status_embed=True).eval()
+    assert q.reads_ego_status and q.ego_anchor_speed == "predicted"
+    fmap, f, a = torch.randn(1, D, 2, 2), torch.ones(1, 2, D), _anchors([0, 0])
+    ids, T_inv = torch.tensor([[0, 1]]), torch.linalg.inv(_pose(0.0))
+    slow, fast = torch.zeros(1, 10), torch.zeros(1, 10)
+    slow[0, 6], fast[0, 6] = 1.0, 12.0
+    outs = []
+    for status in (slow, fast):
+        q.reset()
+        out = q.get(f, a, ids, fmap, T_inv, None, status)
+        expected = q.ego_feature(fmap) + q.ego_status_encoder(status)[:, None]
+        assert torch.allclose(out.ego_feature, expected) and torch.equal(q.ego_feature_queue[-1], out.ego_feature)
+        assert out.ego_anchor[0, 0, 9].item() == 0.0  # the anchor's VY still follows ego_anchor_speed
+        outs.append(out.ego_feature)
+    assert not torch.allclose(outs[0], outs[1])
+    for bad, found in ((None, "none"), (torch.zeros(1, 9), r"shape \(1, 9\)"),
+                       (torch.full((1, 10), float("nan")), "NaN")):
+        with pytest.raises(InputError, match=found):
+            q.get(f, a, ids, fmap, T_inv, None, bad)
+
+
+def test_ego_status_embed_config_declares_the_input_and_trains_the_encoder():
+    from ddeval.config import load_config
+    from engine_utils import torch_threads
+    from test_motion_planning_model import TINY, _batch
+
+    with torch_threads(1):
+        torch.manual_seed(0)
+        model = load_config(TINY, ["model.ego_status_embed=true"]).model.build().train()
+        losses = model(_batch())
+        sum(losses.values()).backward()
+    assert model.inputs.ego_status and model.inputs.camera
+    names = [n for n, _ in model.named_parameters() if "ego_status_encoder" in n]
+    assert names and all(n.startswith("motion_plan_head.instance_queue.ego_status_encoder.") for n in names)
+    encoder = model.motion_plan_head.instance_queue.ego_status_encoder
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in encoder.parameters())
+    plain = load_config(TINY).model.build()
+    assert not any("ego_status_encoder" in n for n in plain.state_dict())

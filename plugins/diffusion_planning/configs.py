@@ -93,7 +93,7 @@ class DiffusionDriveConfig(SparseDriveConfig):
             motion, plan, self.embed_dims, self.num_groups, self.dropout, self.motion_layers, self.queue_length,
             self.tracking_threshold, self.ego_feature_map_scale, self.num_det, self.num_map, self.num_groups,
             self.num_levels, self.num_cams, self.num_cascade, self.map_cross_attention, self.anchors, self.t_trunc,
-            self.inference_schedule(), self.n_infer, self.prior, self.ego_anchor_speed)
+            self.inference_schedule(), self.n_infer, self.prior, self.ego_anchor_speed, self.ego_status_embed)
         planner = DiffusionDrivePlanner(stage1, head, self.use_rescore, self.rescore_reference_bug,
                                         {**stage1.anchor_metadata, **anchor_meta}, self.norm_eval)
         return self.declare_inputs(planner)

@@ -304,7 +304,7 @@ def build_diffusion_head(motion_anchor: np.ndarray, plan_anchor: np.ndarray, emb
                          num_cascade: int = 2, map_cross_attention: bool = False, anchors: str = "gt_command",
                          t_trunc: int = 40, schedule: Optional[InferenceSchedule] = None,
                          n_infer: Optional[int] = None, prior: str = "anchors",
-                         ego_anchor_speed: str = "predicted") -> DiffusionPlanningHead:
+                         ego_anchor_speed: str = "predicted", ego_status_embed: bool = False) -> DiffusionPlanningHead:
     """DiffusionDrive's `motion_plan_head` (defaults: the released nuScenes model); anchors already shape-checked."""
     fut_mode, fut_ts = motion_anchor.shape[1:3]
     ego_fut_ts = plan_anchor.shape[2]
@@ -314,6 +314,6 @@ def build_diffusion_head(motion_anchor: np.ndarray, plan_anchor: np.ndarray, emb
                                         ego_fut_ts)
     diff = DiffusionLayers(diffusion_operation_order(num_cascade, map_cross_attention), builders)
     queue = InstanceQueue(embed_dims, queue_length, tracking_threshold, feature_map_scale,
-                            ego_anchor_speed=ego_anchor_speed)
+                          ego_anchor_speed=ego_anchor_speed, ego_status_embed=ego_status_embed)
     return DiffusionPlanningHead(motion_anchor, plan_anchor, queue, interact, diff, embed_dims, num_det, num_map,
                                  anchors, t_trunc, schedule, n_infer, prior)

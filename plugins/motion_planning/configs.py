@@ -35,6 +35,8 @@ class SparseDriveConfig(SparsePerceptionConfig):
     `rescore_reference_bug` (reproduce the reference's ego-box shift bug). `ego_anchor_speed`: "predicted" (the
     reference: the ego anchor's VY is the previous frame's predicted speed) or "can_bus" (this frame's CAN-bus speed:
     the planner then reads the ego status, `inputs.ego_status`, like the field's "w/ ego status" rows).
+    `ego_status_embed`: add an embedding of this frame's 10-d CAN-bus ego status to the ego query (VAD's and
+    BEV-Planner's "w/ ego status" input; not the reference, which never reads it; declares `inputs.ego_status`).
     `init_from`: the stage-1 checkpoint (file, or work dir: its latest) whose weights `ddeval train` loads before
     the first iteration (only `motion_plan_head.*` may be missing; not applied on `--resume`). Unset (None),
     `ddeval train` refuses to start; `"none"` trains from scratch on purpose. `ddeval test` ignores it.
@@ -56,6 +58,7 @@ class SparseDriveConfig(SparsePerceptionConfig):
     use_rescore: bool = True
     rescore_reference_bug: bool = True
     ego_anchor_speed: str = "predicted"
+    ego_status_embed: bool = False
     init_from: Optional[str] = None
 
     def validate(self) -> List[str]:
@@ -91,8 +94,9 @@ class SparseDriveConfig(SparsePerceptionConfig):
         return motion, plan, {"motion": motion_meta, "plan": plan_meta}
 
     def declare_inputs(self, planner: SparseDrivePlanner) -> SparseDrivePlanner:
-        """The planner with the ego status declared as an input when its ego anchor reads the CAN bus."""
-        if self.ego_anchor_speed == "can_bus":
+        """The planner with the ego status declared as an input when its ego anchor or ego query reads the CAN
+        bus."""
+        if self.ego_anchor_speed == "can_bus" or self.ego_status_embed:
             planner.inputs = dataclasses.replace(planner.inputs, ego_status=True)
         return planner
 
@@ -101,7 +105,8 @@ class SparseDriveConfig(SparsePerceptionConfig):
         motion, plan, anchor_meta = self.mode_anchors()
         head = build_motion_plan_head(motion, plan, self.embed_dims, self.num_groups, self.dropout, self.motion_layers,
                                       self.queue_length, self.tracking_threshold, self.ego_feature_map_scale,
-                                      self.num_det, self.num_map, ego_anchor_speed=self.ego_anchor_speed)
+                                      self.num_det, self.num_map, ego_anchor_speed=self.ego_anchor_speed,
+                                      ego_status_embed=self.ego_status_embed)
         meta = {**stage1.anchor_metadata, **anchor_meta}
         planner = SparseDrivePlanner(stage1, head, self.use_rescore, self.rescore_reference_bug, meta, self.norm_eval)
         return self.declare_inputs(planner)

@@ -93,8 +93,8 @@ class MotionPlanningHead(nn.Module):
         Args:
             det, map_out: the detection / map heads' outputs of this frame (det with instance ids).
             feature_maps: FPN levels (B, N_cam, D, h, w); the last (stride 32) of camera 0 makes the ego query.
-            metas: `T_global` (B, 4, 4) lidar -> global, `T_global_inv`; `ego_status` (B, 10) when the queue's
-                ego anchor reads the CAN bus.
+            metas: `T_global` (B, 4, 4) lidar -> global, `T_global_inv`; `ego_status` (B, 10) when the queue
+                reads the CAN bus (`InstanceQueue.reads_ego_status`).
             anchor_encoder: the detection head's box encoder (ego and queued anchors share it).
             mask: (B,) bool, the detection bank's "history usable" (None without history).
         """
@@ -147,7 +147,7 @@ def build_motion_plan_head(motion_anchor: np.ndarray, plan_anchor: np.ndarray, e
                            num_heads: int = 8, dropout: float = 0.1, num_layers: int = 3, queue_length: int = 4,
                            tracking_threshold: float = 0.2, feature_map_scale=(8, 22), num_det: int = 50,
                            num_map: int = 10, operation_order: Optional[Sequence[str]] = None,
-                           ego_anchor_speed: str = "predicted") -> MotionPlanningHead:
+                           ego_anchor_speed: str = "predicted", ego_status_embed: bool = False) -> MotionPlanningHead:
     """SparseDrive-S's `motion_plan_head` (defaults); anchors already shape-checked (see `mode_queries`)."""
     fut_mode, fut_ts = motion_anchor.shape[1:3]
     ego_fut_mode, ego_fut_ts = plan_anchor.shape[1:3]
@@ -155,5 +155,5 @@ def build_motion_plan_head(motion_anchor: np.ndarray, plan_anchor: np.ndarray, e
     layers = build_motion_layers(order, embed_dims=embed_dims, num_heads=num_heads, dropout=dropout, fut_ts=fut_ts,
                                  fut_mode=fut_mode, ego_fut_ts=ego_fut_ts, ego_fut_mode=ego_fut_mode)
     queue = InstanceQueue(embed_dims, queue_length, tracking_threshold, feature_map_scale,
-                          ego_anchor_speed=ego_anchor_speed)
+                          ego_anchor_speed=ego_anchor_speed, ego_status_embed=ego_status_embed)
     return MotionPlanningHead(motion_anchor, plan_anchor, queue, layers, embed_dims, num_det, num_map)

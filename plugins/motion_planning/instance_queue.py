@@ -27,6 +27,8 @@ STATUS_VELOCITY = 6
 #: Where the ego anchor's VY comes from: "predicted" = the previous frame's predicted ego status (the reference),
 #: "can_bus" = this frame's CAN-bus speed (an ego-status input, as the "w/ ego status" planners of the field).
 EGO_ANCHOR_SPEEDS = ("predicted", "can_bus")
+#: Size of the CAN-bus ego status (spec §0.5: acceleration, rotation rate, velocity, steering).
+EGO_STATUS_DIMS = 10
 
 
 @dataclass
@@ -35,7 +37,8 @@ class QueueOutput:
     frames (oldest first, the current frame last), lidar frame of the current keyframe.
 
     Attributes:
-        ego_feature: (B, 1, D) the ego query of this frame (from CAM_FRONT's stride-32 map).
+        ego_feature: (B, 1, D) the ego query of this frame (from CAM_FRONT's stride-32 map; plus the embedded
+            CAN-bus ego status with `ego_status_embed`).
         ego_anchor: (B, 1, 11) the ego box state; VY = the previous frame's predicted speed (0 after a break), or
             this frame's CAN-bus speed with `ego_anchor_speed="can_bus"`.
         temp_feature: (B, N, L, D) queued features (re-indexed to the current agents; zeros where untracked).
@@ -70,6 +73,28 @@ def match_by_id(instance_id: torch.Tensor, prev_id: torch.Tensor, prev_confidenc
     return match.to(torch.float32)
 
 
+def ego_status_encoder(embed_dims: int) -> nn.Sequential:
+    """10-d CAN-bus ego status (m/s^2, rad/s, m/s, rad) -> (.., D): Linear-ReLU-Linear-LayerNorm."""
+    return nn.Sequential(nn.Linear(EGO_STATUS_DIMS, embed_dims), nn.ReLU(inplace=True),
+                         nn.Linear(embed_dims, embed_dims), nn.LayerNorm(embed_dims))
+
+
+def checked_ego_status(ego_status: Optional[torch.Tensor], batch_size: int) -> torch.Tensor:
+    """The batch's (B, 10) ego status, or one InputError naming what the planner needs and what it got."""
+    expected = f"field 'ego_status' ({batch_size}, {EGO_STATUS_DIMS}) CAN bus (ego_anchor_speed='can_bus' or " \
+               "ego_status_embed=True)"
+    if ego_status is None:
+        raise InputError("motion planner batch", expected, "none",
+                         "use a loader that gives the ego status (images or features), or the reference settings "
+                         "(ego_anchor_speed='predicted', ego_status_embed=False)")
+    if tuple(ego_status.shape) != (batch_size, EGO_STATUS_DIMS):
+        raise InputError("motion planner batch", expected, f"shape {tuple(ego_status.shape)}")
+    if not torch.isfinite(ego_status).all():
+        raise InputError("motion planner batch", expected + " with finite values", "NaN or inf",
+                         "check the CAN-bus data of these samples (ddeval create-data)")
+    return ego_status
+
+
 class InstanceQueue(nn.Module):
     """Agent and ego queues (`queue_length` frames), the ego feature encoder and the fixed ego anchor.
 
@@ -85,11 +110,14 @@ class InstanceQueue(nn.Module):
             (h // 2, w // 2), i.e. the whole map after the stride-2 conv.
         ego_anchor: the 11-d ego box state.
         ego_anchor_speed: "predicted" (the reference) or "can_bus" (see `EGO_ANCHOR_SPEEDS`).
+        ego_status_embed: add an embedding of this frame's 10-d CAN-bus ego status to the ego query
+            (`ego_status_encoder`: Linear-ReLU-Linear-LayerNorm), as the field's "w/ ego status" planners (VAD,
+            BEV-Planner) feed it; not the reference, which never reads the ego status (spec §0.5).
     """
 
     def __init__(self, embed_dims: int = 256, queue_length: int = 4, tracking_threshold: float = 0.2,
                  feature_map_scale: Tuple[int, int] = (8, 22), ego_anchor: Sequence[float] = EGO_ANCHOR,
-                 ego_anchor_speed: str = "predicted"):
+                 ego_anchor_speed: str = "predicted", ego_status_embed: bool = False):
         super().__init__()
         if queue_length < 1:
             raise InputError("instance_queue.queue_length", "at least 1", str(queue_length))
@@ -108,7 +136,13 @@ class InstanceQueue(nn.Module):
             nn.AvgPool2d(kernel),
         )
         self.ego_anchor = nn.Parameter(torch.tensor([list(ego_anchor)], dtype=torch.float32), requires_grad=False)
+        self.ego_status_encoder = ego_status_encoder(embed_dims) if ego_status_embed else None
         self.reset()
+
+    @property
+    def reads_ego_status(self) -> bool:
+        """Whether `get` needs this frame's CAN-bus ego status (the planner then declares `inputs.ego_status`)."""
+        return self.ego_anchor_speed == "can_bus" or self.ego_status_encoder is not None
 
     def reset(self) -> None:
         """Forget every queued frame (start of a stream)."""
@@ -161,8 +195,11 @@ class InstanceQueue(nn.Module):
                 predicted box states. instance_id: (B, A) long ids. feature_map: (B, D, h, w) CAM_FRONT stride 32.
             T_global_inv: (B, 4, 4) global -> current lidar. mask: (B,) bool, the detection bank's "history usable"
                 (None = no history: a sequence break for every sample).
-            ego_status: (B, 10) this frame's CAN-bus ego status (needed with `ego_anchor_speed="can_bus"`).
+            ego_status: (B, 10) this frame's CAN-bus ego status (needed with `ego_anchor_speed="can_bus"` or
+                `ego_status_embed`).
         """
+        if self.reads_ego_status:
+            ego_status = checked_ego_status(ego_status, instance_feature.shape[0])
         b = instance_feature.shape[0]
         if self.period is not None and self.period.shape[0] == b:
             self._project(T_global_inv)
@@ -171,6 +208,8 @@ class InstanceQueue(nn.Module):
         keep = torch.zeros(b, dtype=torch.bool, device=instance_feature.device) if mask is None else mask.bool()
         self._push_agents(instance_feature, det_anchor, instance_id)
         ego_feature = self.ego_feature(feature_map)
+        if self.ego_status_encoder is not None:
+            ego_feature = ego_feature + self.ego_status_encoder(ego_status.to(ego_feature))[:, None]
         ego_anchor = self._ego_anchor(b, keep, ego_status)
         self._push_ego(ego_feature, ego_anchor, keep)
         period = torch.cat([self.period, self.ego_period], dim=1)
@@ -199,9 +238,6 @@ class InstanceQueue(nn.Module):
     def _ego_anchor(self, b: int, keep: torch.Tensor, ego_status: Optional[torch.Tensor]) -> torch.Tensor:
         anchor = self.ego_anchor[None].repeat(b, 1, 1)
         if self.ego_anchor_speed == "can_bus":
-            if ego_status is None:
-                raise InputError("motion planner batch", "field 'ego_status' (B, 10) CAN bus (ego_anchor_speed="
-                                 "'can_bus')", "none", "use the images loader, or ego_anchor_speed='predicted'")
             anchor[..., VY] = ego_status[:, None, STATUS_VELOCITY].to(anchor)
         elif self.prev_ego_status is not None:
             speed = torch.where(keep[:, None], self.prev_ego_status[..., STATUS_VELOCITY], 0.0)
