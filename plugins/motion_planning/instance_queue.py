@@ -74,7 +74,8 @@ def match_by_id(instance_id: torch.Tensor, prev_id: torch.Tensor, prev_confidenc
 
 
 def ego_status_encoder(embed_dims: int) -> nn.Sequential:
-    """10-d CAN-bus ego status (m/s^2, rad/s, m/s, rad) -> (.., D): Linear-ReLU-Linear-LayerNorm."""
+    """10-d CAN-bus ego status (acceleration m/s^2, rotation rate rad/s, velocity m/s, steering angle; spec §0.5)
+    -> (.., D): Linear-ReLU-Linear-LayerNorm."""
     return nn.Sequential(nn.Linear(EGO_STATUS_DIMS, embed_dims), nn.ReLU(inplace=True),
                          nn.Linear(embed_dims, embed_dims), nn.LayerNorm(embed_dims))
 
