@@ -5,8 +5,11 @@ import math
 import pytest
 import torch
 
+from ddeval.config import load_config
 from ddeval.errors import InputError
 from ddeval_plugins.motion_planning.instance_queue import EGO_ANCHOR, InstanceQueue, period_mask
+from engine_utils import torch_threads
+from test_motion_planning_model import TINY, _batch
 
 D = 4
 
@@ -124,8 +127,6 @@ def test_can_bus_ego_anchor_speed_reads_this_frames_status():
 
 
 def test_can_bus_config_declares_the_ego_status_input():
-    from ddeval.config import load_config
-
     exp = load_config("configs/tiny_stage2_sparsedrive_ego.py")
     assert exp.model.ego_anchor_speed == "can_bus" and exp.model.validate() == []
     bad = dataclasses.replace(exp.model, ego_anchor_speed="gps").validate()
@@ -163,10 +164,6 @@ def test_ego_status_embed_adds_the_encoded_status_to_the_ego_query():
 
 
 def test_ego_status_embed_config_declares_the_input_and_trains_the_encoder():
-    from ddeval.config import load_config
-    from engine_utils import torch_threads
-    from test_motion_planning_model import TINY, _batch
-
     with torch_threads(1):
         torch.manual_seed(0)
         model = load_config(TINY, ["model.ego_status_embed=true"]).model.build().train()

@@ -94,9 +94,9 @@ class SparseDriveConfig(SparsePerceptionConfig):
         return motion, plan, {"motion": motion_meta, "plan": plan_meta}
 
     def declare_inputs(self, planner: SparseDrivePlanner) -> SparseDrivePlanner:
-        """The planner with the ego status declared as an input when its ego anchor or ego query reads the CAN
-        bus."""
-        if self.ego_anchor_speed == "can_bus" or self.ego_status_embed:
+        """The planner with the ego status declared as an input when its queue reads the CAN bus
+        (`InstanceQueue.reads_ego_status`: the ego anchor's speed or the ego-query embedding)."""
+        if planner.motion_plan_head.instance_queue.reads_ego_status:
             planner.inputs = dataclasses.replace(planner.inputs, ego_status=True)
         return planner
 

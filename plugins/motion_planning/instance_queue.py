@@ -17,6 +17,8 @@ from ddeval.errors import InputError
 from ddeval_plugins.sparse_perception.box3d import VY
 from ddeval_plugins.sparse_perception.instance_bank import project_box_anchors
 
+from .layers import STATUS_DIMS
+
 #: The ego box of the reference, box-state layout (spec §0.1): centre 0.5 m ahead of the lidar, z = -1.84 + 1.56 / 2,
 #: log sizes of (4.08 long, 1.73 wide, 1.56 high), heading +y (sin 1, cos 0), zero velocity.
 EGO_SIZE = (4.08, 1.73, 1.56)
@@ -27,8 +29,6 @@ STATUS_VELOCITY = 6
 #: Where the ego anchor's VY comes from: "predicted" = the previous frame's predicted ego status (the reference),
 #: "can_bus" = this frame's CAN-bus speed (an ego-status input, as the "w/ ego status" planners of the field).
 EGO_ANCHOR_SPEEDS = ("predicted", "can_bus")
-#: Size of the CAN-bus ego status (spec §0.5: acceleration, rotation rate, velocity, steering).
-EGO_STATUS_DIMS = 10
 
 
 @dataclass
@@ -76,19 +76,19 @@ def match_by_id(instance_id: torch.Tensor, prev_id: torch.Tensor, prev_confidenc
 def ego_status_encoder(embed_dims: int) -> nn.Sequential:
     """10-d CAN-bus ego status (acceleration m/s^2, rotation rate rad/s, velocity m/s, steering angle; spec §0.5)
     -> (.., D): Linear-ReLU-Linear-LayerNorm."""
-    return nn.Sequential(nn.Linear(EGO_STATUS_DIMS, embed_dims), nn.ReLU(inplace=True),
+    return nn.Sequential(nn.Linear(STATUS_DIMS, embed_dims), nn.ReLU(inplace=True),
                          nn.Linear(embed_dims, embed_dims), nn.LayerNorm(embed_dims))
 
 
 def checked_ego_status(ego_status: Optional[torch.Tensor], batch_size: int) -> torch.Tensor:
     """The batch's (B, 10) ego status, or one InputError naming what the planner needs and what it got."""
-    expected = f"field 'ego_status' ({batch_size}, {EGO_STATUS_DIMS}) CAN bus (ego_anchor_speed='can_bus' or " \
+    expected = f"field 'ego_status' ({batch_size}, {STATUS_DIMS}) CAN bus (ego_anchor_speed='can_bus' or " \
                "ego_status_embed=True)"
     if ego_status is None:
         raise InputError("motion planner batch", expected, "none",
                          "use a loader that gives the ego status (images or features), or the reference settings "
                          "(ego_anchor_speed='predicted', ego_status_embed=False)")
-    if tuple(ego_status.shape) != (batch_size, EGO_STATUS_DIMS):
+    if tuple(ego_status.shape) != (batch_size, STATUS_DIMS):
         raise InputError("motion planner batch", expected, f"shape {tuple(ego_status.shape)}")
     if not torch.isfinite(ego_status).all():
         raise InputError("motion planner batch", expected + " with finite values", "NaN or inf",
@@ -199,9 +199,9 @@ class InstanceQueue(nn.Module):
             ego_status: (B, 10) this frame's CAN-bus ego status (needed with `ego_anchor_speed="can_bus"` or
                 `ego_status_embed`).
         """
-        if self.reads_ego_status:
-            ego_status = checked_ego_status(ego_status, instance_feature.shape[0])
         b = instance_feature.shape[0]
+        if self.reads_ego_status:
+            ego_status = checked_ego_status(ego_status, b)
         if self.period is not None and self.period.shape[0] == b:
             self._project(T_global_inv)
         else:
