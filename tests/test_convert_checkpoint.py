@@ -19,7 +19,7 @@ from ddeval.config import load_config
 from ddeval.engine import checkpoint as ck
 from ddeval.engine.convert_checkpoint import (SPARSEDRIVE, WEIGHTS_FORMAT, Unconstructed, convert, match_keys,
                                               read_reference)
-from ddeval.engine.test import build_model
+from ddeval.engine.inference import build_model
 from ddeval.errors import InputError
 from ddeval.fileio import sha256_file
 from test_architecture_parity import ram_dir  # noqa: F401  (fixture: a folder in /dev/shm for the 300 MB files)

@@ -52,7 +52,7 @@ def _check_centres_on_painted_pixels(ds, nusc, index, key_extra=None):
     through the same image transform as the camera image, shows that very object there. Also returns, per centre,
     the colour difference between the network input there and the source image at the inverse-mapped pixel."""
     from ddeval.synthetic.camera import render_camera
-    from ddeval.synthetic.generate import token
+    from ddeval.synthetic.tokens import token
     from ddeval.geometry import transform_matrix
 
     item = ds[dict(index=index, **(key_extra or {}))]

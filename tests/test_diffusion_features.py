@@ -15,7 +15,7 @@ from ddeval.data import feature_cache as fc
 from ddeval.engine import checkpoint as ck
 from ddeval.engine.distributed import DistContext
 from ddeval.engine.loaders import build_source, scene_batches
-from ddeval.engine.test import scene_stream
+from ddeval.engine.inference import scene_stream
 from ddeval.engine.train import train
 from ddeval.errors import InputError
 from ddeval_plugins.diffusion_planning.losses import diffusion_head_losses

@@ -14,7 +14,7 @@ from ddeval.data.info_file import load_infos
 from ddeval.cli import main
 from ddeval.config import load_config
 from ddeval.fileio import sha256_file
-from ddeval.engine.test import infer_batch
+from ddeval.engine.inference import infer_batch
 from ddeval.engine.train import train
 from ddeval.errors import InputError
 from ddeval.eval.predictions import load_predictions

@@ -15,7 +15,7 @@ from ddeval.data.info_file import load_infos
 from ddeval.cli import main
 from ddeval.config import load_config
 from ddeval.data.gt_cache import load_gt_cache
-from ddeval.engine.test import _detection_class_range, perception_results
+from ddeval.eval.results import detection_class_range, perception_results
 from ddeval.eval.predictions import load_predictions, make_meta, write_predictions
 from ddeval.eval.score import score
 from ddeval.metrics.detection import evaluate_detection, ground_truth_submission
@@ -93,7 +93,7 @@ def test_gt_boxes_through_the_conversion_score_as_the_gt(infos, tiny_nusc, tmp_p
     pred = model.infer({})
     assert pred.plan is None and len(pred.detection) == len(pred.map) == len(recs)
     tokens = [r["token"] for r in recs]
-    res = perception_results(pred, tokens, {r["token"]: r for r in recs}, _detection_class_range())
+    res = perception_results(pred, tokens, {r["token"]: r for r in recs}, detection_class_range())
 
     want = evaluate_detection(tiny_nusc, ground_truth_submission(tiny_nusc, tokens), sample_tokens=tokens)
     pred = str(tmp_path / "gt.json")

@@ -15,7 +15,8 @@ from ddeval.config import load_config
 from ddeval.data import feature_cache as fc
 from ddeval.engine import checkpoint as ck
 from ddeval.engine.loaders import build_source, scene_batches, to_device
-from ddeval.engine.test import run_test, scene_stream
+from ddeval.engine.inference import scene_stream
+from ddeval.engine.test import run_test
 from ddeval.engine.distributed import DistContext
 from ddeval.engine.train import train
 from ddeval.errors import InputError

@@ -587,3 +587,16 @@ def test_multi_mode_metrics_refuse_wrong_shapes_with_one_error_type():
         mode_diversity(np.zeros((2, 6, 2)))
     with pytest.raises(InputError, match=r"min_over_k_l2 candidates / gt: expected shapes"):
         min_over_k_l2(np.zeros((2, 3, 6, 2)), np.zeros((2, 5, 2)))
+
+
+def test_expand_ranges_hand_case_and_against_a_loop():
+    from ddeval.ranges import expand_ranges
+
+    owner, index = expand_ranges(np.array([5, 0, 9]), np.array([2, 3, 0]))
+    assert owner.tolist() == [0, 0, 1, 1, 1] and index.tolist() == [5, 6, 0, 1, 2]
+    rng = np.random.default_rng(0)
+    starts, counts = rng.integers(0, 50, 40), rng.integers(0, 5, 40)
+    owner, index = expand_ranges(starts, counts)
+    loop = [(i, s + k) for i, (s, c) in enumerate(zip(starts, counts)) for k in range(c)]
+    assert list(zip(owner.tolist(), index.tolist())) == loop
+    assert [len(a) for a in expand_ranges(np.zeros(0), np.zeros(0))] == [0, 0]

@@ -38,6 +38,87 @@ def test_ddeval_does_not_import_plugins():
                 assert not pattern.search(code), f
 
 
+def _import_graph() -> dict:
+    """module -> the package modules it imports anywhere in its file (module level or inside a function)."""
+    import ast
+
+    files = {}
+    for top, name in (("ddeval", "ddeval"), ("plugins", "ddeval_plugins")):
+        for d, _, names in os.walk(os.path.join(ROOT, top)):
+            for f in names:
+                if f.endswith(".py"):
+                    rel = os.path.relpath(os.path.join(d, f), os.path.join(ROOT, top))[:-3].replace(os.sep, ".")
+                    mod = name if rel == "__init__" else f"{name}.{rel}".removesuffix(".__init__")
+                    files[mod] = os.path.join(d, f)
+    graph = {}
+    for mod, path in files.items():
+        targets = set()
+        package = mod if path.endswith("__init__.py") else mod.rpartition(".")[0]
+        for node in ast.walk(ast.parse(open(path).read())):
+            if isinstance(node, ast.Import):
+                targets.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    parts = package.split(".")[:len(package.split(".")) - node.level + 1]
+                    base = ".".join(parts + ([node.module] if node.module else []))
+                targets.add(base)
+                targets.update(f"{base}.{a.name}" for a in node.names)
+        graph[mod] = {t for t in targets if t in files and t != mod}
+    return graph
+
+
+def _cycles(graph: dict) -> list:
+    """The strongly connected components with more than one module (Tarjan, iterative)."""
+    index, low, stack, on, found, counter = {}, {}, [], set(), [], [0]
+    for root in graph:
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = counter[0]
+        counter[0] += 1
+        stack.append(root)
+        on.add(root)
+        while work:
+            v, children = work[-1]
+            w = next(children, None)
+            if w is None:
+                work.pop()
+                if work:
+                    low[work[-1][0]] = min(low[work[-1][0]], low[v])
+                if low[v] == index[v]:
+                    comp = []
+                    while True:
+                        x = stack.pop()
+                        on.discard(x)
+                        comp.append(x)
+                        if x == v:
+                            break
+                    if len(comp) > 1:
+                        found.append(sorted(comp))
+            elif w not in index:
+                index[w] = low[w] = counter[0]
+                counter[0] += 1
+                stack.append(w)
+                on.add(w)
+                work.append((w, iter(sorted(graph[w]))))
+            elif w in on:
+                low[v] = min(low[v], index[w])
+    return found
+
+
+def test_no_import_circles():
+    """No module imports, at any depth or inside a function, a module that imports it back."""
+    graph = _import_graph()
+    assert graph["ddeval.engine.test"] >= {"ddeval.engine.inference", "ddeval.eval.results"}  # the graph is real
+    assert _cycles(graph) == []
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert _cycles({"a": {"b"}, "b": set()}) == []
+
+
 def test_help_lists_subcommands(capsys):
     with pytest.raises(SystemExit) as exc:
         main(["--help"])

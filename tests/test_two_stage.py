@@ -17,12 +17,13 @@ from ddeval.config import load_config
 from ddeval.engine import checkpoint as ck
 from ddeval.engine.distributed import DistContext
 from ddeval.engine.loaders import build_source, scene_batches
-from ddeval.engine.test import perception_results, predict, run_test, scene_seed
+from ddeval.engine.seeding import scene_seed
+from ddeval.engine.test import predict, run_test
 from ddeval.engine.train import train
 from ddeval.engine.train_log import read_jsonl
 from ddeval.errors import InputError
 from ddeval.fileio import sha256_file
-from ddeval.interfaces import Detections, DrivingModel, InputSpec, PlanOutput, Prediction
+from ddeval.interfaces import DrivingModel, InputSpec, PlanOutput
 
 STAGE1 = os.path.join(ROOT, "configs", "tiny_stage1.py")
 STAGE2 = os.path.join(ROOT, "configs", "tiny_stage2.py")
@@ -144,27 +145,6 @@ def test_ddeval_test_one_pass_motion_rows_and_init_sha(infos, stage1, stage2, tm
         traj, prob = np.asarray(r["motion"]["trajectories"]), np.asarray(r["motion"]["probabilities"])
         assert traj.shape == (len(r["detection"]), 6, 12, 2) and prob.shape == traj.shape[:2]
         assert len(r["plan"]) == 6 and len(r["candidates"]) == 6
-
-
-def test_motion_rows_follow_the_written_boxes():
-    """Boxes 0-3 with scores .5 .2 .9 .7; box 1 (a car 60 m away) is out of the 50 m class range: the file holds
-    boxes 2, 3, 0 in that order, and their motion rows (row i filled with i)."""
-    boxes = torch.zeros(4, 9, dtype=torch.float64)
-    boxes[:, 0] = torch.tensor([5.0, 60.0, -3.0, 10.0])
-    boxes[:, 3:6] = torch.tensor([4.0, 2.0, 1.5])
-    det = Detections(boxes, torch.tensor([0.5, 0.2, 0.9, 0.7]), ["car"] * 4)
-    motion = {"trajectories": torch.arange(4.0)[:, None, None, None].expand(4, 6, 12, 2),
-              "probabilities": torch.arange(4.0)[:, None].expand(4, 6)}
-    info = {"lidar2ego_translation": [0.0, 0.0, 0.0], "lidar2ego_rotation": [1.0, 0.0, 0.0, 0.0],
-            "ego2global_translation": [100.0, 0.0, 0.0], "ego2global_rotation": [1.0, 0.0, 0.0, 0.0]}
-    res = perception_results(Prediction(detection=[det], extras={"motion": [motion]}), ["t"], {"t": info},
-                             {"car": 50.0}, motion=True)["t"]
-    assert [b["translation"][0] for b in res["detection"]] == [97.0, 110.0, 105.0]
-    assert res["motion"]["trajectories"][:, 0, 0, 0].tolist() == [2.0, 3.0, 0.0]
-    assert res["motion"]["probabilities"][:, 0].tolist() == [2.0, 3.0, 0.0]
-    with pytest.raises(InputError, match=r"extras\['motion'\].*expected trajectories \(4, K, 12, 2\)"):
-        bad = {"trajectories": torch.zeros(3, 6, 12, 2), "probabilities": torch.zeros(3, 6)}
-        perception_results(Prediction(detection=[det], extras={"motion": [bad]}), ["t"], {"t": info}, motion=True)
 
 
 class _NoisyPlanner(DrivingModel):

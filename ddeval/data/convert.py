@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
-from ddeval.argtypes import positive_int
+from ddeval.argtypes import check_output_file, check_output_folder, positive_int
 from ddeval.data import gt_cache as gtc
 from ddeval.data.infos import SceneResult, build_scene
 from ddeval.data.map_vectors import LocationMap
@@ -44,7 +44,7 @@ from ddeval.data.origin import dataroot_origin
 from ddeval.data.preflight import (
     TABLE_FIX, TABLES, VERSIONS, check_dataroot, check_records, check_sample_count, diagnose_tables,
 )
-from ddeval.errors import InputError, OutputExistsError
+from ddeval.errors import InputError
 from ddeval.fileio import staged_folder
 
 log = logging.getLogger(__name__)
@@ -140,18 +140,11 @@ def _split_results(nusc, results: Dict[str, SceneResult], train_scenes: set, war
 
 
 def check_outputs(out_dir: str | Path, paths: Dict[str, Path], overwrite: bool) -> None:
-    """Before any work: ``out_dir`` is a folder (or absent), no output exists unless ``overwrite``, and none is a
-    folder."""
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out}", "a folder (or a path to create)", "a file",
-                         "pass a folder for train.pkl, val.pkl and gt_cache/")
+    """Before any work: ``out_dir`` is a folder (or can be made one) and every output can be written as a file
+    (not a folder, not existing unless ``overwrite``)."""
+    check_output_folder(str(out_dir), "--out")
     for p in paths.values():
-        if p.is_dir() or (p.parent.exists() and not p.parent.is_dir()):
-            raise InputError(f"--out {out}", f"room for the file {p}", "a folder or file in the way",
-                             "remove it or choose another --out")
-        if p.exists() and not overwrite:
-            raise OutputExistsError(str(p))
+        check_output_file(str(p), "--out", overwrite)
 
 
 def load_devkit(dataroot: str, version: str) -> NuScenesTables:

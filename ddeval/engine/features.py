@@ -22,7 +22,8 @@ from ddeval import __version__
 from ddeval.data import feature_cache as fc
 from ddeval.engine import checkpoint as ck
 from ddeval.engine.distributed import DistContext, resolve_device
-from ddeval.engine.loaders import build_source, scene_batches, to_device
+from ddeval.engine.inference import run_model, shard
+from ddeval.engine.loaders import build_source
 from ddeval.errors import InputError, OutputExistsError
 from ddeval.fileio import staged_folder
 
@@ -82,15 +83,10 @@ def cache_features(experiment: Any, checkpoint: str, split: str, out: str, overw
 
 def _write_samples(model: Any, source: Any, ctx: DistContext, writer: fc.CacheWriter, header: Dict[str, Any],
                    experiment: Any, progress: bool) -> Dict[str, Any]:
-    from ddeval.engine.test import scene_stream
-
-    batches = scene_batches(source, 1, 0, 1)
     seed = int(getattr(getattr(experiment, "train", None), "seed", 0))
-    with torch.inference_mode():
-        for indices, batch in scene_stream(model, source, batches, ctx, int(experiment.data.num_workers), progress,
-                                           seed, desc="cache-features"):
-            inputs = model.planner_inputs(to_device(batch, ctx.device))
-            writer.add(inputs, [source.infos[i] for i in indices], [int(source.scene_id[i]) for i in indices])
+    for indices, _, inputs in run_model(model, source, shard(source, 1, ctx), ctx, model.planner_inputs,
+                                        int(experiment.data.num_workers), progress, seed, desc="cache-features"):
+        writer.add(inputs, [source.infos[i] for i in indices], [int(source.scene_id[i]) for i in indices])
     return writer.finish(header)
 
 

@@ -25,7 +25,6 @@ import contextlib
 import json
 import logging
 import os
-import random
 import time
 from dataclasses import dataclass, field
 from typing import Any, Dict, Iterator, List, Optional, Tuple
@@ -39,6 +38,7 @@ from ddeval.engine import checkpoint as ck
 from ddeval.engine import distributed as D
 from ddeval.engine.features import check_feature_source, features_init_from, freeze_for_features
 from ddeval.engine.loaders import build_source, make_train_sampler, to_device
+from ddeval.engine.seeding import seed_everything
 from ddeval.engine.train_log import JsonlLog, Meter, Progress, eta_seconds
 from ddeval.engine.optim import Schedule, WarmupCosineLR, build_optimizer, clip_gradients, trainable_parameters
 from ddeval.errors import DdevalError, InputError
@@ -67,13 +67,6 @@ class TrainResult:
     losses: Dict[str, float] = field(default_factory=dict)  # last logged interval means
     skipped: int = 0
     sec_per_iter: float = 0.0
-
-
-def seed_everything(seed: int) -> None:
-    """Seed python, numpy and torch (all devices)."""
-    random.seed(seed)
-    np.random.seed(seed % (1 << 32))
-    torch.manual_seed(seed)
 
 
 @contextlib.contextmanager

@@ -14,6 +14,7 @@ import numpy as np
 from ddeval.data.gt_cache import GTCache
 from ddeval.metrics.planning_geometry import FlatBoxes
 from ddeval.metrics.protocols import PlanningProtocol, class_rule, select_obstacles
+from ddeval.ranges import expand_ranges
 from ddeval.vocab import EGO_STEPS
 
 
@@ -50,8 +51,7 @@ def seen_pairs(cache: GTCache, card: PlanningProtocol) -> np.ndarray:
     ok = class_rule(card, np.zeros((len(a["agent_names"]), 7)), a["agent_names"]) & (a["agent_visibility"] != 1)
     lo, hi = off[first], off[np.arange(n) + 1]
     counts = hi - lo
-    owner = np.repeat(np.arange(n), counts)
-    rows = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(lo, counts)
+    owner, rows = expand_ranges(lo, counts)
     rows, owner = rows[ok[rows]], owner[ok[rows]]
     k = _instance_base(cache)
     return np.unique(owner * k + a["agent_instance"][rows])

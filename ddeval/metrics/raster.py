@@ -19,6 +19,8 @@ from typing import Optional
 
 import numpy as np
 
+from ddeval.ranges import expand_ranges
+
 _SHIFT = 16
 _ONE = 1 << _SHIFT
 
@@ -239,9 +241,8 @@ def _pairs(key: np.ndarray, q_key: np.ndarray) -> tuple:
     order = np.argsort(key, kind="stable")
     lo = np.searchsorted(key[order], q_key, side="left")
     cnt = np.searchsorted(key[order], q_key, side="right") - lo
-    qi = np.repeat(np.arange(len(q_key)), cnt)
-    within = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-    return qi, order[np.repeat(lo, cnt) + within]
+    qi, rows = expand_ranges(lo, cnt)
+    return qi, order[rows]
 
 
 def _paint_outline(win: np.ndarray, p0: np.ndarray, p1: np.ndarray, owner: np.ndarray, r0: np.ndarray,
@@ -274,8 +275,7 @@ def _paint_fill(win: np.ndarray, verts: np.ndarray, owner: np.ndarray, r0: np.nd
     base = ((owner[:, None] * hh + np.arange(hh)[None, :]) * ww)[..., None]  # (P, hh, 1) window row starts
     start, length = (base + x1)[ok], (x2 - x1 + 1)[ok]
     if len(start):  # every cell of every span: start + 0 .. length - 1
-        first = np.cumsum(length) - length
-        win[np.repeat(start - first, length) + np.arange(int(length.sum()))] = True
+        win[expand_ranges(start, length)[1]] = True
 
 
 def query_windows(q_row: np.ndarray, q_col: np.ndarray) -> tuple:

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from ddeval.ranges import expand_ranges
 from ddeval.synthetic.primitives import Cuboids, MapLayers
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -462,7 +463,7 @@ def _draw_ground(canvas: _Canvas, ground: PreparedGround, max_ground_distance: f
             continue
         a, b = layer.starts[keep], layer.starts[keep + 1]
         counts = b - a
-        idx = np.repeat(a - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts) + np.arange(counts.sum())
+        idx = expand_ranges(a, counts)[1]
         v2 = layer.verts[idx]
         cam = canvas.to_cam(np.concatenate([v2, np.zeros((len(v2), 1))], axis=1))
         canvas.fill_ground(cam, counts, layer.colour, near, layer.disjoint)

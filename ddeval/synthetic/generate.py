@@ -12,7 +12,6 @@ Everything is written under a temporary folder and renamed at the end, so a fail
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import logging
 import os
@@ -34,15 +33,11 @@ from ddeval.fileio import atomic_write_json
 from ddeval.errors import InputError, OutputExistsError
 from ddeval.vocab import COMMANDS
 from ddeval.synthetic.sensors import RecordOptions
+from ddeval.synthetic.tokens import token
 
 log = logging.getLogger(__name__)
 VERSIONS = ("v1.0-mini", "v1.0-trainval")
 TURN_PLANS = (("left", "right"), ("right", "left"))
-
-
-def token(*key) -> str:
-    """A deterministic 32-hex-digit token, like nuScenes' own."""
-    return hashlib.md5(repr(key).encode()).hexdigest()
 
 
 def make_synthetic(out: str, preset: "str | Preset" = "mini", seed: int = 0, image_size: Tuple[int, int] = (1600, 900),

@@ -1,12 +1,12 @@
 """Write a city as a nuScenes map-expansion JSON (version 1.3) and its semantic-prior PNG (global frame, metres)."""
 from __future__ import annotations
 
-import hashlib
 from typing import Dict, List
 
 import numpy as np
 
 from ddeval.synthetic.city import LANE_WIDTH, City, LanePath, _rect
+from ddeval.synthetic.tokens import token
 
 MAP_VERSION = "1.3"
 MASK_RESOLUTION = 0.1  # metres per pixel of the semantic prior, as the devkit's MapMask assumes
@@ -22,7 +22,7 @@ class _Builder:
         self.polygon: List[dict] = []
 
     def token(self, *key) -> str:
-        return hashlib.md5(repr((self.location, *key)).encode()).hexdigest()
+        return token(self.location, *key)
 
     def nodes(self, points: np.ndarray, key) -> List[str]:
         tokens = []

@@ -18,6 +18,7 @@ import numpy as np
 
 from ddeval.data.infos import driving_commands
 from ddeval.synthetic import canbus
+from ddeval.synthetic.tokens import token
 from ddeval.synthetic.camera import PreparedGround, box_corners, image_draws, prepare_ground, render_camera
 from ddeval.synthetic.city import City
 from ddeval.synthetic.lidar import cast_lidar, count_points_in_boxes, visible_fractions
@@ -31,12 +32,6 @@ from ddeval.geometry import apply_transform, quat_from_yaw, transform_matrix
 SENSOR_RANGE = 80.0  # objects within this distance of the ego are seen by the sensors
 SCENE_SPACING = 60.0  # seconds between the starts of consecutive scenes of one log
 JPEG_QUALITY = 92
-
-
-def _token(*key) -> str:
-    from ddeval.synthetic.generate import token
-
-    return token(*key)
 
 
 def _log_name(location: str, index: int) -> Tuple[str, datetime]:
@@ -72,21 +67,21 @@ def record_scene(root: str, city: City, scene: Scene, log: LogSlot, options: Rec
     logfile, log_start = _log_name(spec.location, log.number)
     start = log_start + timedelta(seconds=SCENE_SPACING * log.slot)
     t0_us = int(start.timestamp() * 1e6) + int(rng.integers(0, 999_999))
-    log_token, scene_token = _token("log", log.first_scene), _token("scene", spec.name)
+    log_token, scene_token = token("log", log.first_scene), token("scene", spec.name)
     out.log.append({"token": log_token, "logfile": logfile, "vehicle": logfile[:4],
                     "date_captured": log_start.strftime("%Y-%m-%d"), "location": spec.location})
     rig = make_rig(options.image_size, rng)
-    calib_tokens = {c: _token("calibrated_sensor", spec.name, c) for c in rig}
+    calib_tokens = {c: token("calibrated_sensor", spec.name, c) for c in rig}
     for channel, cal in rig.items():
         out.calibrated_sensor.append({
-            "token": calib_tokens[channel], "sensor_token": _token("sensor", channel),
+            "token": calib_tokens[channel], "sensor_token": token("sensor", channel),
             "translation": list(cal.translation), "rotation": list(cal.rotation),
             "camera_intrinsic": cal.intrinsic.tolist() if cal.intrinsic is not None else []})
     if options.images and ground is None:
         ground = prepare_ground(city.layers)
     cameras = _Cameras(rig, ground if options.images else None, options.image_size)
     key_times = [0.5 * k + float(rng.normal(0, 0.002)) * (k > 0) for k in range(spec.n_keyframes)]
-    sample_tokens = [_token("sample", spec.name, k) for k in range(spec.n_keyframes)]
+    sample_tokens = [token("sample", spec.name, k) for k in range(spec.n_keyframes)]
     chains: Dict[str, List[dict]] = {c: [] for c in rig}
     annotations: Dict[int, List[dict]] = {}
     for k, t in enumerate(key_times):
@@ -177,7 +172,7 @@ def _sample_data(out: SceneTables, chains, scene: Scene, cal: Calibration, calib
                  sample_token: str, key: bool, filename: str, size: Tuple[int, int]) -> None:
     translation, rotation, _ = _sensor_pose(scene, cal, t)
     us = t0_us + int(round(t * 1e6))
-    sd_token = _token("sample_data", scene.spec.name, cal.channel, us)
+    sd_token = token("sample_data", scene.spec.name, cal.channel, us)
     out.ego_pose.append({"token": sd_token, "timestamp": us, "rotation": [float(v) for v in rotation],
                          "translation": [float(v) for v in translation]})
     record = {"token": sd_token, "sample_token": sample_token, "ego_pose_token": sd_token,
@@ -272,8 +267,8 @@ def _annotate(out, annotations, scene: Scene, t: float, sample_token: str, count
         painted, area = visible.get(agent_id, (0.0, 0.0))
         fraction = painted / area if area > 0 else 0.0
         annotations.setdefault(agent_id, []).append({
-            "token": _token("sample_annotation", sample_token, agent_id), "sample_token": sample_token,
-            "instance_token": _token("instance", scene.spec.name, agent_id),
+            "token": token("sample_annotation", sample_token, agent_id), "sample_token": sample_token,
+            "instance_token": token("instance", scene.spec.name, agent_id),
             "visibility_token": visibility_token(min(fraction, 1.0)),
             "attribute_tokens": _attribute(scene, agent_id, float(speeds[i])),
             "translation": [float(v) for v in objects.center[i]], "size": [float(v) for v in objects.wlh[i]],

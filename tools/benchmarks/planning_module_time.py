@@ -40,7 +40,7 @@ from torch import nn
 
 from ddeval.config import load_config
 from ddeval.engine.loaders import build_source, infer_loader
-from ddeval.engine.test import build_model
+from ddeval.engine.inference import build_model
 from ddeval.errors import InputError
 from ddeval.eval.timing import MIN_RUNS, TIMING_SCHEMA, TIMING_VERSION, check_timing
 from ddeval.fileio import atomic_write_json
