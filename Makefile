@@ -5,6 +5,8 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.ddeval-installed
 TORCH_SPEC ?= torch==2.13.0
 DEMO_DIR ?= data/synthetic-mini
+# two pytest workers share the 2 cores (tests/conftest.py: one torch thread each); TEST_WORKERS=0 runs in one process
+TEST_WORKERS ?= 2
 
 .PHONY: setup demo test lint clean
 
@@ -21,7 +23,7 @@ demo: setup
 	$(VENV)/bin/ddeval demo --data $(DEMO_DIR)
 
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 lint: setup
 	$(VENV)/bin/ruff check ddeval plugins tests tools

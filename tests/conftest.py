@@ -1,7 +1,40 @@
-"""Shared fixtures: one tiny synthetic dataset per test session, made by the package itself."""
+"""Shared fixtures: one tiny synthetic dataset per test session, made by the package itself.
+
+Under pytest-xdist (``make test`` runs two workers) the session fixtures are made once for all workers: the first
+worker to need one builds it in the run's shared temporary folder under a file lock, the others wait and reuse it;
+each worker runs torch on one thread, so two workers share the two cores without oversubscribing them.
+"""
 from __future__ import annotations
 
+import os
+from pathlib import Path
+from typing import Callable
+
 import pytest
+
+
+def pytest_configure(config) -> None:
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        import torch
+
+        torch.set_num_threads(1)
+
+
+def shared_folder(tmp_path_factory, name: str, make: Callable[[Path], None]) -> Path:
+    """A folder ``make(folder)`` filled once per test run (once per worker set under xdist, guarded by a lock)."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        folder = tmp_path_factory.mktemp(name)
+        make(folder)
+        return folder
+    from filelock import FileLock
+
+    folder = tmp_path_factory.getbasetemp().parent / f"shared-{name}"
+    with FileLock(str(folder) + ".lock"):
+        if not (folder / ".done").exists():
+            folder.mkdir(exist_ok=True)
+            make(folder)
+            (folder / ".done").touch()
+    return folder
 
 
 @pytest.fixture(scope="session")
@@ -9,9 +42,10 @@ def tiny_root(tmp_path_factory) -> str:
     """A `tiny` synthetic nuScenes dataroot (2 scenes x 10 keyframes, 800 x 450 images), generated once."""
     from ddeval.synthetic.generate import make_synthetic
 
-    root = str(tmp_path_factory.mktemp("synthetic") / "tiny")
-    make_synthetic(root, "tiny", seed=0, image_size=(800, 450), workers=2, progress=False)
-    return root
+    def make(folder: Path) -> None:
+        make_synthetic(str(folder / "tiny"), "tiny", seed=0, image_size=(800, 450), workers=2, progress=False)
+
+    return str(shared_folder(tmp_path_factory, "synthetic", make) / "tiny")
 
 
 @pytest.fixture(scope="session")

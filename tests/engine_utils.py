@@ -3,6 +3,7 @@ killing a training run mid-way, and small models with awkward gradients (with co
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import pickle
@@ -29,19 +30,25 @@ _CACHE: Dict[str, str] = {}
 
 def engine_infos(tiny_root: str, tmp_path_factory) -> str:
     """INFOS_DIR with train.pkl / val.pkl from `create_data` (tiny: 1 scene of 10 samples each), plus
-    both.pkl (train + val: 2 scenes) and train_valid.pkl (train with every ego-future mask set to 1)."""
+    both.pkl (train + val: 2 scenes) and train_valid.pkl (train with every ego-future mask set to 1); made once
+    per run (shared by xdist workers, see conftest.shared_folder)."""
     if tiny_root in _CACHE:
         return _CACHE[tiny_root]
-    from ddeval.data.convert import create_data
+    from conftest import shared_folder
 
-    out = str(tmp_path_factory.mktemp("engine") / "infos")
-    create_data(tiny_root, "v1.0-mini", out, workers=1, progress=False)
-    data = {s: _read(os.path.join(out, f"{s}.pkl")) for s in ("train", "val")}
-    _write(os.path.join(out, "both.pkl"), data["train"]["infos"] + data["val"]["infos"], data["train"])
-    valid = [dict(i, gt_ego_fut_masks=[1.0] * 6) for i in data["train"]["infos"]]
-    _write(os.path.join(out, "train_valid.pkl"), valid, data["train"])
-    _CACHE[tiny_root] = out
-    return out
+    def make(folder) -> None:
+        from ddeval.data.convert import create_data
+
+        out = str(folder / "infos")
+        create_data(tiny_root, "v1.0-mini", out, workers=1, progress=False)
+        data = {s: _read(os.path.join(out, f"{s}.pkl")) for s in ("train", "val")}
+        _write(os.path.join(out, "both.pkl"), data["train"]["infos"] + data["val"]["infos"], data["train"])
+        valid = [dict(i, gt_ego_fut_masks=[1.0] * 6) for i in data["train"]["infos"]]
+        _write(os.path.join(out, "train_valid.pkl"), valid, data["train"])
+
+    name = "engine-" + hashlib.md5(tiny_root.encode()).hexdigest()[:8]  # one per dataroot
+    _CACHE[tiny_root] = str(shared_folder(tmp_path_factory, name, make) / "infos")
+    return _CACHE[tiny_root]
 
 
 def _read(path: str) -> dict:
