@@ -129,6 +129,21 @@ def test_round_trip_cached_planner_inputs_equal_live_ones(infos, stage1, cache):
         assert torch.equal(pred.detection[0].boxes, boxes)
 
 
+def test_a_version_1_cache_is_refused_with_the_reason(tmp_path):
+    """Version 1 caches hold the stale anchor embeds (issue 18): refused, the reason and the fix named."""
+    split = tmp_path / "features" / "val"
+    split.mkdir(parents=True)
+    (split / fc.MANIFEST).write_text(json.dumps({"format": fc.FORMAT, "format_version": 1, "split": "val",
+                                                 "samples": [], "fields": {}}))
+    assert fc.FORMAT_VERSION == 2
+    with pytest.raises(InputError, match=r"expected format 'ddeval-feature-cache' version 2, found "
+                                         r"'ddeval-feature-cache' version 1 \(version 1, before issue 18, stored the "
+                                         r"det / map anchor embeds of the last decoder layer's input anchors; version 2 "
+                                         r"stores those of the final \(refined\) anchors, which stage 2 reads\); "
+                                         r"re-create it with `ddeval cache-features .*--overwrite`"):
+        fc.open_feature_cache(str(tmp_path / "features"), "val")
+
+
 def test_damaged_or_mismatched_caches_are_refused(infos, stage1, cache, tmp_path):
     import shutil
 
@@ -147,7 +162,8 @@ def test_damaged_or_mismatched_caches_are_refused(infos, stage1, cache, tmp_path
         fc.open_feature_cache(copy, "val")
     bumped = dict(manifest, format_version=fc.FORMAT_VERSION + 1)
     open(os.path.join(split, fc.MANIFEST), "w").write(json.dumps(bumped))
-    with pytest.raises(InputError, match=r"expected format 'ddeval-feature-cache' version 1, found .*version 2"):
+    with pytest.raises(InputError, match=rf"expected format 'ddeval-feature-cache' version {fc.FORMAT_VERSION}, "
+                                         rf"found .*version {fc.FORMAT_VERSION + 1}"):
         fc.open_feature_cache(copy, "val")
     with pytest.raises(InputError, match=r"split 'test': expected a feature cache .*found caches of splits"):
         fc.open_feature_cache(copy, "test")

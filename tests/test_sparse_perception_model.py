@@ -84,6 +84,31 @@ def test_det_head_temporal_rules_and_instance_ids():
         assert int(third.instance_id.min()) >= 6 + 4  # no id carried across the break
 
 
+@pytest.mark.parametrize("task", ["det", "map"])
+@pytest.mark.parametrize("training", [False, True])
+def test_exported_anchor_embed_is_the_embed_of_the_final_anchors(task, training):
+    """Issue 18: the head exports anchor_encoder(final prediction) (the reference re-encodes after every refine, the
+    last one included), recomputed here with a copy of the encoder; not the embed of the last layer's input."""
+    torch.manual_seed(3)
+    if task == "det":
+        head = _tiny_det_head()
+    else:
+        head = build_map_head(init_map_anchors(5, 20), 16, num_decoder=3, num_temp_instances=2, num_groups=4,
+                              num_levels=2, num_cams=2, num_learnable_pts=1, fix_height=(0.0,))
+        _unzero_dfa_weights(head.layers)
+    head.train(training)
+    encoder = copy.deepcopy(head.anchor_encoder)
+    fmaps, proj, wh = _tiny_inputs(16)
+    with torch.no_grad():
+        for frame in range(2):  # the second frame runs the temporal path (cached instances, temp_gnn)
+            out = head(fmaps, _metas(proj, wh, 0.5 * frame))
+            assert len(out.prediction) == 3
+            torch.testing.assert_close(out.anchor_embed, encoder(out.prediction[-1]), rtol=0, atol=0)
+            stale = encoder(out.prediction[-2])  # what the last layer read (its input anchors)
+            assert (out.anchor_embed - stale).abs().max() > 1e-4
+    assert bool(head.instance_bank.mask.all())
+
+
 def test_map_head_loss_all_layers():
     torch.manual_seed(2)
     anchors = init_map_anchors(5, 20)

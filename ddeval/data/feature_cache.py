@@ -2,7 +2,7 @@
 
 Layout (written by ``ddeval cache-features``, :mod:`ddeval.engine.cache_features`)::
 
-    DIR/<split>/manifest.json        {"format": "ddeval-feature-cache", "format_version": 1, "split", "key",
+    DIR/<split>/manifest.json        {"format": "ddeval-feature-cache", "format_version": 2, "split", "key",
                                       "checkpoint": {"path", "sha256", "iteration"}, "perception_sha256",
                                       "fields": {name: {"dtype", "batched"}}, "num_samples", "bytes",
                                       "bytes_per_sample", "samples": [{"file", "sha256", "bytes", "scene_id",
@@ -40,8 +40,13 @@ from ddeval.fileio import atomic_write, atomic_write_json, read_json
 from ddeval.interfaces import CACHED_FEATURES
 
 FORMAT = "ddeval-feature-cache"
-#: Bump when the files or their meaning change; readers refuse other versions.
-FORMAT_VERSION = 1
+#: Bump when the files or their meaning change; readers refuse other versions (and say why, `VERSION_CHANGES`).
+FORMAT_VERSION = 2
+#: Why a cache of an older version is refused: what changed in the next version.
+VERSION_CHANGES = {
+    1: "version 1, before issue 18, stored the det / map anchor embeds of the last decoder layer's input anchors; "
+       "version 2 stores those of the final (refined) anchors, which stage 2 reads",
+}
 MANIFEST = "manifest.json"
 SAMPLES = "samples"
 #: Fields whose name starts with this are stored in float16 (the FPN maps); the rest keep their dtype.
@@ -173,8 +178,9 @@ class FeatureCache:
         m = read_json(self.folder / MANIFEST, f"{where} manifest", FIX, dict)
         found = (m.get("format"), m.get("format_version"))
         if found != (FORMAT, FORMAT_VERSION):
-            raise InputError(where, f"format {FORMAT!r} version {FORMAT_VERSION}", f"{found[0]!r} version {found[1]}",
-                             FIX)
+            reason = VERSION_CHANGES.get(found[1]) if found[0] == FORMAT else None
+            raise InputError(where, f"format {FORMAT!r} version {FORMAT_VERSION}",
+                             f"{found[0]!r} version {found[1]}" + (f" ({reason})" if reason else ""), FIX)
         if m.get("split") != split:
             raise InputError(where, f"the cache of split {split!r}", f"split {m.get('split')!r}",
                              f"pass the split it holds, or {FIX}")

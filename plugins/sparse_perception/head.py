@@ -39,7 +39,8 @@ class HeadOutput:
             vx, vy, vz]; map S = 40, the 20 (x, y) points of the polyline, flattened.
         quality: per layer (B, A, 2) centerness / yawness logits (det), None where the layer has none (map).
         instance_feature: (B, A, D) the last layer's instance features (stage 2's instance queries).
-        anchor_embed: (B, A, D) the embedding of the last layer's input anchors (stage 2's positional embeds).
+        anchor_embed: (B, A, D) the anchor encoder's embedding of the final (last refined) anchors,
+            `anchor_encoder(prediction[-1])` (stage 2's positional embeds), as the reference exports it.
         time_interval: (B,) float seconds since the cached frame (the default interval when there is none).
         instance_id: (B, A) int64 tracking ids, eval mode only (None in training) unless the head's
             `ids_in_training` is set (stage 2's instance queue needs them in training too, as the reference).
@@ -66,7 +67,8 @@ class Sparse4DHead(nn.Module):
          `norm`, `ffn`, `deformable` (DFA on the image features), `refine` (new anchors, class and quality logits);
       3. after the refine of layer `num_single_frame_decoder`: `instance_bank.update` (top A - T current
          instances behind the T cached ones, where the history is usable);
-      4. the anchor embed is recomputed after every refine but the last;
+      4. the anchor embed is recomputed after every refine, the last included (nothing in the head reads the
+         last one; it is the embed of the final anchors that stage 2 receives, as in the reference);
       5. `instance_bank.cache` (detached top-T for the next frame) and, in eval mode, instance ids.
 
     With `decouple_attn` (det) the attentions run at 2D on cat[feature, pos] through the shared `fc_before` /
@@ -132,9 +134,8 @@ class Sparse4DHead(nn.Module):
         embed = self.anchor_encoder(anchor)
         temp_embed = self.anchor_encoder(temp_anchor) if temp_anchor is not None else None
         out = HeadOutput(time_interval=dt)
-        last = len(self.layers) - 1
         cls = None
-        for i, (op, layer) in enumerate(zip(self.layers.operation_order, self.layers)):
+        for op, layer in zip(self.layers.operation_order, self.layers):
             if op == "temp_gnn":
                 feat = self._graph(layer, feat, temp_feat, temp_feat, embed, temp_embed)
             elif op == "gnn":
@@ -151,8 +152,7 @@ class Sparse4DHead(nn.Module):
                 n = len(out.prediction)
                 if n == self.num_single_frame_decoder:
                     feat, anchor = bank.update(feat, anchor, cls)
-                if i != last:
-                    embed = self.anchor_encoder(anchor)
+                embed = self.anchor_encoder(anchor)
                 if n > self.num_single_frame_decoder and temp_embed is not None:
                     temp_embed = embed[:, :bank.num_temp_instances]
         out.instance_feature, out.anchor_embed = feat, embed
