@@ -107,7 +107,7 @@ def test_cached_planner_inputs_give_the_live_losses_and_predictions(infos, stage
             torch.manual_seed(i[0])
             out, dp = model.run({**batch, "plan_noise": _noise(i[0])})
             model.det_head.loss(out.det, batch["gt_labels_3d"], batch["gt_bboxes_3d"])  # the Hungarian indices
-            live_losses.append(diffusion_head_losses(dp, model.det_head.last_indices, batch))
+            live_losses.append(diffusion_head_losses(dp, model.det_head.last_indices, batch)[0])
         for i, batch in _stream(model, cached_src):
             torch.manual_seed(i[0])
             cached_losses.append(model.loss({**batch, "plan_noise": _noise(i[0])}))

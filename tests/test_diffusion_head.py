@@ -164,7 +164,7 @@ def test_gradients_reach_every_parameter_that_learns(map_cross_attention):
         for i, op in enumerate(head.diff_layers.operation_order):
             if op == "traj_pooler":  # zero at init (reference), which stops the camera encoder's gradient there
                 head.diff_layers[i].weights_fc.weight.normal_(0, 0.1)
-    losses = diffusion_head_losses(_run(head), INDICES, _batch())
+    losses, _ = diffusion_head_losses(_run(head), INDICES, _batch())
     assert {"loss_diff_cls_0", "loss_diff_reg_0", "loss_diff_cls_1", "loss_diff_reg_1", "loss_plan_status_0",
             "loss_motion_cls_0", "loss_motion_reg_0"} == set(losses)
     sum(losses.values()).backward()
@@ -218,7 +218,7 @@ def test_a_short_run_lowers_the_planning_loss():
     history = []
     for _ in range(30):
         head.reset()
-        losses = diffusion_head_losses(_run(head), INDICES, _batch())
+        losses, _ = diffusion_head_losses(_run(head), INDICES, _batch())
         plan = sum(v for k, v in losses.items() if k.startswith("loss_diff_"))
         opt.zero_grad()
         (plan + sum(v for k, v in losses.items() if not k.startswith("loss_diff_"))).backward()

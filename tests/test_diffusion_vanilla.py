@@ -101,7 +101,7 @@ def test_every_mode_is_regressed_to_the_gt_without_classification():
     assert torch.isclose(every_mode_loss(reg, target, torch.ones(1, 2)), torch.tensor(1.2 / 12))
     assert every_mode_loss(reg, target, torch.tensor([[0.0, 1.0]])) == 0  # that step masked
     head = _vanilla().train()
-    losses = diffusion_head_losses(_run(head, gt_trajectory=_batch()["ego_fut_trajs"]), INDICES, _batch())
+    losses, _ = diffusion_head_losses(_run(head, gt_trajectory=_batch()["ego_fut_trajs"]), INDICES, _batch())
     assert {k for k in losses if k.startswith("loss_diff_")} == {"loss_diff_reg_0", "loss_diff_reg_1"}
     sum(losses.values()).backward()
     assert head.diff_layers[-1].plan_reg_branch[0].weight.grad.abs().sum() > 0

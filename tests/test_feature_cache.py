@@ -112,7 +112,7 @@ def test_round_trip_cached_planner_inputs_equal_live_ones(infos, stage1, cache):
             out, mp = model.run(batch)
             model.det_head.loss(out.det, batch["gt_labels_3d"], batch["gt_bboxes_3d"])
             live_losses.append(head_losses(mp.motion_classification, mp.motion_prediction, mp.plan_classification,
-                                           mp.plan_prediction, mp.plan_status, model.det_head.last_indices, batch))
+                                           mp.plan_prediction, mp.plan_status, model.det_head.last_indices, batch)[0])
         for _, batch in _stream(model, source):
             pred = model(batch)
             live_plans.append(pred.plan.candidates)
@@ -138,9 +138,9 @@ def test_a_version_1_cache_is_refused_with_the_reason(tmp_path):
     assert fc.FORMAT_VERSION == 2
     with pytest.raises(InputError, match=r"expected format 'ddeval-feature-cache' version 2, found "
                                          r"'ddeval-feature-cache' version 1 \(version 1, before issue 18, stored the "
-                                         r"det / map anchor embeds of the last decoder layer's input anchors; version 2 "
-                                         r"stores those of the final \(refined\) anchors, which stage 2 reads\); "
-                                         r"re-create it with `ddeval cache-features .*--overwrite`"):
+                                         r"det / map anchor embeds of the last decoder layer's input anchors; "
+                                         r"version 2 stores those of the final \(refined\) anchors, which stage 2 "
+                                         r"reads\); re-create it with `ddeval cache-features .*--overwrite`"):
         fc.open_feature_cache(str(tmp_path / "features"), "val")
 
 

@@ -34,10 +34,11 @@ def test_motion_loss_hand_computed():
     target = torch.zeros(1, 2, 2, 2)
     target[0, 1] = torch.tensor([[1.0, 0.0], [1.0, 0.0]])
     weight = torch.tensor([[[0.0, 0.0], [1.0, 1.0]]])
-    out = motion_loss(torch.zeros(1, 2, 2), reg, target, weight, 1)
+    out, mode = motion_loss(torch.zeros(1, 2, 2), reg, target, weight, 1)
     assert math.isclose(out["cls"].item(), FOCAL_AT_ZERO_LOGITS * 0.2, rel_tol=1e-5)
     assert math.isclose(out["reg"].item(), (0.5 + 0.5) * 0.2, rel_tol=1e-5)  # cumulative: both steps 0.5 off
-    assert motion_loss(torch.zeros(1, 2, 2), reg, target, weight, 4)["reg"].item() < out["reg"].item()
+    assert mode.tolist() == [[-1, 1]]  # the unmatched slot has no positive
+    assert motion_loss(torch.zeros(1, 2, 2), reg, target, weight, 4)[0]["reg"].item() < out["reg"].item()
 
 
 def test_planning_loss_uses_the_command_row_and_masks():
@@ -47,11 +48,12 @@ def test_planning_loss_uses_the_command_row_and_masks():
     reg[0, 0, 1 * k + 1] = torch.tensor([[0.0, 0.0], [0.0, 0.0]])
     gt = torch.tensor([[[0.0, 1.0], [0.0, 3.0]]])
     status = torch.zeros(1, 1, 10)
-    out = planning_loss(torch.zeros(1, 1, 3 * k), reg, status, gt, torch.tensor([[1.0, 0.0]]), torch.tensor([1]),
-                        torch.ones(1, 10))
+    out, mode = planning_loss(torch.zeros(1, 1, 3 * k), reg, status, gt, torch.tensor([[1.0, 0.0]]),
+                              torch.tensor([1]), torch.ones(1, 10))
+    assert mode.tolist() == [0]  # the masked second step does not count
     assert math.isclose(out["cls"].item(), FOCAL_AT_ZERO_LOGITS / 2 * 0.5, rel_tol=1e-5)  # mean over B K = 2
     assert math.isclose(out["reg"].item(), 0.2 / (t * 2), rel_tol=1e-5)
     assert math.isclose(out["status"].item(), 1.0)
-    empty = planning_loss(torch.zeros(1, 1, 3 * k), reg, status, gt, torch.zeros(1, 2), torch.tensor([1]),
-                          torch.zeros(1, 10))
+    empty, _ = planning_loss(torch.zeros(1, 1, 3 * k), reg, status, gt, torch.zeros(1, 2), torch.tensor([1]),
+                             torch.zeros(1, 10))
     assert empty["cls"].item() == 0 and empty["reg"].item() == 0

@@ -96,7 +96,7 @@ class DiffusionDriveConfig(SparseDriveConfig):
             self.inference_schedule(), self.n_infer, self.prior, self.ego_anchor_speed, self.ego_status_embed)
         planner = DiffusionDrivePlanner(stage1, head, self.use_rescore, self.rescore_reference_bug,
                                         {**stage1.anchor_metadata, **anchor_meta}, self.norm_eval)
-        return self.declare_inputs(planner)
+        return self.finish_build(planner)
 
 
 def from_sparsedrive(experiment: Any, name: str, **diffusion: Any) -> Any:

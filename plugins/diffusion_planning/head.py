@@ -48,6 +48,19 @@ def check_prior(prior: str, schedule: InferenceSchedule) -> None:
                          f"set schedule='ddim', t_start={top} (e.g. steps=20 for labels 999, 949, ..., 49)")
 
 
+def checked_timesteps(timesteps: torch.Tensor, batch_size: int) -> torch.Tensor:
+    """Given training noise levels (`batch["plan_timesteps"]`) as (B,) long, or InputError: integers in
+    [0, NUM_TRAIN_TIMESTEPS - 1], one per sample."""
+    t = torch.as_tensor(timesteps)
+    where = "diffusion training timesteps (batch['plan_timesteps'])"
+    if tuple(t.shape) != (batch_size,) or t.is_floating_point() or t.is_complex() or t.dtype == torch.bool:
+        raise InputError(where, f"an integer tensor of shape ({batch_size},), one noise level per sample",
+                         f"{t.dtype} of shape {tuple(t.shape)}", "pass torch.long levels, e.g. the reference's draws")
+    if t.numel() and (int(t.min()) < 0 or int(t.max()) >= NUM_TRAIN_TIMESTEPS):
+        raise InputError(where, f"levels in [0, {NUM_TRAIN_TIMESTEPS - 1}]", f"[{int(t.min())}, {int(t.max())}]")
+    return t.long()
+
+
 @dataclass
 class DecoderContext:
     """What every decoder call of one frame attends to (B samples, S = num_det + 1 keys, K anchors).
@@ -84,6 +97,8 @@ class DiffusionPlanOutput:
             layer's; "reference": the last call's raw regression; "ddim": the final DDIM sample). With the
             "gaussian" prior (no classification loss) the logits are zeros: no mode is preferred.
         timesteps: (B,) the training noise levels (None at inference). labels: the timestep labels of the calls.
+        call_labels: (B, n_calls) long, the timestep label each decoder call of this frame was given, as the
+            decoder received it (training: one call at t; "reference" inference: 2 calls, 20 then 0).
         noise: (B, N, T, 2) the noise added to the anchors (the GT in training with "gaussian"; the start itself at
             inference with "gaussian"), normalised units.
         anchor_index: (N,) the anchor each mode starts from (-1: none, the "gaussian" prior).
@@ -98,6 +113,7 @@ class DiffusionPlanOutput:
     logits: Optional[torch.Tensor] = None
     timesteps: Optional[torch.Tensor] = None
     labels: Tuple[int, ...] = ()
+    call_labels: Optional[torch.Tensor] = None
     noise: Optional[torch.Tensor] = None
     anchor_index: Optional[torch.Tensor] = None
     prior: str = "anchors"
@@ -138,6 +154,7 @@ class DiffusionPlanningHead(MotionPlanningHead):
         self.schedule = schedule or inference_schedule("reference", 2, 8, t_trunc)
         check_prior(prior, self.schedule)
         self.prior = prior
+        self._call_labels: List[torch.Tensor] = []  # (B,) per `decode` call of the current frame
 
     @property
     def num_modes(self) -> int:
@@ -181,6 +198,7 @@ class DiffusionPlanningHead(MotionPlanningHead):
         per cascade layer cls (B, N) and reg (B, N, T, 2). Layer 1 pools at `traj`, layer k + 1 at layer k's reg
         (not detached: gradients reach the sampling locations)."""
         b, n = traj.shape[:2]
+        self._call_labels.append(timesteps.detach().long().cpu())
         h = self.plan_pos_encoder(sine_embedding(traj, WAYPOINT_EMBED_DIMS).flatten(-2))
         time_embed = self.time_mlp(timesteps.to(h))
         pool_at, cls_out, reg_out = traj, [], []
@@ -226,10 +244,14 @@ class DiffusionPlanningHead(MotionPlanningHead):
         motion = super().forward(det, map_out, feature_maps, metas, anchor_encoder, mask)
         ctx = self.take_context(motion, feature_maps, metas, command)
         anchors = self.anchor_steps(command)
+        self._call_labels = []
         if self.training:
             clean = anchors if self.prior == "anchors" else self.gt_copies(gt_trajectory, anchors)
-            return self.train_pass(motion, ctx, anchors, clean, noise, generator, timesteps)
-        return self.sample(motion, ctx, anchors, noise, generator)
+            out = self.train_pass(motion, ctx, anchors, clean, noise, generator, timesteps)
+        else:
+            out = self.sample(motion, ctx, anchors, noise, generator)
+        out.call_labels = torch.stack(self._call_labels, 1)
+        return out
 
     def gt_copies(self, gt_trajectory: Optional[torch.Tensor], anchors: torch.Tensor) -> torch.Tensor:
         """(B, K, T, 2) per-step displacements of the GT, one copy per anchor slot (the "gaussian" prior's x0)."""
@@ -253,7 +275,10 @@ class DiffusionPlanningHead(MotionPlanningHead):
         """Noisy trajectories clamp(add_noise(norm(x0), eps, t), -1, 1), t per sample, denormalised, one decoder
         call; x0 (B, K, T, 2) (the anchors, or the GT copies of the "gaussian" prior)."""
         b, k = anchors.shape[:2]
-        t = training_timesteps(b, self.t_trunc, anchors.device, generator) if timesteps is None else timesteps
+        if timesteps is None:
+            t = training_timesteps(b, self.t_trunc, anchors.device, generator)
+        else:
+            t = checked_timesteps(timesteps, b).to(anchors.device)
         eps = self._noise(tuple(x0.shape), noise, generator, x0)
         noisy = self.diffusion.add_noise(self.normalizer.normalize(x0), eps, t).clamp(-1.0, 1.0)
         cls, reg = self.decode(self.normalizer.denormalize(noisy), t, ctx)

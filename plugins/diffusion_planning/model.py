@@ -10,8 +10,9 @@ cached one (`planner_inputs` then stores every FPN level of every camera, `featu
 
 Start noise: `batch["plan_noise"]` (B, n_infer, T, 2) in normalised units when given (to repeat a run exactly or
 feed another implementation the same noise); else drawn from the model's CPU generator, seeded at its first use
-after `reset()` from torch's global generator, which `ddeval test` seeds per scene (`scene_seed`). Lidar frame,
-metres, absolute waypoints 0.5 s apart.
+after `reset()` from torch's global generator, which `ddeval test` seeds per scene (`scene_seed`). In training the
+noise levels likewise: `batch["plan_timesteps"]` (B,) long when given, else drawn. Lidar frame, metres, absolute
+waypoints 0.5 s apart.
 """
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ import torch
 
 from ddeval.errors import InputError
 from ddeval.interfaces import PlanOutput, Prediction
-from ddeval_plugins.motion_planning.decode import decode_motion, decode_planning
+from ddeval_plugins.motion_planning.decode import decode_planning
 from ddeval_plugins.motion_planning.model import SparseDrivePlanner
 from ddeval_plugins.sparse_perception.model import PerceptionOutput, SparsePerception
 
@@ -79,12 +80,12 @@ class DiffusionDrivePlanner(SparseDrivePlanner):
     def plan_head(self, out: PerceptionOutput, batch: Mapping[str, Any], metas: Mapping[str, Any],
                   mask: Optional[torch.Tensor]) -> DiffusionPlanOutput:
         """The planning head on a perception pass of `batch` with its metas and history mask (noise:
-        `batch["plan_noise"]` or drawn)."""
+        `batch["plan_noise"]` or drawn; training noise levels: `batch["plan_timesteps"]` (B,) or drawn)."""
         noise = batch.get("plan_noise")
         generator = None if self.training or noise is not None else self.noise_generator()
         return self.motion_plan_head(out.det, out.map, out.feature_maps, metas, self.det_head.anchor_encoder, mask,
                                      self.command(batch), noise=noise, generator=generator,
-                                     gt_trajectory=batch.get("ego_fut_trajs"))
+                                     timesteps=batch.get("plan_timesteps"), gt_trajectory=batch.get("ego_fut_trajs"))
 
     def run(self, batch: Mapping[str, Any]):  # type: ignore[override]
         """One perception pass (or the cached one of a loader-"features" batch) and the planning head on it."""
@@ -93,10 +94,13 @@ class DiffusionDrivePlanner(SparseDrivePlanner):
 
     def loss(self, batch: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
         """Stage-1 losses + `loss_motion_*`, `loss_plan_status_*` and `loss_diff_{cls,reg}_{k}`; on cached features
-        only the planner's (motion targets through the cached Hungarian indices)."""
+        only the planner's (motion targets through the cached Hungarian indices). The targets they were assigned
+        stay in `self.last_assignment` (`assignment`; "plan_positive" (B,) and "timesteps" (B,) for the decoder)."""
         out, dp = self.run(batch)
         losses, indices = self.stage1_losses(out, batch)
-        losses.update(diffusion_head_losses(dp, indices, batch))
+        head, assigned = diffusion_head_losses(dp, indices, batch)
+        losses.update(head)
+        self.last_assignment = self.assignment(batch, assigned)
         return losses
 
     @torch.no_grad()
@@ -105,20 +109,25 @@ class DiffusionDrivePlanner(SparseDrivePlanner):
         out, dp = self.run(batch)
         decoded = self.decode_perception(out, batch)
         pred = self.perception_prediction(decoded)
-        motion = decode_motion(dp.motion.motion_classification[-1], dp.motion.motion_prediction[-1], decoded)
         return Prediction(plan=self.plan_output(out, dp, batch), detection=pred.detection, map=pred.map,
-                          extras={"motion": motion, "ego_status": dp.motion.plan_status[-1][:, 0]})
+                          extras=self.frame_extras(dp.motion, decoded))
 
     def plan_output(self, out: PerceptionOutput, dp: DiffusionPlanOutput, batch: Mapping[str, Any]) -> PlanOutput:
         """Part 1's hierarchical decoder on the N modes: they are tiled into its 3 command rows (as the reference
         tiles its 6), so the command row is all N; collision rescoring (-999), argmax. candidates (B, N, T, 2)
         cumulative, scores (B, N) sigmoid of the rescored logits; extras: noise (B, N, T, 2), anchor_index (N,),
-        mode (B,)."""
+        mode (B,), all_candidates (B, 3, N, T, 2) / all_scores (B, 3, N) (the 3 command rows, as SparseDrive's; only
+        the command row is rescored), decoder_calls (B,) long and timestep_labels (B, decoder_calls) long (the label
+        of each decoder call of this frame)."""
         det = out.det
         logits = dp.logits[:, None].repeat(1, 1, 3)
         steps = dp.trajectories[:, None].repeat(1, 1, 3, 1, 1)
         plan = decode_planning(logits, steps, self.command(batch), dp.motion.motion_classification[-1],
                                dp.motion.motion_prediction[-1], det.prediction[-1], det.classification[-1],
                                self.use_rescore, self.rescore_reference_bug)
+        labels = dp.call_labels
+        calls = torch.full((labels.shape[0],), labels.shape[1], dtype=torch.long)
         return PlanOutput(plan["plan"], plan["candidates"], plan["scores"],
-                          {"noise": dp.noise, "anchor_index": dp.anchor_index, "mode": plan["mode"]})
+                          {"noise": dp.noise, "anchor_index": dp.anchor_index, "mode": plan["mode"],
+                           "all_candidates": plan["all_candidates"], "all_scores": plan["all_scores"],
+                           "decoder_calls": calls, "timestep_labels": labels})

@@ -37,6 +37,9 @@ class SparseDriveConfig(SparsePerceptionConfig):
     the planner then reads the ego status, `inputs.ego_status`, like the field's "w/ ego status" rows).
     `ego_status_embed`: add an embedding of this frame's 10-d CAN-bus ego status to the ego query (VAD's and
     BEV-Planner's "w/ ego status" input; not the reference, which never reads it; declares `inputs.ego_status`).
+    `raw_outputs`: put the motion head's raw per-slot outputs (motion logits and per-step displacements of every
+    detection slot, periods, the decoded queued boxes and key mask) in `Prediction.extras["raw"]` (off by default;
+    `ddeval test` does not write them; no parameter depends on it, so `--set model.raw_outputs=True` at test time).
     `init_from`: the stage-1 checkpoint (file, or work dir: its latest) whose weights `ddeval train` loads before
     the first iteration (only `motion_plan_head.*` may be missing; not applied on `--resume`). Unset (None),
     `ddeval train` refuses to start; `"none"` trains from scratch on purpose. `ddeval test` ignores it.
@@ -59,6 +62,7 @@ class SparseDriveConfig(SparsePerceptionConfig):
     rescore_reference_bug: bool = True
     ego_anchor_speed: str = "predicted"
     ego_status_embed: bool = False
+    raw_outputs: bool = False
     init_from: Optional[str] = None
 
     def validate(self) -> List[str]:
@@ -100,6 +104,12 @@ class SparseDriveConfig(SparsePerceptionConfig):
             planner.inputs = dataclasses.replace(planner.inputs, ego_status=True)
         return planner
 
+    def finish_build(self, planner: SparseDrivePlanner) -> SparseDrivePlanner:
+        """The settings every planner built on this config takes after construction: the declared inputs
+        (`declare_inputs`) and `raw_outputs`."""
+        planner.raw_outputs = self.raw_outputs
+        return self.declare_inputs(planner)
+
     def build(self) -> SparseDrivePlanner:  # type: ignore[override]
         stage1 = super().build()
         motion, plan, anchor_meta = self.mode_anchors()
@@ -109,4 +119,4 @@ class SparseDriveConfig(SparsePerceptionConfig):
                                       ego_status_embed=self.ego_status_embed)
         meta = {**stage1.anchor_metadata, **anchor_meta}
         planner = SparseDrivePlanner(stage1, head, self.use_rescore, self.rescore_reference_bug, meta, self.norm_eval)
-        return self.declare_inputs(planner)
+        return self.finish_build(planner)

@@ -11,7 +11,7 @@ from typing import Dict, List, Mapping, Sequence, Union
 
 import torch
 
-from ddeval_plugins.sparse_perception.box3d import COS_YAW, SIN_YAW, W, X
+from ddeval_plugins.sparse_perception.box3d import COS_YAW, SIN_YAW, W, X, decode_box
 
 from .instance_queue import EGO_SIZE
 
@@ -157,6 +157,27 @@ def decode_planning(plan_cls: torch.Tensor, plan_reg: torch.Tensor, command: tor
     mode = cls.argmax(dim=-1)
     return {"plan": traj[rows, mode], "candidates": traj, "scores": cls.sigmoid(), "all_candidates": traj_all,
             "all_scores": cls_all.sigmoid(), "mode": mode}
+
+
+def raw_motion_outputs(motion_cls: torch.Tensor, motion_reg: torch.Tensor, period: torch.Tensor,
+                       ego_period: torch.Tensor, queue_anchor: torch.Tensor,
+                       queue_mask: torch.Tensor) -> Dict[str, torch.Tensor]:
+    """The motion head's raw per-slot outputs of a frame (every one of the A detection slots, not only the decoded
+    boxes; on the CPU), to compare with another implementation.
+
+    Args:
+        motion_cls: (B, A, M) the last refine's logits. motion_reg: (B, A, M, T_m, 2) its per-step displacements.
+        period: (B, A) tracked frames per slot. ego_period: (B, 1). queue_anchor: (B, A + 1, L, 11) the queued
+        box states, projected into this frame (agents, then the ego; oldest first). queue_mask: (B, A + 1, L) bool
+        key padding mask (True = ignored).
+
+    Returns:
+        {"motion_classification", "motion_prediction", "period", "ego_period", "queue_boxes" (B, A + 1, L, 10)
+        decoded [x, y, z, w, l, h, yaw, vx, vy, vz] (lidar frame, m, rad, m/s), "queue_mask"}.
+    """
+    values = {"motion_classification": motion_cls, "motion_prediction": motion_reg, "period": period,
+              "ego_period": ego_period, "queue_boxes": decode_box(queue_anchor), "queue_mask": queue_mask}
+    return {k: v.detach().cpu() for k, v in values.items()}
 
 
 def decode_motion(motion_cls: torch.Tensor, motion_reg: torch.Tensor,

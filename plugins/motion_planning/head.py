@@ -19,7 +19,7 @@ from ddeval_plugins.sparse_perception.blocks import graph_attention
 from ddeval_plugins.sparse_perception.head import HeadOutput
 from ddeval_plugins.sparse_perception.instance_bank import topk_gather
 
-from .instance_queue import InstanceQueue
+from .instance_queue import InstanceQueue, QueueOutput
 from .layers import build_motion_layers, motion_operation_order
 from .mode_queries import anchor_tensor, mode_encoder, motion_mode_query, plan_mode_query
 
@@ -38,6 +38,7 @@ class MotionPlanOutput:
         map_keys / map_key_embeds: (B, M, D) the top `num_map` map instances. plan_query: (B, 1, 3 K_e, D) the
             last refine's plan query (mode queries + the refined ego feature and embed). A later planning branch
             (DiffusionDrive's decoder) attends to these instead of selecting them again.
+        queue: the instance queue's `QueueOutput` of this frame (queued features, projected anchors, key mask).
     """
 
     motion_classification: List[torch.Tensor] = field(default_factory=list)
@@ -52,6 +53,7 @@ class MotionPlanOutput:
     map_keys: Optional[torch.Tensor] = None
     map_key_embeds: Optional[torch.Tensor] = None
     plan_query: Optional[torch.Tensor] = None
+    queue: Optional[QueueOutput] = None
 
 
 class MotionPlanningHead(nn.Module):
@@ -119,7 +121,7 @@ class MotionPlanningHead(nn.Module):
         feat_sel, embed_sel = torch.cat([feat_sel, q.ego_feature], 1), torch.cat([embed_sel, ego_embed], 1)
         feat, embed = torch.cat([feat, q.ego_feature], 1), torch.cat([embed, ego_embed], 1)
         out = MotionPlanOutput(agent_keys=feat_sel, agent_key_embeds=embed_sel, map_keys=map_sel,
-                               map_key_embeds=map_embed_sel)
+                               map_key_embeds=map_embed_sel, queue=q)
         for op, layer in zip(self.layers.operation_order, self.layers):
             if op == "temp_gnn":
                 feat = self._graph(layer, feat.flatten(0, 1)[:, None], temp_feat, temp_feat,

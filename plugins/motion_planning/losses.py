@@ -61,12 +61,15 @@ def motion_targets(reg_pred: torch.Tensor, indices: Sequence[Optional[Tuple[torc
 
 def motion_loss(cls_logits: torch.Tensor, reg_pred: torch.Tensor, reg_target: torch.Tensor,
                 reg_weight: torch.Tensor, num_matched: int, cls_weight: float = MOTION_CLS_WEIGHT,
-                reg_loss_weight: float = MOTION_REG_WEIGHT) -> Dict[str, torch.Tensor]:
+                reg_loss_weight: float = MOTION_REG_WEIGHT) -> Tuple[Dict[str, torch.Tensor], torch.Tensor]:
     """Focal on the best mode (weight = any valid step) and L1 on the best mode's cumulative positions (weight =
     step mask), each sum / num_pos, num_pos = max(mean over processes of the matched count, 1).
 
     Args:
         cls_logits: (B, A, K). reg_pred: (B, A, K, T, 2). reg_target, reg_weight, num_matched: `motion_targets`.
+
+    Returns:
+        {"cls", "reg"} and the positive mode of every detection slot (B, A) long (-1 where it has no target).
     """
     num_pos = max(mean_over_processes(torch.tensor(float(num_matched))), 1.0)
     mode = best_mode(reg_pred, reg_target, reg_weight)
@@ -74,7 +77,22 @@ def motion_loss(cls_logits: torch.Tensor, reg_pred: torch.Tensor, reg_target: to
     cls = sigmoid_focal_loss(cls_logits.flatten(0, 1), mode.flatten(), weight=w.flatten()[:, None])
     best = gather_mode(reg_pred, mode)
     reg = ((best.cumsum(-2) - reg_target.cumsum(-2)).abs() * reg_weight[..., None]).sum()
-    return {"cls": cls / (num_pos + _EPS) * cls_weight, "reg": reg / (num_pos + _EPS) * reg_loss_weight}
+    losses = {"cls": cls / (num_pos + _EPS) * cls_weight, "reg": reg / (num_pos + _EPS) * reg_loss_weight}
+    return losses, torch.where(w, mode, torch.full_like(mode, -1))
+
+
+def motion_losses(motion_cls: Sequence[torch.Tensor], motion_reg: Sequence[torch.Tensor], indices: Sequence[Any],
+                  batch: Mapping[str, Any]) -> Tuple[Dict[str, torch.Tensor], List[torch.Tensor]]:
+    """`loss_motion_{cls,reg}_{i}` of every refine (targets through the det head's last-layer `indices`) and each
+    refine's positive modes (B, A) (-1: no target). `batch`: agent_fut_offsets / agent_fut_masks (B lists)."""
+    losses: Dict[str, torch.Tensor] = {}
+    modes: List[torch.Tensor] = []
+    for i, (mc, mr) in enumerate(zip(motion_cls, motion_reg)):
+        target, weight, n = motion_targets(mr, indices, batch["agent_fut_offsets"], batch["agent_fut_masks"])
+        parts, mode = motion_loss(mc, mr, target, weight, n)
+        losses.update({f"loss_motion_{name}_{i}": v for name, v in parts.items()})
+        modes.append(mode)
+    return losses, modes
 
 
 def select_command(plan: torch.Tensor, command: torch.Tensor, modes: int) -> torch.Tensor:
@@ -84,48 +102,65 @@ def select_command(plan: torch.Tensor, command: torch.Tensor, modes: int) -> tor
     return rows[torch.arange(b, device=plan.device), command.to(plan.device).long()]
 
 
-def planning_loss(cls_logits: torch.Tensor, reg_pred: torch.Tensor, status: torch.Tensor, gt_traj: torch.Tensor,
-                  gt_mask: torch.Tensor, command: torch.Tensor, ego_status: torch.Tensor,
-                  cls_weight: float = PLAN_CLS_WEIGHT, reg_loss_weight: float = PLAN_REG_WEIGHT,
-                  status_weight: float = PLAN_STATUS_WEIGHT) -> Dict[str, torch.Tensor]:
-    """Planning losses on the GT command's K modes.
+def mode_loss(cls_logits: torch.Tensor, reg_pred: torch.Tensor, mode: torch.Tensor, target: torch.Tensor,
+              mask: torch.Tensor, cls_weight: float = PLAN_CLS_WEIGHT,
+              reg_weight: float = PLAN_REG_WEIGHT) -> Dict[str, torch.Tensor]:
+    """The planning core (SparseDrive's plan loss and DiffusionDrive's per cascade layer): focal one-hot at `mode`
+    (weight any(mask)) mean over the B K elements, x cls_weight; L1 of that mode's per-step displacements (weight
+    mask) mean over all B T 2 numbers (masked steps count in the denominator), x reg_weight.
 
-    cls: focal on the best mode, weight any(mask), mean over B K; reg: L1 on the best mode's per-step
-    displacements, weight = mask, mean over B T 2; status: L1 mean over B 10.
+    Args:
+        cls_logits: (B, K). reg_pred: (B, K, T, 2). mode: (B,) long, the positive. target: (B, T, 2) per-step GT.
+        mask: (B, T).
+    """
+    w = mask.any(-1).to(cls_logits)
+    focal = sigmoid_focal_loss(cls_logits, mode, weight=w[:, None]) / cls_logits.numel()
+    best = gather_mode(reg_pred, mode)
+    l1 = ((best - target).abs() * mask[..., None]).sum() / best.numel()
+    return {"cls": focal * cls_weight, "reg": l1 * reg_weight}
+
+
+def status_loss(status: torch.Tensor, ego_status: torch.Tensor, weight: float = PLAN_STATUS_WEIGHT) -> torch.Tensor:
+    """L1 of the predicted ego status (B, 1, 10) to the CAN-bus one (B, 10), mean over B 10, x weight."""
+    return (status[:, 0] - ego_status.to(status)).abs().mean() * weight
+
+
+def planning_loss(cls_logits: torch.Tensor, reg_pred: torch.Tensor, status: torch.Tensor, gt_traj: torch.Tensor,
+                  gt_mask: torch.Tensor, command: torch.Tensor,
+                  ego_status: torch.Tensor) -> Tuple[Dict[str, torch.Tensor], torch.Tensor]:
+    """Planning losses on the GT command's K modes: `mode_loss` at the best *predicted* mode (`best_mode`), x0.5 /
+    x1.0, and `status_loss`, x1.0.
 
     Args:
         cls_logits: (B, 1, 3 K). reg_pred: (B, 1, 3 K, T, 2). status: (B, 1, 10).
         gt_traj: (B, T, 2) absolute GT waypoints (lidar origin). gt_mask: (B, T). command: (B,) 0 right, 1 left,
             2 straight. ego_status: (B, 10).
+
+    Returns:
+        {"cls", "reg", "status"} and the positive mode (B,) long, an index into the command's K.
     """
     k = cls_logits.shape[-1] // 3
     cls, reg = select_command(cls_logits, command, k), select_command(reg_pred, command, k)
     target = absolute_to_steps(gt_traj.to(reg))
     mask = gt_mask.to(reg)
     mode = best_mode(reg, target, mask)
-    w = mask.any(-1).to(cls)
-    focal = sigmoid_focal_loss(cls, mode, weight=w[:, None]) / cls.numel()
-    best = gather_mode(reg, mode)
-    l1 = ((best - target).abs() * mask[..., None]).sum() / best.numel()
-    st = (status[:, 0] - ego_status.to(status)).abs().mean()
-    return {"cls": focal * cls_weight, "reg": l1 * reg_loss_weight, "status": st * status_weight}
+    return {**mode_loss(cls, reg, mode, target, mask), "status": status_loss(status, ego_status)}, mode
 
 
 def head_losses(motion_cls: List[torch.Tensor], motion_reg: List[torch.Tensor], plan_cls: List[torch.Tensor],
                 plan_reg: List[torch.Tensor], plan_status: List[torch.Tensor], indices: Sequence[Any],
-                batch: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
-    """Every refine's losses: `loss_motion_{cls,reg}_{i}` and `loss_plan_{cls,reg,status}_{i}`.
+                batch: Mapping[str, Any]) -> Tuple[Dict[str, torch.Tensor], Dict[str, List[torch.Tensor]]]:
+    """Every refine's losses: `loss_motion_{cls,reg}_{i}` and `loss_plan_{cls,reg,status}_{i}`, and the positive
+    modes they used, {"motion_mode": per refine (B, A) (-1: no target), "plan_mode": per refine (B,)}.
 
     `batch` fields read: agent_fut_offsets / agent_fut_masks (lists of B (G_b, 12, 2) / (G_b, 12)), ego_fut_trajs
     (B, 6, 2) absolute, ego_fut_masks (B, 6), command (B,), ego_status (B, 10).
     """
-    out: Dict[str, torch.Tensor] = {}
-    for i, (mc, mr, pc, pr, ps) in enumerate(zip(motion_cls, motion_reg, plan_cls, plan_reg, plan_status)):
-        target, weight, n = motion_targets(mr, indices, batch["agent_fut_offsets"], batch["agent_fut_masks"])
-        for name, v in motion_loss(mc, mr, target, weight, n).items():
-            out[f"loss_motion_{name}_{i}"] = v
-        parts = planning_loss(pc, pr, ps, batch["ego_fut_trajs"], batch["ego_fut_masks"], batch["command"],
-                              batch["ego_status"])
-        for name, v in parts.items():
-            out[f"loss_plan_{name}_{i}"] = v
-    return out
+    out, motion_modes = motion_losses(motion_cls, motion_reg, indices, batch)
+    plan_modes = []
+    for i, (pc, pr, ps) in enumerate(zip(plan_cls, plan_reg, plan_status)):
+        parts, mode = planning_loss(pc, pr, ps, batch["ego_fut_trajs"], batch["ego_fut_masks"], batch["command"],
+                                    batch["ego_status"])
+        out.update({f"loss_plan_{name}_{i}": v for name, v in parts.items()})
+        plan_modes.append(mode)
+    return out, {"motion_mode": motion_modes, "plan_mode": plan_modes}

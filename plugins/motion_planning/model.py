@@ -22,7 +22,7 @@ from ddeval_plugins.sparse_perception.head import HeadOutput
 from ddeval_plugins.sparse_perception.model import OPTIONAL_META_KEYS, PerceptionOutput, SparsePerception
 from ddeval_plugins.sparse_perception.resnet import freeze_norms
 
-from .decode import decode_motion, decode_planning
+from .decode import decode_motion, decode_planning, raw_motion_outputs
 from .head import MotionPlanningHead, MotionPlanOutput
 from .losses import head_losses
 
@@ -71,6 +71,11 @@ class SparseDrivePlanner(SparsePerception):
     #: the metas the planner reads besides the ego status (a `TARGET_FIELDS` one): `planner_inputs` stores them and
     #: a cached batch passes them to the head (a planner that projects into the cameras adds its matrices)
     cached_metas: Tuple[str, ...] = ("T_global", "T_global_inv")
+    #: put the motion head's raw per-slot outputs in `Prediction.extras["raw"]` (`raw_motion_outputs`; config
+    #: `model.raw_outputs`, off by default: they are A x M x 12 x 2 numbers per frame)
+    raw_outputs: bool = False
+    #: the target assignment of the last `loss` call (`assignment`): None before the first
+    last_assignment: Optional[Dict[str, Any]] = None
 
     def __init__(self, stage1: SparsePerception, motion_plan_head: MotionPlanningHead, use_rescore: bool = True,
                  rescore_reference_bug: bool = True, anchor_metadata: Optional[Dict[str, Any]] = None,
@@ -124,12 +129,39 @@ class SparseDrivePlanner(SparsePerception):
 
     def loss(self, batch: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
         """Stage-1 losses + `loss_motion_*` / `loss_plan_*` (motion targets through the det head's last-layer
-        Hungarian indices of this call); on cached features only the planner's losses (indices from the cache)."""
+        Hungarian indices of this call); on cached features only the planner's losses (indices from the cache).
+        The targets they were assigned stay in `self.last_assignment` (`assignment`)."""
         out, mp = self.run(batch)
         losses, indices = self.stage1_losses(out, batch)
-        losses.update(head_losses(mp.motion_classification, mp.motion_prediction, mp.plan_classification,
-                                  mp.plan_prediction, mp.plan_status, indices, batch))
+        head, modes = head_losses(mp.motion_classification, mp.motion_prediction, mp.plan_classification,
+                                  mp.plan_prediction, mp.plan_status, indices, batch)
+        losses.update(head)
+        self.last_assignment = self.assignment(batch, modes)
         return losses
+
+    def assignment(self, batch: Mapping[str, Any], planner: Mapping[str, Any]) -> Dict[str, Any]:
+        """The target assignment of a `loss` call on `batch`: "det_indices" / "map_indices" (per decoder layer, per
+        sample (pred_idx, gt_idx) or None: the Hungarian matches), "map_permutation" (per layer, per sample (n,)
+        the GT ordering each matched polyline's target takes, or None), plus the `planner` entries (its losses'
+        positive modes: "motion_mode" per refine (B, A), -1 for no target, and "plan_mode" (B,) / DiffusionDrive's
+        "plan_positive"). On cached features the det matches are the cached last-layer ones (one entry) and there
+        are no map matches (None): perception is frozen and has no losses."""
+        if batch.get(CACHED_FEATURES):
+            det = [[(idx[0], idx[1]) for idx in batch["det_indices"]]]
+            return {"det_indices": det, "map_indices": None, "map_permutation": None, **planner}
+        return {"det_indices": list(self.det_head.layer_indices), "map_indices": list(self.map_head.layer_indices),
+                "map_permutation": list(self.map_head.layer_permutations), **planner}
+
+    def frame_extras(self, mp: MotionPlanOutput, decoded: List[Dict[str, Any]]) -> Dict[str, Any]:
+        """`Prediction.extras` of a frame: "motion" (the decoded boxes' forecasts, `decode_motion`), "ego_status"
+        (B, 10) and, with `raw_outputs`, "raw" (`raw_motion_outputs`: every slot's motion logits and per-step
+        displacements, the periods, the queued boxes and their key mask)."""
+        cls, reg = mp.motion_classification[-1], mp.motion_prediction[-1]
+        extras: Dict[str, Any] = {"motion": decode_motion(cls, reg, decoded), "ego_status": mp.plan_status[-1][:, 0]}
+        if self.raw_outputs:
+            q = mp.queue
+            extras["raw"] = raw_motion_outputs(cls, reg, mp.period, mp.ego_period, q.temp_anchor, q.temp_mask)
+        return extras
 
     # -- frozen perception: cached planner inputs ----------------------------------------------------------------
     @torch.no_grad()
@@ -208,11 +240,10 @@ class SparseDrivePlanner(SparsePerception):
         plan = decode_planning(mp.plan_classification[-1], mp.plan_prediction[-1], batch["command"],
                                mp.motion_classification[-1], mp.motion_prediction[-1], det.prediction[-1],
                                det.classification[-1], self.use_rescore, self.rescore_reference_bug)
-        motion = decode_motion(mp.motion_classification[-1], mp.motion_prediction[-1], decoded)
         plan_out = PlanOutput(plan["plan"], plan["candidates"], plan["scores"],
                               {"all_candidates": plan["all_candidates"], "all_scores": plan["all_scores"]})
         return Prediction(plan=plan_out, detection=pred.detection, map=pred.map,
-                          extras={"motion": motion, "ego_status": mp.plan_status[-1][:, 0]})
+                          extras=self.frame_extras(mp, decoded))
 
     def num_parameters(self, trainable_only: bool = False) -> Dict[str, int]:
         """Stage-1 counts plus `motion_plan_head`."""

@@ -105,6 +105,8 @@ class Sparse4DHead(nn.Module):
         self.loss_kwargs = dict(loss_kwargs or {})
         self.num_output, self.score_threshold = num_output, score_threshold
         self.last_indices: Optional[List[Optional[Any]]] = None
+        self.layer_indices: List[List[Optional[Any]]] = []
+        self.layer_permutations: List[List[Optional[torch.Tensor]]] = []
 
     @property
     def num_layers(self) -> int:
@@ -173,10 +175,13 @@ class Sparse4DHead(nn.Module):
 
         Returns:
             {"loss_{task}_{name}_{layer}": scalar}; det names cls, box, cns, yns; map names cls, line.
-            The last layer's Hungarian indices stay in `self.last_indices` (per sample (pred_idx, gt_idx) or None),
-            which stage 2's motion targets reuse.
+            Every layer's Hungarian indices stay in `self.layer_indices` (per layer, per sample (pred_idx, gt_idx)
+            or None), the last layer's also in `self.last_indices` (stage 2's motion targets reuse them); the map
+            head keeps each layer's target permutations in `self.layer_permutations` (per layer, per sample (n,)
+            long into the GT orderings, in the indices' order, or None).
         """
         losses: Dict[str, torch.Tensor] = {}
+        self.layer_indices, self.layer_permutations = [], []
         for i, (cls, pred, quality) in enumerate(zip(output.classification, output.prediction, output.quality)):
             if self.task == "det":
                 cls_t, reg_t, reg_w, indices = self.target.sample(cls, pred[..., :BOX_TARGET_DIMS], gt_labels,
@@ -187,6 +192,9 @@ class Sparse4DHead(nn.Module):
                 parts = map_loss(cls, pred, cls_t, reg_t, reg_w, **self.loss_kwargs)
             for name, value in parts.items():
                 losses[f"loss_{self.task}_{name}_{i}"] = value
+            self.layer_indices.append(indices)
+            if self.task == "map":
+                self.layer_permutations.append(self.target.last_permutations)
             self.last_indices = indices
         return losses
 

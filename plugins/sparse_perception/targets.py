@@ -170,11 +170,15 @@ class PolylineTarget:
 
         Returns:
             cls_target (B, P) long, pts_target (B, P, 2S) metres, weights (B, P, 2S), indices per sample or None.
+            The permutation each matched pair's target takes (per sample (n,) long into the M orderings, in the
+            order of the indices; None without GT) stays in `self.last_permutations`.
         """
         cls_target, pts_target, weights, indices = _empty_targets(cls_logits, pts_pred)
+        self.last_permutations: List[Optional[torch.Tensor]] = []
         for i in range(cls_logits.shape[0]):
             if len(gt_labels[i]) == 0:
                 indices.append(None)
+                self.last_permutations.append(None)
                 continue
             perms = gt_pts[i].to(pts_pred).flatten(-2)
             labels = gt_labels[i].to(cls_logits.device).long()
@@ -184,4 +188,5 @@ class PolylineTarget:
             pts_target[i, pi] = perms[gi, best[pi, gi]]
             weights[i, pi] = 1.0
             indices.append((pi, gi))
+            self.last_permutations.append(best[pi, gi])
         return cls_target, pts_target, weights, indices
