@@ -22,6 +22,7 @@ from ddeval import __version__
 from ddeval.data import feature_cache as fc
 from ddeval.engine import checkpoint as ck
 from ddeval.engine.distributed import DistContext, resolve_device
+from ddeval.engine.inputs import restricted_batch
 from ddeval.engine.loaders import build_source, scene_batches, to_device
 from ddeval.errors import InputError, OutputExistsError
 from ddeval.fileio import staged_folder
@@ -89,7 +90,7 @@ def _write_samples(model: Any, source: Any, ctx: DistContext, writer: fc.CacheWr
     with torch.inference_mode():
         for indices, batch in scene_stream(model, source, batches, ctx, int(experiment.data.num_workers), progress,
                                            seed, desc="cache-features"):
-            inputs = model.planner_inputs(to_device(batch, ctx.device))
+            inputs = model.planner_inputs(restricted_batch(to_device(batch, ctx.device), model, targets=True))
             writer.add(inputs, [source.infos[i] for i in indices], [int(source.scene_id[i]) for i in indices])
     return writer.finish(header)
 

@@ -47,6 +47,7 @@ from ddeval.engine import checkpoint as ck
 from ddeval.engine import distributed as D
 from ddeval.engine.loaders import Source, build_source, infer_loader, scene_batches, to_device
 from ddeval.engine.features import check_feature_source
+from ddeval.engine.inputs import restricted_batch
 from ddeval.errors import InputError, OutputExistsError
 from ddeval.interfaces import Detections, PlanOutput, Prediction
 
@@ -244,7 +245,7 @@ def predict(model: Any, source: Source, batches: List[List[int]], ctx: D.DistCon
     with torch.inference_mode():
         for _, batch in scene_stream(model, source, batches, ctx, workers, progress, seed):
             tokens = [str(t) for t in batch["token"]]
-            pred = infer_batch(model, to_device(batch, ctx.device), tasks)
+            pred = infer_batch(model, restricted_batch(to_device(batch, ctx.device), model), tasks)
             part = (perception_results(pred, tokens, infos, class_range, "motion" in tasks) if perception
                     else {t: {} for t in tokens})
             if "planning" in tasks:

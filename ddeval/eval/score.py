@@ -20,9 +20,11 @@ import numpy as np
 
 from ddeval.data.gt_cache import EGO_STEPS, GTCache, load_gt_cache
 from ddeval.errors import InputError, OutputExistsError
-from ddeval.argtypes import check_output_folder
+from ddeval.argtypes import check_output_folder, non_negative_int
 from ddeval.fileio import atomic_write_json, atomic_write_text, staged_folder
+from ddeval.eval.bootstrap import DEFAULT_RESAMPLES, DEFAULT_SEED, method_block, protocol_intervals
 from ddeval.eval.data_ref import data_block
+from ddeval.eval.intervals_table import format_intervals
 from ddeval.eval.multimode import format_multimode, score_multimode
 from ddeval.eval.predictions import Predictions, load_predictions
 from ddeval.metrics.map_ap import evaluate_map, map_predictions_from
@@ -43,15 +45,21 @@ def obstacles(cache: GTCache, protocol: "str | PlanningProtocol") -> List[List[n
     return obstacle_lists(cache, get_protocol(protocol))
 
 
-def score_planning(preds: Predictions, cache: GTCache, cards: Sequence[PlanningProtocol]
-                   ) -> Dict[str, PlanningResult]:
+def scored_tokens(preds: Predictions, cache: GTCache) -> List[str]:
+    """The cache tokens (cache order) that have a prediction: the samples ``ddeval score`` scores."""
+    return [t for t in cache.tokens if t in preds.results]
+
+
+def score_planning(preds: Predictions, cache: GTCache, cards: Sequence[PlanningProtocol],
+                   scored: Optional[Sequence[str]] = None) -> Dict[str, PlanningResult]:
     """Evaluate the predicted plans of the cache's samples (in cache order) under each protocol card.
 
     A card's `min_past_frames` (ST-P3: 2) drops the samples with fewer earlier keyframes in their scene
     before evaluation, as the reference's dataset does. Ego-frame cards (``bevplanner``) get each sample's LIDAR_TOP
-    calibration and BEV-Planner's own road boundaries (ego frame) from the cache.
+    calibration and BEV-Planner's own road boundaries (ego frame) from the cache. Each result's per-sample frame
+    also carries the sample's ``scene_token`` (the bootstrap's unit). ``scored``: :func:`scored_tokens`, if known.
     """
-    tokens = np.array([t for t in cache.tokens if t in preds.results], dtype=object)
+    tokens = np.array(scored_tokens(preds, cache) if scored is None else list(scored), dtype=object)
     index = np.array([cache.index_of(t) for t in tokens], dtype=np.int64)
     plans = preds.plans(list(tokens)).astype(np.float32).reshape(-1, EGO_STEPS, 2)
     past = past_frames(cache)[index]
@@ -59,12 +67,22 @@ def score_planning(preds: Predictions, cache: GTCache, cards: Sequence[PlanningP
     for card in cards:
         keep = history_keep(card, past)
         rows = index[keep]
-        results[card.name] = evaluate_planning(
+        result = evaluate_planning(
             plans[keep], cache.arrays["ego_fut"][rows].astype(np.float32),
             cache.arrays["ego_fut_mask"][rows].astype(np.float32), cache_obstacles(cache, card).take(rows),
             protocol=card, tokens=list(tokens[keep]), commands=cache.arrays["command"][rows],
             **_frame_args(cache, card, rows))
+        result.per_sample.insert(2, "scene_token", [str(x) for x in cache.arrays["scene_token"][rows]])
+        results[card.name] = result
     return results
+
+
+def planning_intervals(planning: Dict[str, PlanningResult], resamples: int, seed: int) -> Dict[str, Any]:
+    """{protocol: :func:`ddeval.eval.bootstrap.protocol_intervals`} (empty with ``resamples`` 0)."""
+    if resamples <= 0:
+        return {}
+    return {name: protocol_intervals(r.protocol, r.per_sample, resamples, seed) for name, r in planning.items()
+            if r.num_samples > 0}
 
 
 def _frame_args(cache: GTCache, card: PlanningProtocol, rows: np.ndarray) -> Dict[str, Any]:
@@ -202,10 +220,11 @@ def format_perception(doc: Dict[str, Any]) -> List[str]:
 
 
 def metrics_document(pred_path: str, preds: Predictions, cache: GTCache, gt_dir: str,
-                     planning: Dict[str, PlanningResult], extra: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
+                     planning: Dict[str, PlanningResult], extra: Optional[Dict[str, Any]] = None,
+                     scored: Optional[int] = None) -> Dict[str, Any]:
     """metrics.json; its ``data`` block (dataset, synthetic seed, version, split, samples: ``ddeval.eval.data_ref``)
-    is what `ddeval compare` ranks rows within."""
-    scored = len([t for t in cache.tokens if t in preds.results])
+    is what `ddeval compare` ranks rows within. ``scored``: the number of scored samples, if known."""
+    scored = len(scored_tokens(preds, cache)) if scored is None else scored
     doc = {"schema": METRICS_SCHEMA, "schema_version": METRICS_VERSION, "predictions": os.path.abspath(pred_path),
            "model": preds.meta.get("model"), "inputs": preds.meta.get("inputs"), "tasks": preds.tasks,
            "meta": preds.meta,
@@ -222,10 +241,12 @@ def _write_csv(path: str, result: PlanningResult) -> None:
 
 def score(pred_path: str, gt_dir: str, protocols: Sequence[str] = ("all",), out_dir: Optional[str] = None,
           split: str = "val", allow_missing: bool = False, overwrite: bool = False,
-          dataroot: Optional[str] = None) -> Dict[str, Any]:
+          dataroot: Optional[str] = None, bootstrap: int = DEFAULT_RESAMPLES,
+          bootstrap_seed: int = DEFAULT_SEED) -> Dict[str, Any]:
     """Score a predictions file; print nothing, return the metrics document (and write it to `out_dir`).
 
-    ``dataroot`` overrides the nuScenes folder the cache index records (only detection scoring reads it).
+    ``dataroot`` overrides the nuScenes folder the cache index records (only detection scoring reads it);
+    ``bootstrap`` resamples (0: no intervals) of the scene bootstrap seeded by ``bootstrap_seed``.
     """
     names = list(PROTOCOLS) if "all" in protocols else list(protocols)
     cards = [get_protocol(name) for name in names]  # resolved once; cards travel from here on
@@ -235,21 +256,28 @@ def score(pred_path: str, gt_dir: str, protocols: Sequence[str] = ("all",), out_
             raise OutputExistsError(os.path.join(out_dir, "metrics.json"))
     cache = load_gt_cache(gt_dir, split)
     preds = load_predictions(pred_path, expected_tokens=cache.tokens, allow_missing=allow_missing)
-    if not any(t in preds.results for t in cache.tokens):
+    scored = scored_tokens(preds, cache)
+    if not scored:
         raise InputError(pred_path, f"predictions for the {split} samples of {gt_dir}", "none of them",
                          "score the split the predictions were made for (--split)")
-    planning = score_planning(preds, cache, cards) if "planning" in preds.tasks else {}
+    planning = score_planning(preds, cache, cards, scored) if "planning" in preds.tasks else {}
     parts = {"detection": score_detection(preds, cache, dataroot), "map": score_map(preds, cache),
              "motion": score_motion(preds, cache)}
     multimode = score_multimode(preds, cache, cards) if "planning" in preds.tasks else None
     per_mode = multimode.pop("per_sample") if multimode else None
     extra = {k: v for k, v in parts.items() if v}
     doc = metrics_document(pred_path, preds, cache, gt_dir, planning,
-                           dict(extra, multimode=multimode) if multimode else extra)
+                           dict(extra, multimode=multimode) if multimode else extra, len(scored))
+    intervals = planning_intervals(planning, bootstrap, bootstrap_seed)
+    doc["bootstrap"] = method_block(bootstrap, bootstrap_seed) if intervals else {"method": "off", "resamples": 0}
+    for name, entry in intervals.items():
+        doc["planning"][name]["intervals"] = entry
     doc["gt"]["scored_parts"] = {k: (v["protocol"]["num_samples"] if v else 0) for k, v in parts.items()}
     doc["gt"]["missing"] = len(preds.missing)
     doc["tables"] = {name: format_table(r) for name, r in planning.items()}
     doc["breakdown_tables"] = {name: format_breakdown(r) for name, r in planning.items()}
+    doc["interval_tables"] = {name: format_intervals(r, intervals[name], doc["bootstrap"])
+                              for name, r in planning.items() if name in intervals}
     if out_dir:  # staged next to out_dir, published with metrics.json (what compare reads) last
         with staged_folder(out_dir, "score", last=["metrics.json"]) as stage:
             for name, r in planning.items():
@@ -271,16 +299,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing metrics.json in --out")
     p.add_argument("--dataroot", default=None,
                    help="nuScenes folder for detection scoring (default: the one the GT cache index records)")
+    p.add_argument("--bootstrap", type=non_negative_int, default=DEFAULT_RESAMPLES, metavar="N",
+                   help="scene-bootstrap resamples of the 95 %% intervals (0: no intervals)")
+    p.add_argument("--bootstrap-seed", type=non_negative_int, default=DEFAULT_SEED, help="seed of the resamples")
 
 
 def run(args: argparse.Namespace) -> int:
     doc = score(args.pred, args.gt, [args.protocol], args.out, args.split, args.allow_missing, args.overwrite,
-                args.dataroot)
+                args.dataroot, args.bootstrap, args.bootstrap_seed)
     print(f"model {doc['model']}: {doc['gt']['scored']} of {doc['gt']['samples']} {doc['gt']['split']} samples"
           + ("" if doc["planning"] else " (no planning in the file's tasks)"))
     for name, table in doc["tables"].items():
         print("\n" + table)
         print("\n" + doc["breakdown_tables"][name])
+        if name in doc["interval_tables"]:
+            print("\n" + doc["interval_tables"][name])
     if doc.get("multimode"):
         print("\n" + format_multimode(doc["multimode"]))
     lines = format_perception(doc)

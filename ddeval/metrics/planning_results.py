@@ -225,7 +225,7 @@ def per_sample_frame(n: int, card: PlanningProtocol, keep: np.ndarray, err: np.n
         col = np.full(n, np.nan)
         col[keep] = err[:, j]
         data[f"L2_{j + 1}"] = col
-    for key in ("col", "gt_col", "obj_box_col", "obj_col", "obj_box_col_plus"):
+    for key in ("col", "gt_col", "obj_box_col", "obj_col", "obj_box_col_plus", "obj_col_plus"):
         if key not in flags:
             continue
         for j in range(t):

@@ -24,6 +24,7 @@ from ddeval.config import load_config
 from ddeval.data.transforms import normalize_image
 from ddeval.engine import checkpoint as ck
 from ddeval.engine.convert_checkpoint import build_for_conversion
+from ddeval.engine.inputs import restricted_batch
 
 
 def load_model(config: str, checkpoint: Optional[str] = None,
@@ -92,7 +93,7 @@ def plan_frame(model: torch.nn.Module, batch: Dict[str, Any]) -> Dict[str, torch
     """The model's plan of a new scene's first frame: plan (6, 2), candidates (N, 6, 2), scores (N,), the noise
     used (N, 6, 2)."""
     model.reset()
-    pred = model(batch)
+    pred = model(restricted_batch(batch, model))  # what the model declares it reads, as in `ddeval test`
     return {"plan": pred.plan.plan[0], "candidates": pred.plan.candidates[0], "scores": pred.plan.scores[0],
             "noise": pred.plan.extras["noise"][0]}
 

@@ -79,12 +79,13 @@ class DiffusionDrivePlanner(SparseDrivePlanner):
     def plan_head(self, out: PerceptionOutput, batch: Mapping[str, Any], metas: Mapping[str, Any],
                   mask: Optional[torch.Tensor]) -> DiffusionPlanOutput:
         """The planning head on a perception pass of `batch` with its metas and history mask (noise:
-        `batch["plan_noise"]` or drawn)."""
+        `batch["plan_noise"]` or drawn). The GT future is read in training only (the "gaussian" prior's x0); at
+        test time it is not an input (ddeval.engine.inputs)."""
         noise = batch.get("plan_noise")
         generator = None if self.training or noise is not None else self.noise_generator()
         return self.motion_plan_head(out.det, out.map, out.feature_maps, metas, self.det_head.anchor_encoder, mask,
                                      self.command(batch), noise=noise, generator=generator,
-                                     gt_trajectory=batch.get("ego_fut_trajs"))
+                                     gt_trajectory=batch.get("ego_fut_trajs") if self.training else None)
 
     def run(self, batch: Mapping[str, Any]):  # type: ignore[override]
         """One perception pass (or the cached one of a loader-"features" batch) and the planning head on it."""

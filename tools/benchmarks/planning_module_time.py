@@ -39,6 +39,7 @@ import torch
 from torch import nn
 
 from ddeval.config import load_config
+from ddeval.engine.inputs import restricted_batch
 from ddeval.engine.loaders import build_source, infer_loader
 from ddeval.engine.test import build_model
 from ddeval.errors import InputError
@@ -142,7 +143,7 @@ def prepare(spec: Spec, infos: Optional[str], features: Optional[str], split: Op
     exp = experiment_for(spec, infos, features)
     model = build_model(exp, spec.checkpoint, torch.device("cpu"))["model"] if spec.checkpoint else \
         exp.model.build().eval()
-    batches = first_frames(exp, split or exp.data.test_split, frames)
+    batches = [restricted_batch(b, model) for b in first_frames(exp, split or exp.data.test_split, frames)]
     module, label = planning_module(model)
     try:
         with torch.inference_mode():
