@@ -34,6 +34,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 from ddeval.argtypes import non_negative_int
 from ddeval.errors import InputError
 from ddeval.eval.data_ref import DataRef
+from ddeval.eval.intervals_table import CI_NOTE, CI_STYLES, ci_suffix
 from ddeval.eval.published import PUBLISHED_ONLY_PROTOCOLS, PUBLISHED_PLANNING, PublishedRow, known_protocol
 from ddeval.eval.timing import load_timing, timing_entries, timing_note
 from ddeval.metrics.protocols import PROTOCOLS
@@ -60,6 +61,7 @@ class _Row:
     k: Optional[str] = None  # candidates per sample ("18", or "3-4" when it varies)
     time_ms: Optional[float] = None  # planning-module time per sample (benchmark file)
     params: Optional[float] = None  # planning-module parameters
+    ci: Dict[Tuple[str, str], Tuple[Tuple[float, ...], Tuple[float, ...]]] = field(default_factory=dict)  # (lo, hi)
 
 
 @dataclass(frozen=True)
@@ -164,7 +166,16 @@ def table_rows(results: Sequence[Any] = (), published: Union[None, str, Sequence
             if len(vals) != 4:
                 raise InputError(f"compare: {name}.table.{key}", "[1 s, 2 s, 3 s, avg]", f"{len(vals)} values")
             row.values[(qty, proto)] = vals
+            _take_interval(row, qty, proto, key, scale, res.get("intervals"))
     return rows + list(runs.values())
+
+
+def _take_interval(row: _Row, qty: str, proto: str, key: str, scale: float,
+                   block: Optional[Mapping[str, Any]]) -> None:
+    """The run's 95 % interval of one figure (metrics.json ``planning[p].intervals``, group "all"), if scored."""
+    fig = ((block or {}).get("groups", {}).get("all") or {}).get(key)
+    if fig:
+        row.ci[(qty, proto)] = (tuple(scale * float(v) for v in fig["lo"]), tuple(scale * float(v) for v in fig["hi"]))
 
 
 def _take_multimode(row: _Row, proto: str, block: Optional[Mapping[str, Any]]) -> None:
@@ -302,9 +313,24 @@ def data_line(rows: Sequence[_Row]) -> str:
 
 
 def _cells(rows: Sequence[_Row], groups: Sequence[Tuple[str, str]], digits: int, fmt: str,
-           extras: Sequence[_Extra]) -> List[List[str]]:
+           extras: Sequence[_Extra], ci: Optional[str] = None) -> List[List[str]]:
     """Formatted cells (group values, then the extra columns), with best / second marks for Markdown and LaTeX
-    (each ranked column ranked within each set of rows on the same data)."""
+    (each ranked column ranked within each set of rows on the same data) and, with ``ci`` ("pm" / "interval"),
+    each run value's 95 % interval after it (:func:`ddeval.eval.intervals_table.ci_suffix`)."""
+    cells = _ranked_cells(rows, groups, digits, fmt, extras)
+    if ci:
+        for r, row_cells in zip(rows, cells):
+            for g, (qty_proto) in enumerate(groups):
+                lo_hi = r.ci.get(qty_proto)
+                for c in range(4):
+                    if lo_hi and row_cells[4 * g + c]:
+                        row_cells[4 * g + c] += ci_suffix(lo_hi[0][c], lo_hi[1][c], digits, ci, fmt)
+    return cells
+
+
+def _ranked_cells(rows: Sequence[_Row], groups: Sequence[Tuple[str, str]], digits: int, fmt: str,
+                  extras: Sequence[_Extra]) -> List[List[str]]:
+    """The cells of :func:`_cells` without intervals."""
     values = [[v for g in groups for v in (r.values.get(g) or (None,) * 4)] + [e.value(r) for e in extras]
               for r in rows]
     higher = [False] * (4 * len(groups)) + [e.higher for e in extras]
@@ -335,19 +361,19 @@ def _split_published(rows: Sequence[_Row], protocol: str) -> Tuple[List[_Row], L
     return main, other
 
 
-def _render(rows: Sequence[_Row], fmt: str, digits: int, time_note: str = "") -> str:
+def _render(rows: Sequence[_Row], fmt: str, digits: int, time_note: str = "", ci: Optional[str] = None) -> str:
     """One Markdown / LaTeX table: its data line, then method, data marker, column groups per protocol, the extra
     columns some row has (min-over-K L2, D, K, plan time / parameters, FPS); then the protocol notes, what the
     extra columns are, and the sources."""
     groups = _groups(rows)
     extras = _extras(rows, groups, digits, time_note)
-    cells = _cells(rows, groups, digits, fmt, extras)
+    cells = _cells(rows, groups, digits, fmt, extras, ci)
     sources = list(dict.fromkeys(r.source for r in rows if r.kind == "published"))
     labels = [r.name + (f" [{sources.index(r.source) + 1}]" if r.kind == "published" else "")
               + (" (unverified protocol)" if r.note else "") for r in rows]
     markers, _ = data_markers(rows)
     notes = _protocol_notes(groups)
-    shown = list(dict.fromkeys(e.note for e in extras if e.note))
+    shown = list(dict.fromkeys(e.note for e in extras if e.note)) + ([CI_NOTE[ci]] if ci else [])
     if fmt == "markdown":
         head = ["method", "data"] + [f"{q} {s} ({UNITS[q]}) [{p}]" for q, p in groups for s in STEPS] + [
             e.md for e in extras]
@@ -373,7 +399,8 @@ def _render(rows: Sequence[_Row], fmt: str, digits: int, time_note: str = "") ->
 
 
 def compare(results: Sequence[Any] = (), published: Union[None, str, Sequence[Any]] = None, fmt: str = "markdown",
-            digits: int = 2, protocol: Optional[str] = None, timing: Optional[Mapping[str, Any]] = None) -> str:
+            digits: int = 2, protocol: Optional[str] = None, timing: Optional[Mapping[str, Any]] = None,
+            ci: Optional[str] = None) -> str:
     """A comparison table of runs and published rows.
 
     Args:
@@ -391,6 +418,9 @@ def compare(results: Sequence[Any] = (), published: Union[None, str, Sequence[An
         timing: a planning-module timing document (``tools/benchmarks/planning_module_time.py``, read by
             :func:`ddeval.eval.timing.load_timing`): its per-model median time and parameters become the
             ``plan time (ms)`` / ``plan params (M)`` columns of the runs of the same name.
+        ci: None (tables as before), "pm" (``0.57 ± 0.03``: half the 95 % interval's width) or "interval"
+            (``0.57 [0.54, 0.60]``) after each run value that metrics.json gives an interval for (``ddeval score
+            --bootstrap``); CSV gets ``_lo`` / ``_hi`` columns instead. Published rows have none (said in the note).
 
     A run whose dict has ``"multimode"`` (metrics.json's block) gets ``minL2 avg`` (per protocol), ``D (%)`` and
     ``K`` columns; without any such run or timing the table is what it was before those columns existed.
@@ -406,6 +436,8 @@ def compare(results: Sequence[Any] = (), published: Union[None, str, Sequence[An
     """
     if fmt not in FORMATS:
         raise InputError("compare: fmt", f"one of {FORMATS}", repr(fmt))
+    if ci is not None and ci not in CI_STYLES:
+        raise InputError("compare: ci", f"None or one of {CI_STYLES}", repr(ci))
     rows = table_rows(results, published)
     note = _apply_timing(rows, timing) if timing is not None else ""
     other: List[_Row] = []
@@ -421,15 +453,29 @@ def compare(results: Sequence[Any] = (), published: Union[None, str, Sequence[An
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(["method", "kind", "source", "data"] + [f"{q}_{s}[{p}]" for q, p in groups for s in STEPS]
-                   + [e.csv for e in extras])
+                   + [e.csv for e in extras] + (_ci_header(groups) if ci else []))
         for r, c in zip(every, cells):
-            w.writerow([r.name, r.kind, r.source, r.data.label()] + c)
+            w.writerow([r.name, r.kind, r.source, r.data.label()] + c + (_ci_csv(r, groups, digits) if ci else []))
         return buf.getvalue()
-    text = _render(rows, fmt, digits, note)
+    text = _render(rows, fmt, digits, note, ci)
     if other:
         title = f"Published rows under other protocols than {protocol!r} (their own columns):"
         text += ("\n" + title + "\n\n" if fmt == "markdown" else "\n% " + title + "\n") + _render(other, fmt, digits)
     return text
+
+
+def _ci_header(groups: Sequence[Tuple[str, str]]) -> List[str]:
+    """CSV ``--ci`` columns: the 95 % interval's ends of every group column."""
+    return [f"{q}_{s}[{p}]_{end}" for q, p in groups for s in STEPS for end in ("lo", "hi")]
+
+
+def _ci_csv(row: _Row, groups: Sequence[Tuple[str, str]], digits: int) -> List[str]:
+    out = []
+    for g in groups:
+        lo_hi = row.ci.get(g)
+        for c in range(4):
+            out += [_fmt(lo_hi[0][c], digits), _fmt(lo_hi[1][c], digits)] if lo_hi else ["", ""]
+    return out
 
 
 def _apply_timing(rows: Sequence[_Row], timing: Mapping[str, Any]) -> str:
@@ -481,6 +527,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--protocol", default=None, help="only this protocol's columns from the runs")
     p.add_argument("--format", dest="fmt", default="md", choices=["md", "latex", "csv"], help="table format")
     p.add_argument("--digits", type=non_negative_int, default=2, help="decimals shown")
+    p.add_argument("--ci", nargs="?", const="pm", default=None, choices=list(CI_STYLES),
+                   help="show each run value's 95 %% scene-bootstrap interval: pm (0.57 ± 0.03, the default) or "
+                        "interval (0.57 [0.54, 0.60]); CSV gets _lo / _hi columns")
+    p.add_argument("--paired", action="store_true",
+                   help="A B: per-sample differences of two runs on the same samples with their paired scene-bootstrap "
+                        "95 %% interval (reads the per-sample CSVs next to each metrics.json)")
+    p.add_argument("--bootstrap", type=non_negative_int, default=1000, metavar="N", help="--paired: resamples")
+    p.add_argument("--bootstrap-seed", type=non_negative_int, default=0, help="--paired: seed of the resamples")
     p.add_argument("--timing", default=None, metavar="FILE",
                    help="planning-module time / parameters JSON of tools/benchmarks/planning_module_time.py, merged "
                         "by run name")
@@ -489,8 +543,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if not args.metrics and not args.published:
         raise InputError("ddeval compare", "metrics.json files and/or --published", "neither")
+    fmt = {"md": "markdown"}.get(args.fmt, args.fmt)
+    if args.paired:
+        from ddeval.eval.paired import format_paired, paired_compare, refuse_paired_options
+
+        refuse_paired_options(args.metrics, args.published)
+        doc = paired_compare(args.metrics[0], args.metrics[1], args.protocol, args.bootstrap, args.bootstrap_seed)
+        print(format_paired(doc, fmt, max(args.digits, 3)), end="")
+        return 0
     runs = load_metrics_runs(args.metrics, args.protocol)
     timing = load_timing(args.timing) if args.timing else None
-    fmt = {"md": "markdown"}.get(args.fmt, args.fmt)
-    print(compare(runs, "all" if args.published else None, fmt, args.digits, args.protocol, timing), end="")
+    print(compare(runs, "all" if args.published else None, fmt, args.digits, args.protocol, timing, args.ci),
+          end="")
     return 0

@@ -7,6 +7,24 @@ import numpy as np
 
 from ddeval.metrics.planning_results import PlanningResult
 
+#: `ddeval compare --ci` styles and the table note each adds.
+CI_STYLES = ("pm", "interval")
+_CI_METHOD = "95 % scene-level bootstrap of each run (metrics.json `bootstrap`; ddeval score --bootstrap)"
+CI_NOTE = {"pm": f"value ± half the width of its {_CI_METHOD}; published rows have no intervals (their papers "
+                 "report none)",
+           "interval": f"value [lo, hi]: its {_CI_METHOD}; published rows have no intervals (their papers report "
+                       "none)"}
+
+
+def ci_suffix(lo: float, hi: float, digits: int, style: str, fmt: str) -> str:
+    """What `ddeval compare --ci` puts after a value: " ± 0.03" / " [0.54, 0.60]" (LaTeX: $\\pm$)."""
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        return ""
+    if style == "pm":
+        sign = r"$\pm$" if fmt == "latex" else "±"
+        return f" {sign} {(hi - lo) / 2:.{digits}f}"
+    return f" [{lo:.{digits}f}, {hi:.{digits}f}]"
+
 
 def events_text(events: Mapping[str, Any], column: int) -> str:
     """"5 of 6,019" (samples with a hit at that step) for a 1 / 2 / 3 s column, "" for avg."""
