@@ -7,7 +7,7 @@ import logging
 import os
 from typing import Any
 
-from ddeval.argtypes import check_input_folder, check_output_file, check_output_folder, positive_int
+from ddeval.argtypes import check_input_folder, check_output_file, check_output_folder, non_negative_int, positive_int
 from ddeval.config import ConfigError, load_config
 from ddeval.errors import InputError
 
@@ -80,6 +80,22 @@ def add_test_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="predictions file to write (JSON)")
     p.add_argument("--split", default=None, help="info split to run on (default: data.test_split, e.g. val)")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    p.add_argument("--seeds", type=non_negative_int, nargs="+", default=None, metavar="SEED",
+                   help="one run per test seed (train.seed, which seeds every scene): writes OUT's name with "
+                        ".seed<SEED> before its extension per seed, e.g. val.seed0.json; score them together with "
+                        "`ddeval score --pred val.seed*.json`")
+
+
+def seed_path(out: str, seed: int) -> str:
+    """``work/val.json``, 3 -> ``work/val.seed3.json`` (the predictions file of test seed ``seed``)."""
+    stem, ext = os.path.splitext(out)
+    return f"{stem}.seed{seed}{ext or '.json'}"
+
+
+def _seeded(experiment: Any, seed: int) -> Any:
+    import dataclasses
+
+    return dataclasses.replace(experiment, train=dataclasses.replace(experiment.train, seed=int(seed)))
 
 
 def run_test(args: argparse.Namespace) -> int:
@@ -87,7 +103,10 @@ def run_test(args: argparse.Namespace) -> int:
     from ddeval.engine.loaders import check_split
     from ddeval.engine.test import run_test as _run
 
-    check_output_file(args.out, "--out", args.overwrite)
+    seeds = list(dict.fromkeys(args.seeds)) if args.seeds else None
+    outs = [seed_path(args.out, s) for s in seeds] if seeds else [args.out]
+    for out in outs:
+        check_output_file(out, "--out", args.overwrite)
     if args.data is not None:
         check_input_folder(args.data, "--data", "pass the folder `ddeval create-data` wrote (it holds <split>.pkl)")
     if args.checkpoint is not None and not os.path.exists(args.checkpoint):
@@ -96,11 +115,13 @@ def run_test(args: argparse.Namespace) -> int:
     experiment = _load_experiment(args.config, args.set)
     check_split(experiment.data, args.split or experiment.data.test_split, args.data)
     _set_threads(args)
-    summary = _run(experiment, args.out, checkpoint=args.checkpoint, infos_dir=args.data, split=args.split,
-                   config_path=args.config, overwrite=args.overwrite, device=args.device,
-                   progress=not getattr(args, "quiet", False))
-    if "path" in summary:
-        print(f"wrote {summary['samples']} predictions ({summary['split']} split) to {summary['path']}")
+    for seed, out in zip(seeds or [None], outs):
+        summary = _run(experiment if seed is None else _seeded(experiment, seed), out, checkpoint=args.checkpoint,
+                       infos_dir=args.data, split=args.split, config_path=args.config, overwrite=args.overwrite,
+                       device=args.device, progress=not getattr(args, "quiet", False))
+        if "path" in summary:
+            print(f"wrote {summary['samples']} predictions ({summary['split']} split"
+                  + ("" if seed is None else f", test seed {seed}") + f") to {summary['path']}")
     return 0
 
 

@@ -132,22 +132,23 @@ def group_selects(frame: pd.DataFrame) -> Dict[str, np.ndarray]:
 
 
 def protocol_intervals(card: PlanningProtocol, frame: pd.DataFrame, resamples: int = DEFAULT_RESAMPLES,
-                       seed: int = DEFAULT_SEED, counts: Optional[np.ndarray] = None) -> Dict[str, Any]:
+                       seed: int = DEFAULT_SEED, values: Optional[Dict[str, np.ndarray]] = None) -> Dict[str, Any]:
     """The 95 % intervals of every figure of one protocol (and per command) from its per-sample frame (needs its
-    ``scene_token`` column), with the collision event counts."""
+    ``scene_token`` column), with the collision event counts. ``values``: other per-sample figure values of the
+    frame's evaluated rows to bootstrap ({key: (n, 4)}, e.g. the mean over test seeds; default its own)."""
     rows = frame[frame["evaluated"].astype(bool)]
     scene, s = scene_index(rows["scene_token"].tolist())
-    if counts is None:
-        counts = resample_counts(s, resamples, seed) if s else np.zeros((resamples, 0), dtype=np.int64)
-    values = figure_values(card, frame)
+    counts = resample_counts(s, resamples, seed) if s else np.zeros((resamples, 0), dtype=np.int64)
+    own = values is None
+    values = figure_values(card, frame) if own else values
     out: Dict[str, Any] = {"scenes": s, "samples": int(len(rows)), "columns": list(COLUMNS), "groups": {}}
     for group, sel in group_selects(frame).items():
         entry: Dict[str, Any] = {"samples": int(sel.sum())}
         for key, v in values.items():
-            fig = percentile_interval(resampled_means(v, scene, counts, sel)) if sel.any() else \
-                percentile_interval(np.full((1, v.shape[1]), np.nan))
+            fig = percentile_interval(resampled_means(v, scene, counts, sel) if sel.any() else
+                                      np.full((1, v.shape[1]), np.nan))
             fig["mean"] = [float(x) for x in v[sel].mean(0)] if sel.any() else [float("nan")] * v.shape[1]
-            if key != "L2":
+            if key != "L2" and own:
                 fig["events"] = event_counts(card, step_values(frame, key, card.horizon)[sel])
             entry[key] = fig
         out["groups"][group] = entry

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import argparse
 import os
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -27,6 +27,7 @@ from ddeval.eval.data_ref import data_block
 from ddeval.eval.intervals_table import format_intervals
 from ddeval.eval.multimode import format_multimode, score_multimode
 from ddeval.eval.predictions import Predictions, load_predictions
+from ddeval.eval.seeds import apply_seed_means, check_one_run, format_seeds, seed_block
 from ddeval.metrics.map_ap import evaluate_map, map_predictions_from
 from ddeval.metrics.motion import evaluate_motion, motion_gt_from_cache, motion_predictions_from
 from ddeval.metrics.planning import PROTOCOLS, PlanningResult, evaluate_planning
@@ -235,30 +236,14 @@ def metrics_document(pred_path: str, preds: Predictions, cache: GTCache, gt_dir:
     return doc
 
 
-def _write_csv(path: str, result: PlanningResult) -> None:
-    atomic_write_text(path, result.per_sample.to_csv(index=False))
-
-
-def score(pred_path: str, gt_dir: str, protocols: Sequence[str] = ("all",), out_dir: Optional[str] = None,
-          split: str = "val", allow_missing: bool = False, overwrite: bool = False,
-          dataroot: Optional[str] = None, bootstrap: int = DEFAULT_RESAMPLES,
-          bootstrap_seed: int = DEFAULT_SEED) -> Dict[str, Any]:
-    """Score a predictions file; print nothing, return the metrics document (and write it to `out_dir`).
-
-    ``dataroot`` overrides the nuScenes folder the cache index records (only detection scoring reads it);
-    ``bootstrap`` resamples (0: no intervals) of the scene bootstrap seeded by ``bootstrap_seed``.
-    """
-    names = list(PROTOCOLS) if "all" in protocols else list(protocols)
-    cards = [get_protocol(name) for name in names]  # resolved once; cards travel from here on
-    if out_dir:
-        check_output_folder(out_dir, "--out")
-        if os.path.exists(os.path.join(out_dir, "metrics.json")) and not overwrite:
-            raise OutputExistsError(os.path.join(out_dir, "metrics.json"))
-    cache = load_gt_cache(gt_dir, split)
+def _score_file(pred_path: str, cache: GTCache, gt_dir: str, cards: Sequence[PlanningProtocol],
+                allow_missing: bool, dataroot: Optional[str], bootstrap: int, bootstrap_seed: int
+                ) -> Tuple[Dict[str, Any], Dict[str, PlanningResult], Any]:
+    """One predictions file scored: (metrics document, planning results, per-mode frame or None)."""
     preds = load_predictions(pred_path, expected_tokens=cache.tokens, allow_missing=allow_missing)
     scored = scored_tokens(preds, cache)
     if not scored:
-        raise InputError(pred_path, f"predictions for the {split} samples of {gt_dir}", "none of them",
+        raise InputError(pred_path, f"predictions for the {cache.split} samples of {gt_dir}", "none of them",
                          "score the split the predictions were made for (--split)")
     planning = score_planning(preds, cache, cards, scored) if "planning" in preds.tasks else {}
     parts = {"detection": score_detection(preds, cache, dataroot), "map": score_map(preds, cache),
@@ -278,18 +263,68 @@ def score(pred_path: str, gt_dir: str, protocols: Sequence[str] = ("all",), out_
     doc["breakdown_tables"] = {name: format_breakdown(r) for name, r in planning.items()}
     doc["interval_tables"] = {name: format_intervals(r, intervals[name], doc["bootstrap"])
                               for name, r in planning.items() if name in intervals}
+    return doc, planning, per_mode
+
+
+def _score_seeds(paths: Sequence[str], cache: GTCache, gt_dir: str, cards: Sequence[PlanningProtocol],
+                 allow_missing: bool, dataroot: Optional[str], bootstrap: int, bootstrap_seed: int
+                 ) -> Tuple[Dict[str, Any], List[Tuple[Any, Dict[str, PlanningResult]]]]:
+    """Several files of one run (test seeds): the first file's document with the tables made the means over the
+    seeds and the ``seeds`` block (:mod:`ddeval.eval.seeds`); and (seed, planning results) per file."""
+    scored = [_score_file(p, cache, gt_dir, cards, allow_missing, dataroot, bootstrap, bootstrap_seed)
+              for p in paths]
+    seeds = check_one_run([d["meta"] for d, _, _ in scored], paths)
+    doc = scored[0][0]
+    if doc["planning"]:
+        block = seed_block([pl for _, pl, _ in scored], seeds, [os.path.abspath(p) for p in paths], bootstrap,
+                           bootstrap_seed)
+        apply_seed_means(doc, block)
+        doc["seeds"] = block
+        doc["seed_table"] = format_seeds(block, {c.name: c.reported_col_key for c in cards})
+        doc["tables"] = {}  # the per-file paper tables are each seed's; the seed table replaces them
+        doc["breakdown_tables"], doc["interval_tables"] = {}, {}
+    return doc, [(s, pl) for s, (_, pl, _) in zip(seeds, scored)]
+
+
+def score(pred_path: Union[str, Sequence[str]], gt_dir: str, protocols: Sequence[str] = ("all",),
+          out_dir: Optional[str] = None, split: str = "val", allow_missing: bool = False, overwrite: bool = False,
+          dataroot: Optional[str] = None, bootstrap: int = DEFAULT_RESAMPLES,
+          bootstrap_seed: int = DEFAULT_SEED) -> Dict[str, Any]:
+    """Score a predictions file (or several files of one run, test seeds: the means over seeds and their spread);
+    print nothing, return the metrics document (and write it to `out_dir`).
+
+    ``dataroot`` overrides the nuScenes folder the cache index records (only detection scoring reads it);
+    ``bootstrap`` resamples (0: no intervals) of the scene bootstrap seeded by ``bootstrap_seed``.
+    """
+    paths = [pred_path] if isinstance(pred_path, str) else list(pred_path)
+    names = list(PROTOCOLS) if "all" in protocols else list(protocols)
+    cards = [get_protocol(name) for name in names]  # resolved once; cards travel from here on
+    if out_dir:
+        check_output_folder(out_dir, "--out")
+        if os.path.exists(os.path.join(out_dir, "metrics.json")) and not overwrite:
+            raise OutputExistsError(os.path.join(out_dir, "metrics.json"))
+    cache = load_gt_cache(gt_dir, split)
+    if len(paths) == 1:
+        doc, planning, per_mode = _score_file(paths[0], cache, gt_dir, cards, allow_missing, dataroot, bootstrap,
+                                              bootstrap_seed)
+        csvs = {f"per_sample_{name}.csv": r.per_sample for name, r in planning.items()}
+        if per_mode is not None:
+            csvs["per_sample_multimode.csv"] = per_mode
+    else:
+        doc, runs = _score_seeds(paths, cache, gt_dir, cards, allow_missing, dataroot, bootstrap, bootstrap_seed)
+        csvs = {f"per_sample_{name}.seed{s}.csv": r.per_sample for s, pl in runs for name, r in pl.items()}
     if out_dir:  # staged next to out_dir, published with metrics.json (what compare reads) last
         with staged_folder(out_dir, "score", last=["metrics.json"]) as stage:
-            for name, r in planning.items():
-                _write_csv(os.path.join(stage, f"per_sample_{name}.csv"), r)
-            if per_mode is not None:
-                atomic_write_text(os.path.join(stage, "per_sample_multimode.csv"), per_mode.to_csv(index=False))
+            for name, frame in csvs.items():
+                atomic_write_text(os.path.join(stage, name), frame.to_csv(index=False))
             atomic_write_json(os.path.join(stage, "metrics.json"), doc, indent=2, default=float)
     return doc
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--pred", required=True, help="predictions file (JSON, see docs/predictions.md)")
+    p.add_argument("--pred", required=True, nargs="+",
+                   help="predictions file (JSON, see docs/predictions.md); several files of one run (ddeval test "
+                        "--seeds) give the means over the seeds, their spread and the interval of the mean")
     p.add_argument("--gt", required=True, help="the folder `ddeval create-data` wrote (holds gt_cache/)")
     p.add_argument("--protocol", default="all", choices=["all", *PROTOCOLS],
                    help="planning protocol (see docs/conventions.md)")
@@ -309,6 +344,8 @@ def run(args: argparse.Namespace) -> int:
                 args.dataroot, args.bootstrap, args.bootstrap_seed)
     print(f"model {doc['model']}: {doc['gt']['scored']} of {doc['gt']['samples']} {doc['gt']['split']} samples"
           + ("" if doc["planning"] else " (no planning in the file's tasks)"))
+    if doc.get("seed_table"):
+        print("\n" + doc["seed_table"])
     for name, table in doc["tables"].items():
         print("\n" + table)
         print("\n" + doc["breakdown_tables"][name])
