@@ -85,7 +85,8 @@ def test_each_flag_allows_exactly_its_fields(flag):
     assert {f for f in every if allowed(f, spec)} == set(FLAG_FIELDS[flag])
     assert all(allowed(f, spec) for f in ALWAYS_ALLOWED)
     assert not any(allowed(f, spec) for f in TRAINING_TARGETS)
-    assert all(allowed(f, InputSpec(), targets=True) for f in TRAINING_TARGETS)
+    assert all(allowed(f, InputSpec(), targets=True) for f in TRAINING_TARGETS | FLAG_FIELDS[flag])
+    assert not allowed("something_else", InputSpec(), targets=True)
     assert allowed("feature_map_3", spec) == (flag == "camera") and not allowed("det_indices", spec)
 
 

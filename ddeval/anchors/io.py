@@ -20,7 +20,7 @@ from typing import Any, Dict, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from ddeval.fileio import atomic_write
-from ddeval.errors import InputError
+from ddeval.errors import InputError, one_line
 
 #: Version of the .npz layout; bump when keys or meanings change.
 FORMAT_VERSION = 1
@@ -136,8 +136,9 @@ def _read_npz(path: Path) -> Tuple[np.ndarray, Dict[str, Any]]:
             meta = json.loads(str(z["meta"][()]))
     except InputError:
         raise
-    except (ValueError, OSError, json.JSONDecodeError) as e:
-        raise InputError(f"anchor file {path}", "a ddeval anchor .npz", f"unreadable ({e})", _regen(None)) from e
+    except Exception as e:  # noqa: BLE001 -- any bytes: EOFError, BadZipFile, ValueError, KeyError ...
+        raise InputError(f"anchor file {path}", "a ddeval anchor .npz",
+                         f"unreadable ({type(e).__name__}: {one_line(str(e))[:160]})", _regen(None)) from None
     version = meta.get("format_version")
     if version != FORMAT_VERSION:
         raise InputError(f"anchor file {path} format_version", str(FORMAT_VERSION), str(version),

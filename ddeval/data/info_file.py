@@ -9,7 +9,7 @@ import pickle
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Sequence, Tuple
 
-from ddeval.errors import InputError
+from ddeval.errors import InputError, one_line
 
 #: How to get a valid info file (every info-file error says it).
 INFOS_FIX = ("build the infos with `ddeval create-data` or SparseDrive's tools/data_converter (train/val splits; "
@@ -50,10 +50,10 @@ def _unpickle(path: Path) -> Any:
     try:
         with open(path, "rb") as f:
             return pickle.load(f)  # trusted input only (module docstring)
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, ImportError,
-            IndexError, KeyError, UnicodeDecodeError) as exc:
+    except Exception as exc:  # noqa: BLE001 -- any bytes: the unpickler raises almost anything
         raise InputError(f"infos file {path}", "a pickle written by `ddeval create-data`",
-                         f"a file that does not unpickle ({type(exc).__name__}: {exc})", INFOS_FIX) from None
+                         f"a file that does not unpickle ({type(exc).__name__}: {one_line(str(exc))[:160]})",
+                         INFOS_FIX) from None
 
 
 def require_fields(infos: Sequence[Mapping[str, Any]], fields: Sequence[str], purpose: str) -> None:

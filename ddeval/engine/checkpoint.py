@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import json
 import os
-import pickle
 import random
 from typing import Any, Dict, List, Mapping, Optional, Tuple
 
@@ -83,7 +82,7 @@ def load_checkpoint(path: str, map_location: str | torch.device = "cpu") -> Dict
                          "pass a file written by `ddeval train` (WORK_DIR/iter_*.pt) or its work dir")
     try:
         obj = torch.load(path, map_location=map_location, weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError, UnicodeDecodeError) as exc:
+    except Exception as exc:  # noqa: BLE001 -- any bytes: the unpickler raises KeyError, IndexError, struct.error ...
         raise InputError(f"checkpoint {path}", "a torch checkpoint of tensors and plain values "
                          "(loadable with weights_only=True)", _load_failure(exc),
                          "pass a checkpoint written by `ddeval train`, or re-save the weights as a plain "

@@ -12,8 +12,11 @@ Any other field the loader put in the batch (the GT future, the CAN-bus status, 
 hidden: it is not in ``keys()`` nor ``in`` the batch, and reading it (``batch[k]``, ``batch.get(k)``) raises
 :class:`UndeclaredInputError` (exit 2, one line naming the field, the flag that would allow it and the model class).
 Training (``ddeval train``) keeps the whole batch: the losses need their targets. ``cache-features`` passes
-``targets=True``: the cache stores the training targets next to the features (the planner trains on them); at test
-time the loader-"features" batches are restricted again, so a model reads a cached target only when it declares it.
+``targets=True``: the cache stores the training targets (GT boxes, agent futures, the GT ego future, command and
+ego status the planner's losses read) next to the features, so there every known field is readable and only
+unknown ones are refused; a perception pass that read a target there would not be caught (the limit of this
+guard). At test time the loader-"features" batches are restricted again, so a planner reads a cached target only
+when it declares it.
 """
 from __future__ import annotations
 
@@ -62,8 +65,9 @@ def flag_of(name: str) -> Optional[str]:
 
 
 def allowed(name: str, spec: InputSpec, targets: bool = False) -> bool:
-    """Whether a model with ``spec`` may read batch field ``name`` (``targets``: training targets too)."""
-    if name in ALWAYS_ALLOWED or (targets and name in TRAINING_TARGETS):
+    """Whether a model with ``spec`` may read batch field ``name`` (``targets``: every field that is a training
+    target of some model too: the TRAINING_TARGETS and every flag's fields, which the planners' losses read)."""
+    if name in ALWAYS_ALLOWED or (targets and (name in TRAINING_TARGETS or flag_of(name) is not None)):
         return True
     if name in TRAINING_TARGETS:
         return False

@@ -508,10 +508,17 @@ def load_metrics_runs(paths: Sequence[str], protocol: Optional[str] = None) -> L
         if not isinstance(doc, dict) or doc.get("schema") != "ddeval.metrics":
             raise InputError(path, "schema 'ddeval.metrics' (a `ddeval score` output)",
                              repr(doc.get("schema") if isinstance(doc, dict) else type(doc).__name__))
-        fps = (doc.get("meta") or {}).get("fps")
+        meta = doc.get("meta")
+        fps = meta.get("fps") if isinstance(meta, dict) else None
         extra = {"data": doc.get("data"), **({"fps": fps} if fps is not None else {}),
                  **({"multimode": doc["multimode"]} if doc.get("multimode") else {})}
-        for name, result in doc.get("planning", {}).items():
+        planning = doc.get("planning", {})
+        bad = [k for k, v in planning.items() if not isinstance(v, dict)] if isinstance(planning, dict) else ["*"]
+        if bad:
+            raise InputError(f"{path}: planning", "{protocol: result dict} (a `ddeval score` output)",
+                             f"a {type(planning).__name__}" + (f" with non-dict {bad[:3]}" if planning else ""),
+                             "re-run `ddeval score --out`")
+        for name, result in planning.items():
             if protocol is None or name == protocol:
                 runs.append((str(doc.get("model") or path), dict(result, **extra)))
     if protocol is not None and not runs:
