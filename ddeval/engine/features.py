@@ -85,7 +85,8 @@ def _write_samples(model: Any, source: Any, ctx: DistContext, writer: fc.CacheWr
                    experiment: Any, progress: bool) -> Dict[str, Any]:
     seed = int(getattr(getattr(experiment, "train", None), "seed", 0))
     for indices, _, inputs in run_model(model, source, shard(source, 1, ctx), ctx, model.planner_inputs,
-                                        int(experiment.data.num_workers), progress, seed, desc="cache-features"):
+                                        int(experiment.data.num_workers), progress, seed, desc="cache-features",
+                                        targets=True):
         writer.add(inputs, [source.infos[i] for i in indices], [int(source.scene_id[i]) for i in indices])
     return writer.finish(header)
 

@@ -9,6 +9,9 @@ the scripts that run models for timing. What it guarantees, for any number of pr
   torch are seeded with :func:`ddeval.engine.seeding.scene_seed` (config seed, scene token), so a stochastic model
   draws the same numbers for a scene wherever it runs;
 - **device moves**: every batch reaches the call on ``ctx.device``;
+- **declared inputs only**: the call gets :func:`ddeval.engine.inputs.restricted_batch` of the batch, so reading a
+  field the model's ``InputSpec`` does not declare fails the run (exit 2; ``targets=True`` for the feature cache,
+  which stores the training targets);
 - **one call per batch**, in eval mode under ``torch.inference_mode``: ``model(batch)`` checked by
   :func:`infer_batch` (a :class:`ddeval.interfaces.Prediction` with every task's field for every sample), or the
   caller's own call (``model.planner_inputs`` for the feature cache).
@@ -26,6 +29,7 @@ from tqdm import tqdm
 from ddeval.config import config_to_dict
 from ddeval.engine import checkpoint as ck
 from ddeval.engine import distributed as D
+from ddeval.engine.inputs import restricted_batch
 from ddeval.engine.loaders import Source, infer_loader, scene_batches, to_device
 from ddeval.engine.seeding import scene_seed, seed_everything
 from ddeval.errors import InputError
@@ -99,11 +103,13 @@ def scene_stream(model: Any, source: Source, batches: List[List[int]], ctx: D.Di
 
 def run_model(model: Any, source: Source, batches: List[List[int]], ctx: D.DistContext,
               call: Callable[[Mapping[str, Any]], Any], workers: int = 0, progress: bool = True, seed: int = 0,
-              desc: str = "test") -> Iterator[Tuple[List[int], Any, Any]]:
-    """(indices, batch, ``call(batch)``) for every batch of :func:`scene_stream`, under ``torch.inference_mode``."""
+              desc: str = "test", targets: bool = False) -> Iterator[Tuple[List[int], Any, Any]]:
+    """(indices, batch, ``call(restricted batch)``) for every batch of :func:`scene_stream`, under
+    ``torch.inference_mode``; the call sees only the fields ``model.inputs`` declares (plus the training targets
+    with ``targets``), the loop's caller gets the whole batch."""
     with torch.inference_mode():
         for indices, batch in scene_stream(model, source, batches, ctx, workers, progress, seed, desc):
-            yield indices, batch, call(batch)
+            yield indices, batch, call(restricted_batch(batch, model, targets=targets))
 
 
 def infer_batch(model: Any, batch: Mapping[str, Any], tasks: Tuple[str, ...]) -> Prediction:
