@@ -8,7 +8,7 @@ from typing import List
 
 import torch
 from engine_utils import ddeval_cmd, finish, kill_mid_run, run, start
-from test_two_stage import HEAD, ROOT, SMALL
+from test_two_stage import FROZEN, HEAD, ROOT, SMALL
 from test_two_stage_engine import BANKS, QUEUE, TOTAL, _curve, _equal, _load, _sets
 
 DIFFUSION = os.path.join(ROOT, "configs", "tiny_stage2_diffusion.py")
@@ -16,7 +16,7 @@ DIFFUSION = os.path.join(ROOT, "configs", "tiny_stage2_diffusion.py")
 
 def _train(infos: str, wd: str, *more: str) -> List[str]:
     return ddeval_cmd("train", DIFFUSION, "--work-dir", wd, "--device", "cpu",
-                      *_sets(SMALL + HEAD + [f"data.infos_dir={infos}", f"train.iterations={TOTAL}",
+                      *_sets(SMALL + HEAD + FROZEN + [f"data.infos_dir={infos}", f"train.iterations={TOTAL}",
                                              "train.checkpoint_interval=2", "model.init_from=none"]), *more)
 
 

@@ -14,10 +14,11 @@ from ddeval.engine import checkpoint as ck
 from ddeval.engine.train_log import read_jsonl
 
 TINY = os.path.join(ROOT, "configs", "tiny_stage1.py")
-#: A smaller stage-1 model for fast engine checks (0.2 s per iteration on one core).
+#: A smaller stage-1 model for fast engine checks.
 SMALL = ["model.embed_dims=32", "model.det_encoder_dims=(16,4,4,8)", "model.num_det_anchors=24",
          "model.num_det_temp_instances=12", "model.det_num_output=24", "model.num_map_anchors=6",
-         "data.input_size=(176,64)", "data.batch_size=2"]
+         "data.input_size=(176,64)", "data.batch_size=2",
+         "model.frozen_stages=3"]  # backward skips the stem and layer1-3 (about 35 % less CPU); layer4 trains
 #: No per-process randomness and no batch statistics, so that W processes compute what one process computes.
 DETERMINISTIC_MATH = ["model.dropout=0.0", "model.attn_drop=0.0", "model.grid_mask_prob=0.0", "model.norm_eval=True"]
 

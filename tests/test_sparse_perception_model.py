@@ -206,27 +206,26 @@ def test_tiny_training_loss_falls_on_one_sample(tiny_root, tmp_path_factory):
 
     infos = engine_infos(tiny_root, tmp_path_factory)
     exp = load_config(TINY)
-    ds = NuScenesE2EDataset(os.path.join(infos, "train.pkl"), DatasetConfig(input_wh=exp.data.input_size),
-                            train=True, seed=0)
+    # half the config's 352 x 128 input: the same model learns alike at 2.4x less CPU (a suite-time choice)
+    ds = NuScenesE2EDataset(os.path.join(infos, "train.pkl"), DatasetConfig(input_wh=(176, 64)), train=True, seed=0)
     batch = collate([ds[{"index": 3, "aug_seed": 0}]])
     assert len(batch["gt_labels_3d"][0]) > 0 and len(batch["gt_map_labels"][0]) > 0
-    with torch_threads(2):
-        torch.manual_seed(0)
-        model = dataclasses.replace(exp.model, grid_mask_prob=0.0).build().train()
-        opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=0.0)
-        totals, cls_depth, cpu = [], [], []
-        for _ in range(20):
-            t0 = time.process_time()
-            opt.zero_grad()
-            losses = model.loss(batch)
-            total = sum(v for k, v in losses.items() if "loss" in k)
-            assert torch.isfinite(total), {k: float(v) for k, v in losses.items()}
-            total.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 25.0)
-            opt.step()
-            totals.append(float(total.detach()))
-            cls_depth.append(sum(float(v.detach()) for k, v in losses.items() if "_cls_" in k or k == "loss_depth"))
-            cpu.append(time.process_time() - t0)
+    torch.manual_seed(0)
+    model = dataclasses.replace(exp.model, grid_mask_prob=0.0).build().train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=0.0)
+    totals, cls_depth, cpu = [], [], []
+    for _ in range(20):
+        t0 = time.process_time()
+        opt.zero_grad()
+        losses = model.loss(batch)
+        total = sum(v for k, v in losses.items() if "loss" in k)
+        assert torch.isfinite(total), {k: float(v) for k, v in losses.items()}
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 25.0)
+        opt.step()
+        totals.append(float(total.detach()))
+        cls_depth.append(sum(float(v.detach()) for k, v in losses.items() if "_cls_" in k or k == "loss_depth"))
+        cpu.append(time.process_time() - t0)
     print(f"tiny_stage1 losses {totals[0]:.3f} -> max {max(totals):.3f} -> {totals[-1]:.3f}; cls + depth "
           f"{cls_depth[0]:.3f} -> {cls_depth[-1]:.3f}; CPU s/iter {np.median(cpu):.3f}")
     # The box / line losses only count predictions whose score passes 0.05 (cls_threshold_to_reg), so they switch on

@@ -1,7 +1,8 @@
 """The synthetic world over many seeds: every mini scene's draw and drive (everything short of rendering) is sound.
 
-Default (about 50 s of one core): every mini scene is drawn (city, ego route, traffic, lights: `draw_agents`) for
-world seeds 0..DRAW_SEEDS-1 (40) and simulated over the first 0.5 s of its warm-up; scenes missing each kind of
+Default (about 20 s of one core): every mini scene is drawn (city, ego route, traffic, lights: `draw_agents`) for
+world seeds 0..DRAW_SEEDS-1 (16: 160 scene draws; 40 until the suite had to fit 6 minutes, and seeds 16..39 passed
+then) and simulated over the first 0.5 s of its warm-up; scenes missing each kind of
 agent simulate and record; and the scene that used to crash is driven in full. A full drive costs about 2 s a scene,
 too much for the default.
 By hand, a broad sweep: `DDEVAL_DRAW_SEEDS=300` draws more seeds, and `DDEVAL_DRIVE_SEEDS=60` also drives every
@@ -25,7 +26,7 @@ from ddeval.synthetic.scene import Scene, draw_agents
 from ddeval.synthetic.traffic import SIM_DT, SIZES, WARMUP, Agent, Signals, Trajectories, simulate
 from ddeval.vocab import COMMANDS
 
-DRAW_SEEDS = int(os.environ.get("DDEVAL_DRAW_SEEDS", "40"))
+DRAW_SEEDS = int(os.environ.get("DDEVAL_DRAW_SEEDS", "16"))
 DRIVE_SEEDS = int(os.environ.get("DDEVAL_DRIVE_SEEDS", "0"))
 KINDS = ("vehicle", "cyclist", "pedestrian", "static")
 MINI = PRESETS["mini"]

@@ -33,6 +33,10 @@ SMALL = ["model.embed_dims=32", "model.det_encoder_dims=(16,4,4,8)", "model.num_
          "data.input_size=(176,64)", "data.batch_size=2", "train.deterministic=True", "train.warmup_iters=1",
          "train.log_interval=1", "train.checkpoint_interval=1"]
 HEAD = ["model.ego_feature_map_scale=(2,6)", "model.num_det=12"]
+#: For the engine tests (resume, processes): stem and layer1-3 frozen, so backward skips the costly high-resolution
+#: convolutions (about 35 % less CPU a step); layer4 still trains, so backbone weights and their optimizer state
+#: still travel through checkpoints and DDP.
+FROZEN = ["model.frozen_stages=3"]
 
 
 def _stage2(infos: str, *extra: str):

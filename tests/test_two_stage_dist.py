@@ -19,7 +19,7 @@ from ddeval.engine.train import train
 from ddeval.engine.train_log import read_jsonl
 from ddeval_plugins.sparse_perception import targets
 from ddeval_plugins.sparse_perception.configs import SparsePerceptionConfig
-from test_two_stage import HEAD, SMALL, STAGE2
+from test_two_stage import FROZEN, HEAD, SMALL, STAGE2
 
 DETERMINISTIC_MATH = ["model.dropout=0.0", "model.attn_drop=0.0", "model.grid_mask_prob=0.0", "model.norm_eval=True"]
 TESTS = os.path.dirname(os.path.abspath(__file__))
@@ -79,7 +79,7 @@ def test_stage2_two_processes_match_one_process(tiny_root, tmp_path_factory, tmp
     infos = engine_infos(tiny_root, tmp_path_factory)
     # AdamW's first steps are ~lr in size whatever the gradient's magnitude, so a float-rounding difference in a
     # near-zero gradient becomes an lr-sized weight difference: a small lr keeps that below the tolerance
-    sets = SMALL + HEAD + DETERMINISTIC_MATH + [f"data.infos_dir={infos}", "train.iterations=3",
+    sets = SMALL + HEAD + FROZEN + DETERMINISTIC_MATH + [f"data.infos_dir={infos}", "train.iterations=3",
                                                 "model.init_from=none", "train.lr=1e-5"]
     one, two = str(tmp_path / "one"), str(tmp_path / "two")
     monkeypatch.setattr(targets, "_assign", rounded_assign)

@@ -10,7 +10,7 @@ from typing import Any, Dict, List, Sequence
 import pytest
 import torch
 from engine_utils import ddeval_cmd, finish, kill_mid_run, run, start
-from test_two_stage import HEAD, SMALL, STAGE2
+from test_two_stage import FROZEN, HEAD, SMALL, STAGE2
 
 from ddeval.engine import checkpoint as ck
 from ddeval.engine.train_log import read_jsonl
@@ -27,7 +27,7 @@ def _sets(items: Sequence[str]) -> List[str]:
 def _train(infos: str, wd: str, *more: str) -> List[str]:
     """`ddeval train` of the reduced stage-2 model (dropout, GridMask and augmentation on), checkpoints every 2."""
     return ddeval_cmd("train", STAGE2, "--work-dir", wd, "--device", "cpu",
-                      *_sets(SMALL + HEAD + [f"data.infos_dir={infos}", f"train.iterations={TOTAL}",
+                      *_sets(SMALL + HEAD + FROZEN + [f"data.infos_dir={infos}", f"train.iterations={TOTAL}",
                                              "train.checkpoint_interval=2", "model.init_from=none"]), *more)
 
 
@@ -97,7 +97,7 @@ def test_stage2_test_two_processes_write_what_one_writes(infos, reference, tmp_p
 
     def test(out: str, nproc: int) -> Dict[str, Any]:
         args = ["test", STAGE2, "--data", infos, "--checkpoint", reference.wd(), "--split", "both", "--out", out,
-                "--device", "cpu", *_sets(SMALL + HEAD + ["model.init_from=none"])]
+                "--device", "cpu", *_sets(SMALL + HEAD + FROZEN + ["model.init_from=none"])]
         run(ddeval_cmd(*args, nproc=nproc), timeout=400)
         with open(out) as f:
             return json.load(f)
