@@ -86,7 +86,7 @@ def _refusal(name: str, model_class: str, spec: InputSpec) -> UndeclaredInputErr
         found = f"a read of it without InputSpec({flag}=True)"
         fix = f"declare it in {model_class}.inputs: InputSpec({flag}=True, ...)" + (
             " (an oracle: its numbers are floors, not results)" if flag == "gt_future" else "")
-    return UndeclaredInputError(f"{model_class} read batch field {name!r} at test time",
+    return UndeclaredInputError(f"model class {model_class} read batch field {name!r} at test time",
                                 f"only the fields its InputSpec declares ({declared}) and the always-allowed ones",
                                 found, fix)
 
@@ -133,5 +133,4 @@ def restricted_batch(batch: Mapping[str, Any], model: Any, targets: bool = False
     targets through too (``cache-features``, which stores them for planner training)."""
     if isinstance(batch, RestrictedBatch):
         return batch
-    return RestrictedBatch(batch, model_spec(model), f"{type(model).__module__}:{type(model).__qualname__}",
-                           targets)
+    return RestrictedBatch(batch, model_spec(model), type(model).__qualname__, targets)
