@@ -15,7 +15,8 @@ from ddeval.config import load_config
 from ddeval.data import feature_cache as fc
 from ddeval.engine import checkpoint as ck
 from ddeval.engine.loaders import build_source, scene_batches, to_device
-from ddeval.engine.test import run_test, scene_stream
+from ddeval.engine.inference import scene_stream
+from ddeval.engine.test import run_test
 from ddeval.engine.distributed import DistContext
 from ddeval.engine.train import train
 from ddeval.errors import InputError
@@ -112,7 +113,7 @@ def test_round_trip_cached_planner_inputs_equal_live_ones(infos, stage1, cache):
             out, mp = model.run(batch)
             model.det_head.loss(out.det, batch["gt_labels_3d"], batch["gt_bboxes_3d"])
             live_losses.append(head_losses(mp.motion_classification, mp.motion_prediction, mp.plan_classification,
-                                           mp.plan_prediction, mp.plan_status, model.det_head.last_indices, batch))
+                                           mp.plan_prediction, mp.plan_status, model.det_head.last_indices, batch)[0])
         for _, batch in _stream(model, source):
             pred = model(batch)
             live_plans.append(pred.plan.candidates)
@@ -127,6 +128,21 @@ def test_round_trip_cached_planner_inputs_equal_live_ones(infos, stage1, cache):
     for plan, boxes, pred in zip(live_plans, live_boxes, preds):
         assert torch.allclose(pred.plan.candidates, plan, atol=1e-3)
         assert torch.equal(pred.detection[0].boxes, boxes)
+
+
+def test_a_version_1_cache_is_refused_with_the_reason(tmp_path):
+    """Version 1 caches hold the stale anchor embeds (issue 18): refused, the reason and the fix named."""
+    split = tmp_path / "features" / "val"
+    split.mkdir(parents=True)
+    (split / fc.MANIFEST).write_text(json.dumps({"format": fc.FORMAT, "format_version": 1, "split": "val",
+                                                 "samples": [], "fields": {}}))
+    assert fc.FORMAT_VERSION == 2
+    with pytest.raises(InputError, match=r"expected format 'ddeval-feature-cache' version 2, found "
+                                         r"'ddeval-feature-cache' version 1 \(version 1, before issue 18, stored the "
+                                         r"det / map anchor embeds of the last decoder layer's input anchors; "
+                                         r"version 2 stores those of the final \(refined\) anchors, which stage 2 "
+                                         r"reads\); re-create it with `ddeval cache-features .*--overwrite`"):
+        fc.open_feature_cache(str(tmp_path / "features"), "val")
 
 
 def test_damaged_or_mismatched_caches_are_refused(infos, stage1, cache, tmp_path):
@@ -147,7 +163,8 @@ def test_damaged_or_mismatched_caches_are_refused(infos, stage1, cache, tmp_path
         fc.open_feature_cache(copy, "val")
     bumped = dict(manifest, format_version=fc.FORMAT_VERSION + 1)
     open(os.path.join(split, fc.MANIFEST), "w").write(json.dumps(bumped))
-    with pytest.raises(InputError, match=r"expected format 'ddeval-feature-cache' version 1, found .*version 2"):
+    with pytest.raises(InputError, match=rf"expected format 'ddeval-feature-cache' version {fc.FORMAT_VERSION}, "
+                                         rf"found .*version {fc.FORMAT_VERSION + 1}"):
         fc.open_feature_cache(copy, "val")
     with pytest.raises(InputError, match=r"split 'test': expected a feature cache .*found caches of splits"):
         fc.open_feature_cache(copy, "test")

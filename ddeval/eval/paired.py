@@ -89,8 +89,8 @@ def _rows(doc: Mapping[str, Any], digits: int) -> List[List[str]]:
             if fig is None:
                 continue
             for c, step in enumerate(COLUMNS):
-                rows.append([name, label, step, f"{scale * fig['a'][c]:.{digits}f}", f"{scale * fig['b'][c]:.{digits}f}",
-                             f"{scale * fig['mean'][c]:+.{digits}f}",
+                rows.append([name, label, step, f"{scale * fig['a'][c]:.{digits}f}",
+                             f"{scale * fig['b'][c]:.{digits}f}", f"{scale * fig['mean'][c]:+.{digits}f}",
                              f"[{scale * fig['lo'][c]:+.{digits}f}, {scale * fig['hi'][c]:+.{digits}f}]",
                              "yes" if fig["distinguishable"][c] else "no"])
     return rows

@@ -39,7 +39,8 @@ class HeadOutput:
             vx, vy, vz]; map S = 40, the 20 (x, y) points of the polyline, flattened.
         quality: per layer (B, A, 2) centerness / yawness logits (det), None where the layer has none (map).
         instance_feature: (B, A, D) the last layer's instance features (stage 2's instance queries).
-        anchor_embed: (B, A, D) the embedding of the last layer's input anchors (stage 2's positional embeds).
+        anchor_embed: (B, A, D) the anchor encoder's embedding of the final (last refined) anchors,
+            `anchor_encoder(prediction[-1])` (stage 2's positional embeds), as the reference exports it.
         time_interval: (B,) float seconds since the cached frame (the default interval when there is none).
         instance_id: (B, A) int64 tracking ids, eval mode only (None in training) unless the head's
             `ids_in_training` is set (stage 2's instance queue needs them in training too, as the reference).
@@ -66,7 +67,8 @@ class Sparse4DHead(nn.Module):
          `norm`, `ffn`, `deformable` (DFA on the image features), `refine` (new anchors, class and quality logits);
       3. after the refine of layer `num_single_frame_decoder`: `instance_bank.update` (top A - T current
          instances behind the T cached ones, where the history is usable);
-      4. the anchor embed is recomputed after every refine but the last;
+      4. the anchor embed is recomputed after every refine, the last included (nothing in the head reads the
+         last one; it is the embed of the final anchors that stage 2 receives, as in the reference);
       5. `instance_bank.cache` (detached top-T for the next frame) and, in eval mode, instance ids.
 
     With `decouple_attn` (det) the attentions run at 2D on cat[feature, pos] through the shared `fc_before` /
@@ -103,6 +105,8 @@ class Sparse4DHead(nn.Module):
         self.loss_kwargs = dict(loss_kwargs or {})
         self.num_output, self.score_threshold = num_output, score_threshold
         self.last_indices: Optional[List[Optional[Any]]] = None
+        self.layer_indices: List[List[Optional[Any]]] = []
+        self.layer_permutations: List[List[Optional[torch.Tensor]]] = []
 
     @property
     def num_layers(self) -> int:
@@ -132,9 +136,8 @@ class Sparse4DHead(nn.Module):
         embed = self.anchor_encoder(anchor)
         temp_embed = self.anchor_encoder(temp_anchor) if temp_anchor is not None else None
         out = HeadOutput(time_interval=dt)
-        last = len(self.layers) - 1
         cls = None
-        for i, (op, layer) in enumerate(zip(self.layers.operation_order, self.layers)):
+        for op, layer in zip(self.layers.operation_order, self.layers):
             if op == "temp_gnn":
                 feat = self._graph(layer, feat, temp_feat, temp_feat, embed, temp_embed)
             elif op == "gnn":
@@ -151,8 +154,7 @@ class Sparse4DHead(nn.Module):
                 n = len(out.prediction)
                 if n == self.num_single_frame_decoder:
                     feat, anchor = bank.update(feat, anchor, cls)
-                if i != last:
-                    embed = self.anchor_encoder(anchor)
+                embed = self.anchor_encoder(anchor)
                 if n > self.num_single_frame_decoder and temp_embed is not None:
                     temp_embed = embed[:, :bank.num_temp_instances]
         out.instance_feature, out.anchor_embed = feat, embed
@@ -173,10 +175,13 @@ class Sparse4DHead(nn.Module):
 
         Returns:
             {"loss_{task}_{name}_{layer}": scalar}; det names cls, box, cns, yns; map names cls, line.
-            The last layer's Hungarian indices stay in `self.last_indices` (per sample (pred_idx, gt_idx) or None),
-            which stage 2's motion targets reuse.
+            Every layer's Hungarian indices stay in `self.layer_indices` (per layer, per sample (pred_idx, gt_idx)
+            or None), the last layer's also in `self.last_indices` (stage 2's motion targets reuse them); the map
+            head keeps each layer's target permutations in `self.layer_permutations` (per layer, per sample (n,)
+            long into the GT orderings, in the indices' order, or None).
         """
         losses: Dict[str, torch.Tensor] = {}
+        self.layer_indices, self.layer_permutations = [], []
         for i, (cls, pred, quality) in enumerate(zip(output.classification, output.prediction, output.quality)):
             if self.task == "det":
                 cls_t, reg_t, reg_w, indices = self.target.sample(cls, pred[..., :BOX_TARGET_DIMS], gt_labels,
@@ -187,6 +192,9 @@ class Sparse4DHead(nn.Module):
                 parts = map_loss(cls, pred, cls_t, reg_t, reg_w, **self.loss_kwargs)
             for name, value in parts.items():
                 losses[f"loss_{self.task}_{name}_{i}"] = value
+            self.layer_indices.append(indices)
+            if self.task == "map":
+                self.layer_permutations.append(self.target.last_permutations)
             self.last_indices = indices
         return losses
 
