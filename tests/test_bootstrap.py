@@ -6,8 +6,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ddeval.eval.bootstrap import (figure_values, paired_intervals, percentile_interval, protocol_intervals,
-                                   resample_counts, resampled_means, scene_index)
+from ddeval.eval.bootstrap import (figure_values, format_events, paired_intervals, percentile_interval,
+                                   planning_events, protocol_intervals, resample_counts, resampled_means, scene_index)
+from ddeval.eval.paired import _signed, run_labels
 from ddeval.metrics.planning_results import REPORT_KEYS, aggregate
 from ddeval.metrics.protocols import PROTOCOLS, get_protocol
 from ddeval.vocab import COMMANDS
@@ -94,3 +95,41 @@ def test_paired_difference_of_a_run_with_itself_is_zero_and_a_shift_is_distingui
     d = paired_intervals(card, shifted, frame, resamples=200)["figures"]["L2"]
     np.testing.assert_allclose(d["mean"], 0.25) and np.testing.assert_allclose(d["lo"] + d["hi"], 0.25)
     assert all(d["distinguishable"])
+
+
+def test_event_counts_are_recorded_with_the_bootstrap_off_and_read_as_counts():
+    card = get_protocol("stp3")
+    _, flags, _, frame = _case(seed=4, scenes=6)
+    events = planning_events(card, frame)
+    assert set(events) == {k for k in REPORT_KEYS if k in flags}
+    for key, ev in events.items():
+        assert ev["at_t"] == [int(flags[key][:, k - 1].sum()) for k in card.report_steps]
+        assert ev["any_up_to_t"] == [int(flags[key][:, :k].any(1).sum()) for k in card.report_steps]
+    n, hits = len(frame), events["obj_box_col"]["at_t"][2]
+    assert f"[obj_box_col]: {events['obj_box_col']['at_t'][0]} of {n} samples at 1 s" in format_events(events)
+    assert f"{hits} of {n} at 3 s" in format_events(events)
+
+
+def test_score_with_bootstrap_0_keeps_the_event_counts(infos, tmp_path):
+    from ddeval.config import load_config
+    from ddeval.engine.test import run_test
+    from ddeval.eval.score import score
+    from engine_utils import CONST_VEL
+
+    pred = str(tmp_path / "p.json")
+    run_test(load_config(CONST_VEL, [f"data.infos_dir={infos}"]), pred, device="cpu", progress=False)
+    off, on = (score(pred, infos, ["sparsedrive"], bootstrap=n) for n in (0, 50))
+    assert off["bootstrap"] == {"method": "off", "resamples": 0} and "intervals" not in off["planning"]["sparsedrive"]
+    ev = off["planning"]["sparsedrive"]["events"]
+    assert ev == on["planning"]["sparsedrive"]["events"]
+    assert ev["obj_box_col"] == on["planning"]["sparsedrive"]["intervals"]["groups"]["all"]["obj_box_col"]["events"]
+    assert "collision events" in off["tables"]["sparsedrive"]
+
+
+def test_paired_labels_name_the_checkpoints_of_one_run_and_zero_is_unsigned():
+    a = {"model": "ego_mlp", "meta": {"checkpoint": "/w/iter_0000500.pt"}}
+    b = {"model": "ego_mlp", "meta": {"checkpoint": "/w/iter_0002000.pt"}}
+    assert run_labels(a, b, "A", "B") == ("ego_mlp (iter_0000500.pt)", "ego_mlp (iter_0002000.pt)")
+    assert run_labels(a, a, "A/m.json", "B/m.json") == ("ego_mlp (A/m.json)", "ego_mlp (B/m.json)")
+    assert run_labels({"model": "cv"}, b, "A", "B") == ("cv", "ego_mlp")
+    assert _signed(-1e-17, 3) == "+0.000" and _signed(-0.0726, 3) == "-0.073" and _signed(0.5, 1) == "+0.5"

@@ -121,6 +121,24 @@ def event_counts(card: PlanningProtocol, flags: np.ndarray) -> Dict[str, Any]:
             "any_up_to_t": [int(f[:, :k].any(1).sum()) for k in card.report_steps], "samples": int(len(f))}
 
 
+def planning_events(card: PlanningProtocol, frame: pd.DataFrame) -> Dict[str, Any]:
+    """{counter: :func:`event_counts`} of every reported collision counter over the evaluated rows of a per-sample
+    frame (what ``ddeval score`` records with or without the bootstrap)."""
+    return {k: event_counts(card, step_values(frame, k, card.horizon)) for k in figure_keys(card, frame) if k != "L2"}
+
+
+def format_events(events: Mapping[str, Any]) -> str:
+    """"collision events [obj_box_col]: 0 of 69 samples at 1 s, 1 of 69 at 2 s, 1 of 69 at 3 s; ..." (a hit at that
+    step)."""
+    parts = []
+    for key, ev in events.items():
+        n = f"{ev['samples']:,}"
+        steps = [f"{c:,} of {n}{' samples' if j == 0 else ''} at {s[:-1]} s" for j, (c, s) in
+                 enumerate(zip(ev["at_t"], COLUMNS))]
+        parts.append(f"[{key}]: " + ", ".join(steps))
+    return "collision events (samples with a hit at that step) " + "; ".join(parts) if parts else ""
+
+
 def group_selects(frame: pd.DataFrame) -> Dict[str, np.ndarray]:
     """{"all", "command=right", ...}: (n,) bool over the evaluated rows."""
     rows = frame[frame["evaluated"].astype(bool)]

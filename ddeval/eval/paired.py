@@ -11,7 +11,7 @@ from __future__ import annotations
 import csv
 import io
 import os
-from typing import Any, Dict, List, Mapping, Optional, Sequence
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import pandas as pd
 
@@ -56,6 +56,23 @@ def check_same_samples(a: pd.DataFrame, b: pd.DataFrame, where: str) -> None:
                          "--allow-missing gaps")
 
 
+def run_labels(da: Mapping[str, Any], db: Mapping[str, Any], path_a: str, path_b: str) -> Tuple[str, str]:
+    """The two runs' names for the table: the model names, with the checkpoint files when the names are equal (two
+    checkpoints of one run), else the metrics paths."""
+    a, b = str(da.get("model") or path_a), str(db.get("model") or path_b)
+    if a != b:
+        return a, b
+    ca, cb = (os.path.basename(str((d.get("meta") or {}).get("checkpoint") or "")) for d in (da, db))
+    if ca and cb and ca != cb:
+        return f"{a} ({ca})", f"{b} ({cb})"
+    return f"{a} ({path_a})", f"{b} ({path_b})"
+
+
+def _signed(value: float, digits: int) -> str:
+    """"+0.072"; a difference that rounds to zero is "+0.000", never "-0.000"."""
+    return f"{round(value, digits) + 0.0:+.{digits}f}"
+
+
 def paired_compare(path_a: str, path_b: str, protocol: Optional[str] = None, resamples: int = DEFAULT_RESAMPLES,
                    seed: int = DEFAULT_SEED) -> Dict[str, Any]:
     """{"a", "b", "bootstrap", "protocols": {name: paired_intervals(...)}} for the protocols both runs scored."""
@@ -69,7 +86,8 @@ def paired_compare(path_a: str, path_b: str, protocol: Optional[str] = None, res
     if not names:
         raise InputError("compare --paired", "a protocol scored in both runs" + (f" ({protocol})" if protocol
                          else ""), f"{sorted(da.get('planning', {}))} vs {sorted(db.get('planning', {}))}")
-    out: Dict[str, Any] = {"a": str(da.get("model") or path_a), "b": str(db.get("model") or path_b),
+    label_a, label_b = run_labels(da, db, path_a, path_b)
+    out: Dict[str, Any] = {"a": label_a, "b": label_b,
                            "bootstrap": method_block(resamples, seed), "protocols": {}}
     for name in names:
         if name not in PROTOCOLS:
@@ -90,8 +108,8 @@ def _rows(doc: Mapping[str, Any], digits: int) -> List[List[str]]:
                 continue
             for c, step in enumerate(COLUMNS):
                 rows.append([name, label, step, f"{scale * fig['a'][c]:.{digits}f}",
-                             f"{scale * fig['b'][c]:.{digits}f}", f"{scale * fig['mean'][c]:+.{digits}f}",
-                             f"[{scale * fig['lo'][c]:+.{digits}f}, {scale * fig['hi'][c]:+.{digits}f}]",
+                             f"{scale * fig['b'][c]:.{digits}f}", _signed(scale * fig["mean"][c], digits),
+                             f"[{_signed(scale * fig['lo'][c], digits)}, {_signed(scale * fig['hi'][c], digits)}]",
                              "yes" if fig["distinguishable"][c] else "no"])
     return rows
 

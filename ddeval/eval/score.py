@@ -22,7 +22,8 @@ from ddeval.data.gt_cache import EGO_STEPS, GTCache, load_gt_cache
 from ddeval.errors import InputError, OutputExistsError
 from ddeval.argtypes import check_output_folder, non_negative_int
 from ddeval.fileio import atomic_write_json, atomic_write_text, staged_folder
-from ddeval.eval.bootstrap import DEFAULT_RESAMPLES, DEFAULT_SEED, method_block, protocol_intervals
+from ddeval.eval.bootstrap import (DEFAULT_RESAMPLES, DEFAULT_SEED, format_events, method_block, planning_events,
+                                   protocol_intervals)
 from ddeval.eval.data_ref import data_block
 from ddeval.eval.intervals_table import format_intervals
 from ddeval.eval.multimode import format_multimode, score_multimode
@@ -257,9 +258,12 @@ def _score_file(pred_path: str, cache: GTCache, gt_dir: str, cards: Sequence[Pla
     doc["bootstrap"] = method_block(bootstrap, bootstrap_seed) if intervals else {"method": "off", "resamples": 0}
     for name, entry in intervals.items():
         doc["planning"][name]["intervals"] = entry
+    for name, r in planning.items():  # the counts behind each collision rate, bootstrap on or off
+        doc["planning"][name]["events"] = planning_events(r.protocol, r.per_sample)
     doc["gt"]["scored_parts"] = {k: (v["protocol"]["num_samples"] if v else 0) for k, v in parts.items()}
     doc["gt"]["missing"] = len(preds.missing)
-    doc["tables"] = {name: format_table(r) for name, r in planning.items()}
+    doc["tables"] = {name: "\n".join(filter(None, [format_table(r), format_events(doc["planning"][name]["events"])]))
+                     for name, r in planning.items()}
     doc["breakdown_tables"] = {name: format_breakdown(r) for name, r in planning.items()}
     doc["interval_tables"] = {name: format_intervals(r, intervals[name], doc["bootstrap"])
                               for name, r in planning.items() if name in intervals}
