@@ -133,3 +133,10 @@ def test_paired_labels_name_the_checkpoints_of_one_run_and_zero_is_unsigned():
     assert run_labels(a, a, "A/m.json", "B/m.json") == ("ego_mlp (A/m.json)", "ego_mlp (B/m.json)")
     assert run_labels({"model": "cv"}, b, "A", "B") == ("cv", "ego_mlp")
     assert _signed(-1e-17, 3) == "+0.000" and _signed(-0.0726, 3) == "-0.073" and _signed(0.5, 1) == "+0.5"
+
+
+def test_few_scenes_are_flagged_in_the_interval_headers():
+    from ddeval.eval.bootstrap import FEW_SCENES, few_scenes_note
+
+    assert few_scenes_note(FEW_SCENES) == "" and few_scenes_note(150) == ""
+    assert "only 2 scene(s)" in few_scenes_note(2) and "docs/scoring.md" in few_scenes_note(FEW_SCENES - 1)

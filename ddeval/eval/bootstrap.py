@@ -28,6 +28,10 @@ from ddeval.vocab import COMMANDS
 DEFAULT_RESAMPLES = 1000
 DEFAULT_SEED = 0
 LEVEL = 0.95
+#: Below this many scenes the percentile interval is crude (two scenes: three distinct resamples, the interval runs
+#: from one scene's value to the other's; measured on subsets of a 150-scene val, the width follows 1 / sqrt(S)
+#: within about 5 % from 10-20 scenes on, and is about a third of that at 2: docs/scoring.md).
+FEW_SCENES = 10
 #: The four columns of every figure: the card's report steps (1 / 2 / 3 s) and their mean.
 COLUMNS = ("1s", "2s", "3s", "avg")
 
@@ -40,6 +44,14 @@ def method_block(resamples: int, seed: int) -> Dict[str, Any]:
             "statistic": "mean over the resampled evaluated samples of the protocol's per-sample value "
                          "(its convention at 1 / 2 / 3 s; avg = mean of the three), from per-scene sums",
             "groups": "per command with the same draws; a resample without a sample of the group is left out"}
+
+
+def few_scenes_note(scenes: int) -> str:
+    """"" or the warning that interval headers carry when the bootstrap has fewer than :data:`FEW_SCENES` scenes."""
+    if scenes >= FEW_SCENES:
+        return ""
+    return (f"; only {scenes} scene(s): below {FEW_SCENES} the interval is crude and narrower than 1/sqrt(scenes) "
+            "predicts (docs/scoring.md)")
 
 
 # ------------------------------------------------------------------------------------------- per-sample values

@@ -5,6 +5,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
+from ddeval.eval.bootstrap import few_scenes_note
 from ddeval.metrics.planning_results import PlanningResult
 
 #: `ddeval compare --ci` styles and the table note each adds.
@@ -70,7 +71,7 @@ def format_intervals(result: PlanningResult, entry: Mapping[str, Any], method: M
     col_key = result.protocol.reported_col_key
     lines = [f"intervals ({result.protocol.name}): value [95 % interval], {method['method']}, "
              f"{method['resamples']} resamples of {entry['scenes']} scene(s), seed {method['seed']}; "
-             f"Col. (%) [{col_key}] with the samples that have a hit at that step",
+             f"Col. (%) [{col_key}] with the samples that have a hit at that step{few_scenes_note(entry['scenes'])}",
              "| group | figure | 1s | 2s | 3s | avg |", "|---" * 6 + "|"]
     for group, g in entry["groups"].items():
         if not g["samples"]:

@@ -16,7 +16,8 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import pandas as pd
 
 from ddeval.errors import InputError
-from ddeval.eval.bootstrap import COLUMNS, DEFAULT_RESAMPLES, DEFAULT_SEED, method_block, paired_intervals
+from ddeval.eval.bootstrap import (COLUMNS, DEFAULT_RESAMPLES, DEFAULT_SEED, few_scenes_note, method_block,
+                                   paired_intervals)
 from ddeval.fileio import read_json
 from ddeval.metrics.protocols import PROTOCOLS, get_protocol
 
@@ -129,7 +130,7 @@ def format_paired(doc: Mapping[str, Any], fmt: str = "markdown", digits: int = 3
     samples = sorted({e["samples"] for e in doc["protocols"].values()})
     note = (f"A = {doc['a']}, B = {doc['b']}; paired per-sample differences, {b['method']} ({b['resamples']} "
             f"resamples of {'/'.join(map(str, scenes))} scenes, {'/'.join(map(str, samples))} samples, seed "
-            f"{b['seed']}); distinguishable = the 95 % interval excludes 0")
+            f"{b['seed']}); distinguishable = the 95 % interval excludes 0{few_scenes_note(min(scenes))}")
     if fmt == "latex":
         esc = [[c.replace("%", r"\%").replace("_", r"\_") for c in r] for r in [head] + rows]
         return "\n".join([f"% {note}", r"\begin{tabular}{lllrrrcc}", r"\hline", " & ".join(esc[0]) + r" \\",
