@@ -16,9 +16,11 @@ from typing import Any, Dict, List, Mapping, Sequence
 import numpy as np
 
 from ddeval.errors import InputError
-from ddeval.eval.bootstrap import figure_values, protocol_intervals
+from ddeval.eval.bootstrap import figure_values, planning_events, protocol_intervals
 from ddeval.metrics.planning_results import PlanningResult
 
+#: Keys of a protocol's seed entry that are not figures.
+_NOT_FIGURES = ("interval_of_mean", "events")
 #: Meta fields that must agree between the files of one run.
 SAME_RUN_FIELDS = ("model_class", "checkpoint_sha256", "config", "split", "num_samples")
 
@@ -68,6 +70,7 @@ def seed_block(runs: Sequence[Mapping[str, PlanningResult]], seeds: Sequence[Any
         results = [r[name] for r in runs]
         tables = [r.table() for r in results]
         entry: Dict[str, Any] = {k: _spread(np.array([t[k] for t in tables], dtype=np.float64)) for k in tables[0]}
+        entry["events"] = [planning_events(r.protocol, r.per_sample) for r in results]  # one per seed
         if resamples > 0 and results[0].num_samples > 0:
             per_seed = [figure_values(r.protocol, r.per_sample) for r in results]
             mean_values = {k: np.mean([v[k] for v in per_seed], axis=0) for k in per_seed[0]}
@@ -82,11 +85,22 @@ def apply_seed_means(doc: Dict[str, Any], block: Mapping[str, Any]) -> None:
     ``ddeval compare`` shows the run's mean (``--ci``: with the interval of the mean)."""
     for name, entry in block["protocols"].items():
         plan = doc["planning"][name]
-        plan["table"] = {k: v["mean"] for k, v in entry.items() if k != "interval_of_mean"}
+        plan["table"] = {k: v["mean"] for k, v in entry.items() if k not in _NOT_FIGURES}
         plan["table_is_mean_over_seeds"] = len(block["seeds"])
+        plan.pop("events", None)  # the first file's; the counts of every seed are events_per_seed
+        plan["events_per_seed"] = entry["events"]
         plan.pop("intervals", None)
         if "interval_of_mean" in entry:
             plan["intervals"] = entry["interval_of_mean"]
+
+
+def _event_range(counts: Sequence[Mapping[str, Any]], column: int) -> str:
+    """"2-4 of 69" (samples with a hit at that step, min-max over the seeds); "" for L2 and avg."""
+    if not counts or column >= len(counts[0]["at_t"]):
+        return ""
+    hits = [ev["at_t"][column] for ev in counts]
+    span = f"{min(hits):,}" if min(hits) == max(hits) else f"{min(hits):,}-{max(hits):,}"
+    return f"{span} of {counts[0]['samples']:,}"
 
 
 def format_seeds(block: Mapping[str, Any], col_keys: Mapping[str, str]) -> str:
@@ -94,14 +108,17 @@ def format_seeds(block: Mapping[str, Any], col_keys: Mapping[str, str]) -> str:
     95 % interval of the mean."""
     lines = [f"test seeds {block['seeds']} ({len(block['seeds'])} files of one run): mean ± std over seeds "
              "[min, max]; 95 % scene-bootstrap interval of the mean",
-             "| protocol | figure | t | mean ± std | [min, max] | interval of the mean |", "|---" * 6 + "|"]
+             "| protocol | figure | t | mean ± std | [min, max] | interval of the mean | events over seeds |",
+             "|---" * 7 + "|"]
     for name, entry in block["protocols"].items():
         for key, scale, label in (("L2", 1.0, "L2 (m)"), (col_keys[name], 100.0, f"Col. (%) [{col_keys[name]}]")):
             if key not in entry:
                 continue
             e, iv = entry[key], (entry.get("interval_of_mean") or {}).get("groups", {}).get("all", {}).get(key)
+            counts = [ev[key] for ev in entry.get("events", []) if key in ev]
             for c, t in enumerate(("1s", "2s", "3s", "avg")):
                 ci = f"[{scale * iv['lo'][c]:.3f}, {scale * iv['hi'][c]:.3f}]" if iv else "–"
                 lines.append(f"| {name} | {label} | {t} | {scale * e['mean'][c]:.3f} ± {scale * e['std'][c]:.3f} | "
-                             f"[{scale * e['min'][c]:.3f}, {scale * e['max'][c]:.3f}] | {ci} |")
+                             f"[{scale * e['min'][c]:.3f}, {scale * e['max'][c]:.3f}] | {ci} | "
+                             f"{_event_range(counts, c)} |")
     return "\n".join(lines)
