@@ -55,6 +55,9 @@ def test_seed_files_score_with_zero_spread_and_the_single_files_values(runs, inf
         assert entry["events"] == [single["planning"][name]["events"]] * 3
         plan = doc["planning"][name]
         assert plan["table_is_mean_over_seeds"] == 3 and "events" not in plan and plan["events_per_seed"]
+    capsys.readouterr()
+    assert _run("compare", str(out / "metrics.json"), "--protocol", "sparsedrive", "--ci") == 0
+    assert "| constant_velocity (mean of 3 seeds) | A |" in capsys.readouterr().out
 
 
 def test_files_of_two_runs_are_refused(runs, infos, capsys):

@@ -148,6 +148,8 @@ def table_rows(results: Sequence[Any] = (), published: Union[None, str, Sequence
     seen: Dict[str, str] = {}
     runs: Dict[Tuple[str, DataRef], _Row] = {}
     for name, res in _result_items(results):
+        if res.get("table_is_mean_over_seeds"):  # `ddeval score` of several test seeds: say what the row is
+            name = f"{name} (mean of {res['table_is_mean_over_seeds']} seeds)"
         card = res["protocol"]
         proto = _check_card(name, card, seen)
         table = res["table"]
