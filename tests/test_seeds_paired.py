@@ -49,6 +49,7 @@ def test_seed_files_score_with_zero_spread_and_the_single_files_values(runs, inf
                 "--out", str(out), "--bootstrap", "200") == 0
     printed = capsys.readouterr().out
     assert "test seeds [0, 1, 2] (3 files of one run)" in printed and "events over seeds" in printed
+    assert "interval of the mean (1 scene(s); only 1 scene(s)" in printed  # the tiny val: one scene
     doc, single = _json(out / "metrics.json"), _json(runs / "score_cv" / "metrics.json")
     for name, entry in doc["seeds"]["protocols"].items():
         assert entry["L2"]["std"] == [0.0] * 4 and entry["L2"]["mean"] == single["planning"][name]["table"]["L2"]

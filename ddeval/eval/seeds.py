@@ -16,7 +16,7 @@ from typing import Any, Dict, List, Mapping, Sequence
 import numpy as np
 
 from ddeval.errors import InputError
-from ddeval.eval.bootstrap import figure_values, planning_events, protocol_intervals
+from ddeval.eval.bootstrap import figure_values, few_scenes_note, planning_events, protocol_intervals
 from ddeval.metrics.planning_results import PlanningResult
 
 #: Keys of a protocol's seed entry that are not figures.
@@ -106,8 +106,10 @@ def _event_range(counts: Sequence[Mapping[str, Any]], column: int) -> str:
 def format_seeds(block: Mapping[str, Any], col_keys: Mapping[str, str]) -> str:
     """Markdown: per protocol, L2 and reported collision at 1 / 2 / 3 s / avg: mean, std over seeds, [min, max],
     95 % interval of the mean."""
+    scenes = [e["interval_of_mean"]["scenes"] for e in block["protocols"].values() if "interval_of_mean" in e]
     lines = [f"test seeds {block['seeds']} ({len(block['seeds'])} files of one run): mean ± std over seeds "
-             "[min, max]; 95 % scene-bootstrap interval of the mean",
+             "[min, max]; 95 % scene-bootstrap interval of the mean"
+             + (f" ({min(scenes)} scene(s){few_scenes_note(min(scenes))})" if scenes else ""),
              "| protocol | figure | t | mean ± std | [min, max] | interval of the mean | events over seeds |",
              "|---" * 7 + "|"]
     for name, entry in block["protocols"].items():
