@@ -28,6 +28,10 @@ from ddeval.vocab import COMMANDS
 DEFAULT_RESAMPLES = 1000
 DEFAULT_SEED = 0
 LEVEL = 0.95
+#: Below this many scenes the percentile interval is crude (two scenes: three distinct resamples, the interval runs
+#: from one scene's value to the other's; measured on subsets of a 150-scene val, the width follows 1 / sqrt(S)
+#: within about 5 % from 10-20 scenes on, and is about a third of that at 2: docs/scoring.md).
+FEW_SCENES = 10
 #: The four columns of every figure: the card's report steps (1 / 2 / 3 s) and their mean.
 COLUMNS = ("1s", "2s", "3s", "avg")
 
@@ -40,6 +44,14 @@ def method_block(resamples: int, seed: int) -> Dict[str, Any]:
             "statistic": "mean over the resampled evaluated samples of the protocol's per-sample value "
                          "(its convention at 1 / 2 / 3 s; avg = mean of the three), from per-scene sums",
             "groups": "per command with the same draws; a resample without a sample of the group is left out"}
+
+
+def few_scenes_note(scenes: int) -> str:
+    """"" or the warning that interval headers carry when the bootstrap has fewer than :data:`FEW_SCENES` scenes."""
+    if scenes >= FEW_SCENES:
+        return ""
+    return (f"; only {scenes} scene(s): below {FEW_SCENES} the interval is crude and narrower than 1/sqrt(scenes) "
+            "predicts (docs/scoring.md)")
 
 
 # ------------------------------------------------------------------------------------------- per-sample values
@@ -119,6 +131,24 @@ def event_counts(card: PlanningProtocol, flags: np.ndarray) -> Dict[str, Any]:
     f = flags != 0
     return {"at_t": [int(f[:, k - 1].sum()) for k in card.report_steps],
             "any_up_to_t": [int(f[:, :k].any(1).sum()) for k in card.report_steps], "samples": int(len(f))}
+
+
+def planning_events(card: PlanningProtocol, frame: pd.DataFrame) -> Dict[str, Any]:
+    """{counter: :func:`event_counts`} of every reported collision counter over the evaluated rows of a per-sample
+    frame (what ``ddeval score`` records with or without the bootstrap)."""
+    return {k: event_counts(card, step_values(frame, k, card.horizon)) for k in figure_keys(card, frame) if k != "L2"}
+
+
+def format_events(events: Mapping[str, Any]) -> str:
+    """"collision events [obj_box_col]: 0 of 69 samples at 1 s, 1 of 69 at 2 s, 1 of 69 at 3 s; ..." (a hit at that
+    step)."""
+    parts = []
+    for key, ev in events.items():
+        n = f"{ev['samples']:,}"
+        steps = [f"{c:,} of {n}{' samples' if j == 0 else ''} at {s[:-1]} s" for j, (c, s) in
+                 enumerate(zip(ev["at_t"], COLUMNS))]
+        parts.append(f"[{key}]: " + ", ".join(steps))
+    return "collision events (samples with a hit at that step) " + "; ".join(parts) if parts else ""
 
 
 def group_selects(frame: pd.DataFrame) -> Dict[str, np.ndarray]:
