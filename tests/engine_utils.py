@@ -133,6 +133,20 @@ def finish(proc: subprocess.Popen, timeout: float = 300) -> None:
     assert proc.returncode == 0, f"{' '.join(proc.args)} exited {proc.returncode}\n{out[-2000:]}\n{err[-4000:]}"
 
 
+class BackgroundRun:
+    """A run started in the background (e.g. the uninterrupted reference beside the run a test kills, shared by a
+    module's tests as a fixture); `wd()` waits for it to finish (exit 0) and returns its work dir."""
+
+    def __init__(self, cmd: List[str], wd: str):
+        self.proc, self.path, self.done = start(cmd), wd, False
+
+    def wd(self) -> str:
+        if not self.done:
+            finish(self.proc)
+            self.done = True
+        return self.path
+
+
 def kill_mid_run(cmd: List[str], wd: str, at_least: int) -> int:
     """Start `cmd` and SIGKILL it once its log shows iteration >= at_least; returns the last logged iteration."""
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

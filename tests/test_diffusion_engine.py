@@ -21,20 +21,32 @@ def _train(infos: str, wd: str, *more: str) -> List[str]:
 
 
 def test_diffusiondrive_resume_after_sigkill_is_bit_identical(infos, tmp_path):
+    """Killed after the checkpoint of iteration 4 (queue full: 4 frames), resumed: the final weights, optimizer
+    state, instance queue and both instance banks, and the logged losses equal the uninterrupted run's bit for bit.
+    The one SIGKILL test of the camera models: DiffusionDrive's model holds stage 1's detection and map heads with
+    their banks, GridMask, dropout and augmentation, SparseDrive's instance queue and ego query, and adds the
+    diffusion noise and timesteps, so it covers what separate stage-1 and stage-2 SIGKILL tests checked until the
+    suite had to fit 6 minutes."""
     ref, cut = str(tmp_path / "ref"), str(tmp_path / "cut")
     reference = start(_train(infos, ref))  # runs beside the killed one
     killed_at = kill_mid_run(_train(infos, cut), cut, at_least=5)
     saved = _load(cut)
-    assert saved["iteration"] == 4 and 5 <= killed_at < TOTAL and len(saved["model"][QUEUE]["feature_queue"]) == 4
+    assert saved["iteration"] == 4 and 5 <= killed_at < TOTAL
+    queue = saved["model"][QUEUE]
+    assert len(queue["feature_queue"]) == 4 and queue["feature_queue"][0].shape == (2, 24, 32)
+    assert int(queue["ego_period"].min()) == 4
+    assert all(saved["model"][k]["cached_feature"] is not None for k in BANKS)
+    assert saved["model"][BANKS[0]]["cached_feature"].shape == (2, 12, 32)
     run(_train(infos, cut, "--resume"), timeout=300)
     finish(reference)
     a, b = _load(ref), _load(cut)
     assert a["iteration"] == b["iteration"] == TOTAL
     tensors = [k for k in a["model"] if isinstance(a["model"][k], torch.Tensor)]
     assert any(k.startswith("motion_plan_head.diff_layers.") for k in tensors)
-    assert all(_equal(a["model"][k], b["model"][k]) for k in tensors)
-    assert _equal(a["optimizer"], b["optimizer"])
+    assert len(tensors) > 300 and all(_equal(a["model"][k], b["model"][k]) for k in tensors)
+    assert _equal(a["optimizer"], b["optimizer"]) and len(a["optimizer"]["state"]) > 200
     for k in (QUEUE, *BANKS):
         assert _equal(a["model"][k], b["model"][k]), k
+    assert a["model"][QUEUE]["ego_period"].tolist() == [[1], [1]]  # iteration 6 started new sequences
     curve = _curve(ref)
     assert _curve(cut) == curve and len(curve) == TOTAL

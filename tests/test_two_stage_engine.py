@@ -1,6 +1,8 @@
-"""The engine on the reduced stage-2 model (`test_two_stage.SMALL + HEAD`, from scratch): exact resume after
-SIGKILL (weights, optimizer, RNG and the temporal state: the instance queue and both instance banks travel in the
-checkpoint), and `ddeval test` under 2 processes writes what 1 process writes, motion rows included."""
+"""The engine on the reduced stage-2 model (`test_two_stage.SMALL + HEAD`, from scratch): `ddeval test` under 2
+processes writes what 1 process writes, motion rows included (each process runs one whole scene with its queue and
+banks). This is also the 2-process inference test of stage 1 (the model holds stage 1's heads and banks). The
+exact resume after SIGKILL of this model family is `test_diffusion_engine.py`'s (DiffusionDrive: the same heads,
+queue and banks, plus the diffusion noise); its helpers (`_train`, `_equal`, `_load`, `_curve`) live here."""
 from __future__ import annotations
 
 import json
@@ -9,7 +11,7 @@ from typing import Any, Dict, List, Sequence
 
 import pytest
 import torch
-from engine_utils import ddeval_cmd, finish, kill_mid_run, run, start
+from engine_utils import BackgroundRun, ddeval_cmd, run
 from test_two_stage import FROZEN, HEAD, SMALL, STAGE2
 
 from ddeval.engine import checkpoint as ck
@@ -31,23 +33,10 @@ def _train(infos: str, wd: str, *more: str) -> List[str]:
                                              "train.checkpoint_interval=2", "model.init_from=none"]), *more)
 
 
-class Reference:
-    """The uninterrupted run, started in the background (it overlaps the run a test kills); `wd()` waits for it."""
-
-    def __init__(self, cmd: List[str], wd: str):
-        self.proc, self.path, self.done = start(cmd), wd, False
-
-    def wd(self) -> str:
-        if not self.done:
-            finish(self.proc)
-            self.done = True
-        return self.path
-
-
 @pytest.fixture(scope="module")
-def reference(infos, tmp_path_factory) -> Reference:
+def reference(infos, tmp_path_factory) -> BackgroundRun:
     wd = str(tmp_path_factory.mktemp("stage2_engine") / "ref")
-    return Reference(_train(infos, wd), wd)
+    return BackgroundRun(_train(infos, wd), wd)
 
 
 def _curve(wd: str) -> List[tuple]:
@@ -67,28 +56,6 @@ def _equal(a: Any, b: Any) -> bool:
 
 def _load(wd: str) -> Dict[str, Any]:
     return torch.load(ck.WorkDir(wd).latest(), map_location="cpu", weights_only=True)
-
-
-def test_stage2_resume_after_sigkill_is_bit_identical(infos, reference, tmp_path):
-    """Killed after the checkpoint of iteration 4 (queue full: 4 frames), resumed: the final weights, optimizer
-    state, instance queue and instance banks, and the logged losses equal the uninterrupted run's bit for bit."""
-    cut = str(tmp_path / "cut")
-    killed_at = kill_mid_run(_train(infos, cut), cut, at_least=5)
-    saved = _load(cut)
-    assert saved["iteration"] == 4 and 5 <= killed_at < TOTAL
-    queue = saved["model"][QUEUE]
-    assert len(queue["feature_queue"]) == 4 and queue["feature_queue"][0].shape == (2, 24, 32)
-    assert int(queue["ego_period"].min()) == 4 and saved["model"][BANKS[0]]["cached_feature"].shape == (2, 12, 32)
-    run(_train(infos, cut, "--resume"), timeout=300)
-    a, b = _load(reference.wd()), _load(cut)
-    assert a["iteration"] == b["iteration"] == TOTAL
-    tensors = [k for k in a["model"] if isinstance(a["model"][k], torch.Tensor)]
-    assert len(tensors) > 300 and all(_equal(a["model"][k], b["model"][k]) for k in tensors)
-    assert _equal(a["optimizer"], b["optimizer"]) and len(a["optimizer"]["state"]) > 200
-    for k in (QUEUE, *BANKS):
-        assert _equal(a["model"][k], b["model"][k]), k
-    assert a["model"][QUEUE]["ego_period"].tolist() == [[1], [1]]  # iteration 6 started new sequences
-    assert _curve(cut) == _curve(reference.wd()) and len(_curve(reference.wd())) == TOTAL
 
 
 def test_stage2_test_two_processes_write_what_one_writes(infos, reference, tmp_path):
