@@ -114,10 +114,6 @@ class RestrictedBatch(Mapping):
     def __len__(self) -> int:
         return len(self._visible)
 
-    def hidden(self) -> list:
-        """The batch fields this model may not read (sorted)."""
-        return sorted(k for k in self._batch if k not in self._visible)
-
 
 def model_spec(model: Any) -> InputSpec:
     """``model.inputs`` (an InputSpec), or InputError naming the class."""

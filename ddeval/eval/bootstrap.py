@@ -172,14 +172,15 @@ def protocol_intervals(card: PlanningProtocol, frame: pd.DataFrame, resamples: i
     own = values is None
     values = figure_values(card, frame) if own else values
     out: Dict[str, Any] = {"scenes": s, "samples": int(len(rows)), "columns": list(COLUMNS), "groups": {}}
+    flags = {k: step_values(frame, k, card.horizon) for k in values if k != "L2"} if own else {}
     for group, sel in group_selects(frame).items():
         entry: Dict[str, Any] = {"samples": int(sel.sum())}
         for key, v in values.items():
             fig = percentile_interval(resampled_means(v, scene, counts, sel) if sel.any() else
                                       np.full((1, v.shape[1]), np.nan))
             fig["mean"] = [float(x) for x in v[sel].mean(0)] if sel.any() else [float("nan")] * v.shape[1]
-            if key != "L2" and own:
-                fig["events"] = event_counts(card, step_values(frame, key, card.horizon)[sel])
+            if key in flags:
+                fig["events"] = event_counts(card, flags[key][sel])
             entry[key] = fig
         out["groups"][group] = entry
     return out

@@ -275,14 +275,15 @@ def _score_seeds(paths: Sequence[str], cache: GTCache, gt_dir: str, cards: Seque
                  ) -> Tuple[Dict[str, Any], List[Tuple[Any, Dict[str, PlanningResult]]]]:
     """Several files of one run (test seeds): the first file's document with the tables made the means over the
     seeds and the ``seeds`` block (:mod:`ddeval.eval.seeds`); and (seed, planning results) per file."""
-    scored = [_score_file(p, cache, gt_dir, cards, allow_missing, dataroot, bootstrap, bootstrap_seed)
-              for p in paths]
+    # no per-file bootstrap: the seed table replaces the files' intervals with the interval of the mean
+    scored = [_score_file(p, cache, gt_dir, cards, allow_missing, dataroot, 0, bootstrap_seed) for p in paths]
     seeds = check_one_run([d["meta"] for d, _, _ in scored], paths)
     doc = scored[0][0]
     if doc["planning"]:
         block = seed_block([pl for _, pl, _ in scored], seeds, [os.path.abspath(p) for p in paths], bootstrap,
                            bootstrap_seed)
         apply_seed_means(doc, block)
+        doc["bootstrap"] = method_block(bootstrap, bootstrap_seed) if bootstrap > 0 else doc["bootstrap"]
         doc["seeds"] = block
         doc["seed_table"] = format_seeds(block, {c.name: c.reported_col_key for c in cards})
         doc["tables"] = {}  # the per-file paper tables are each seed's; the seed table replaces them

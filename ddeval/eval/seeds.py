@@ -2,7 +2,7 @@
 every planning figure over the seeds, their spread, and the scene-bootstrap 95 % interval of the mean.
 
 Files are one run when their meta agree on the model class, checkpoint digest, config file, split and the
-resolved config but for ``train.seed`` (which seeds every scene, :func:`ddeval.engine.test.scene_seed`); anything
+resolved config but for ``train.seed`` (which seeds every scene, :func:`ddeval.engine.seeding.scene_seed`); anything
 else is refused. Per figure: ``values`` (one [1 s, 2 s, 3 s, avg] per seed, each the protocol's reference-exact
 table), ``mean``, ``std`` (over seeds, ddof 1; 0 for one seed), ``min``, ``max``; the interval of the mean resamples
 scenes (:mod:`ddeval.eval.bootstrap`) of the per-sample values averaged over the seeds, so it holds the scene
@@ -16,7 +16,7 @@ from typing import Any, Dict, List, Mapping, Sequence
 import numpy as np
 
 from ddeval.errors import InputError
-from ddeval.eval.bootstrap import figure_values, few_scenes_note, planning_events, protocol_intervals
+from ddeval.eval.bootstrap import COLUMNS, figure_values, few_scenes_note, planning_events, protocol_intervals
 from ddeval.metrics.planning_results import PlanningResult
 
 #: Keys of a protocol's seed entry that are not figures.
@@ -118,7 +118,7 @@ def format_seeds(block: Mapping[str, Any], col_keys: Mapping[str, str]) -> str:
                 continue
             e, iv = entry[key], (entry.get("interval_of_mean") or {}).get("groups", {}).get("all", {}).get(key)
             counts = [ev[key] for ev in entry.get("events", []) if key in ev]
-            for c, t in enumerate(("1s", "2s", "3s", "avg")):
+            for c, t in enumerate(COLUMNS):
                 ci = f"[{scale * iv['lo'][c]:.3f}, {scale * iv['hi'][c]:.3f}]" if iv else "–"
                 lines.append(f"| {name} | {label} | {t} | {scale * e['mean'][c]:.3f} ± {scale * e['std'][c]:.3f} | "
                              f"[{scale * e['min'][c]:.3f}, {scale * e['max'][c]:.3f}] | {ci} | "
