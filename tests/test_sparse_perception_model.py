@@ -206,7 +206,7 @@ def test_tiny_training_loss_falls_on_one_sample(tiny_root, tmp_path_factory):
 
     infos = engine_infos(tiny_root, tmp_path_factory)
     exp = load_config(TINY)
-    # half the config's 352 x 128 input: the same model learns alike at 2.4x less CPU (a suite-time choice)
+    # half the config's 352 x 128 input: the same model, 28.5 s of CPU for the 20 steps against 69 s (2026-12-23)
     ds = NuScenesE2EDataset(os.path.join(infos, "train.pkl"), DatasetConfig(input_wh=(176, 64)), train=True, seed=0)
     batch = collate([ds[{"index": 3, "aug_seed": 0}]])
     assert len(batch["gt_labels_3d"][0]) > 0 and len(batch["gt_map_labels"][0]) > 0

@@ -1,6 +1,7 @@
 """The synthetic world over many seeds: every mini scene's draw and drive (everything short of rendering) is sound.
 
-Default (about 20 s of one core): every mini scene is drawn (city, ego route, traffic, lights: `draw_agents`) for
+Default (16 seeds; about 4 s of CPU a seed, measured on a loaded 2-core machine on 2026-12-23): every mini scene
+is drawn (city, ego route, traffic, lights: `draw_agents`) for
 world seeds 0..DRAW_SEEDS-1 (16: 160 scene draws; 40 until the suite had to fit 6 minutes, and seeds 16..39 passed
 then) and simulated over the first 0.5 s of its warm-up; scenes missing each kind of
 agent simulate and record; and the scene that used to crash is driven in full. A full drive costs about 2 s a scene,

@@ -34,8 +34,8 @@ SMALL = ["model.embed_dims=32", "model.det_encoder_dims=(16,4,4,8)", "model.num_
          "train.log_interval=1", "train.checkpoint_interval=1"]
 HEAD = ["model.ego_feature_map_scale=(2,6)", "model.num_det=12"]
 #: For the engine tests (resume, processes): stem and layer1-3 frozen, so backward skips the costly high-resolution
-#: convolutions (about 35 % less CPU a step); layer4 still trains, so backbone weights and their optimizer state
-#: still travel through checkpoints and DDP.
+#: convolutions (an 8-iteration reduced stage-1 run: 19.0 s of CPU against 28.2 s, startup included, 2026-12-23);
+#: layer4 still trains, so backbone weights and their optimizer state still travel through checkpoints and DDP.
 FROZEN = ["model.frozen_stages=3"]
 
 
