@@ -13,6 +13,22 @@ from typing import Callable
 import pytest
 
 
+#: The slowest test files, slowest first (seconds of one worker on this 2-core machine, 2026-12-24). Run in this
+#: order, with `make test`'s --no-loadscope-reorder (which otherwise sorts files by their test count), the two
+#: workers never end on one long file while the other idles; the first two need no dataset, so the first worker
+#: runs them while the second builds the session's tiny dataset. Every other file follows in collection order.
+SLOW_FIRST = ("test_synthetic_seeds", "test_engine_train", "test_synthetic_trainval", "test_synthetic_dataset",
+              "test_tools", "test_two_stage_engine", "test_diffusion_engine", "test_sparse_perception_model",
+              "test_feature_cache", "test_two_stage_dist", "test_two_stage", "test_cli_errors",
+              "test_convert_checkpoint", "test_diffusion_features", "test_sigkill_writers",
+              "test_architecture_parity", "test_stage2_checkable", "test_engine_test_perception")
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(Path(str(item.fspath)).stem, len(rank)))  # stable: the rest keep order
+
+
 def pytest_configure(config) -> None:
     if os.environ.get("PYTEST_XDIST_WORKER"):
         import torch

@@ -8,11 +8,14 @@ import json
 import os
 import pickle
 import signal
+import socket
 import subprocess
 import sys
+import tempfile
+import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Dict, Iterator, List, Mapping, Optional
+from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional
 
 import torch
 from ddeval_plugins.baselines.planners import EgoMLP
@@ -76,6 +79,48 @@ def ddeval_cmd(*args: str, nproc: int = 1) -> List[str]:
             "-m", "ddeval", "--quiet", *args]
 
 
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _read_back(f) -> str:
+    f.seek(0)
+    text = f.read()
+    f.close()
+    return text
+
+
+def run_ranks(args: List[str], nproc: int = 2, timeout: float = 240, check: bool = True) -> subprocess.CompletedProcess:
+    """`ddeval ARGS` as ``nproc`` processes of one run, started with the environment torchrun gives its workers
+    (RANK, LOCAL_RANK, WORLD_SIZE, MASTER_ADDR/PORT on a free port) but without torchrun's launcher process: one
+    torch import less per test. torchrun itself runs in test_tools' `dist_train.sh` / `dist_test.sh` test. If one
+    process fails or the run outlives ``timeout``, every process is killed; stdout/stderr are the ranks' joined."""
+    port, cmd = str(_free_port()), ddeval_cmd(*args)
+    files = [(tempfile.TemporaryFile("w+"), tempfile.TemporaryFile("w+")) for _ in range(nproc)]  # no pipe to fill
+    procs = [subprocess.Popen(cmd, cwd=ROOT, text=True, stdout=out, stderr=err,
+                              env=env(RANK=str(r), LOCAL_RANK=str(r), WORLD_SIZE=str(nproc),
+                                      LOCAL_WORLD_SIZE=str(nproc), MASTER_ADDR="127.0.0.1", MASTER_PORT=port))
+             for r, (out, err) in enumerate(files)]
+    deadline = time.time() + timeout
+    while any(p.poll() is None for p in procs) and time.time() < deadline:
+        if any(p.returncode not in (None, 0) for p in procs):
+            break  # a failed rank: the others would wait for it until the collective timeout
+        time.sleep(0.05)
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+    for p in procs:
+        p.wait()
+    outs = [tuple(_read_back(f) for f in pair) for pair in files]
+    code = next((p.returncode for p in procs if p.returncode != 0), 0)
+    proc = subprocess.CompletedProcess(cmd, code, "".join(o for o, _ in outs), "".join(e for _, e in outs))
+    if check and code != 0:
+        raise AssertionError(f"{nproc} x {' '.join(cmd)} -> {code}\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    return proc
+
+
 def run(cmd: List[str], timeout: float = 180, check: bool = True) -> subprocess.CompletedProcess:
     proc = subprocess.run(cmd, cwd=ROOT, env=env(), capture_output=True, text=True, timeout=timeout)
     if check and proc.returncode != 0:
@@ -121,46 +166,31 @@ def last_logged_iter(wd: str) -> int:
         return -1
 
 
-def start(cmd: List[str]) -> subprocess.Popen:
-    """Start `cmd` in the background (e.g. an uninterrupted reference run beside the run a test kills: each is one
-    thread, so on 2 cores they overlap without changing each other's numbers); `finish` waits for it."""
-    return subprocess.Popen(cmd, cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def finish(proc: subprocess.Popen, timeout: float = 300) -> None:
-    """Wait for a `start`ed command; it must exit 0 (its output is shown otherwise)."""
-    out, err = proc.communicate(timeout=timeout)
-    assert proc.returncode == 0, f"{' '.join(proc.args)} exited {proc.returncode}\n{out[-2000:]}\n{err[-4000:]}"
-
-
-class BackgroundRun:
-    """A run started in the background (e.g. the uninterrupted reference beside the run a test kills, shared by a
-    module's tests as a fixture); `wd()` waits for it to finish (exit 0) and returns its work dir."""
-
-    def __init__(self, cmd: List[str], wd: str):
-        self.proc, self.path, self.done = start(cmd), wd, False
-
-    def wd(self) -> str:
-        if not self.done:
-            finish(self.proc)
-            self.done = True
-        return self.path
-
-
-def kill_mid_run(cmd: List[str], wd: str, at_least: int) -> int:
-    """Start `cmd` and SIGKILL it once its log shows iteration >= at_least; returns the last logged iteration."""
+def kill_mid_run(cmd: List[str], wd: str, at_least: int, beside: Optional[Callable[[], Any]] = None) -> int:
+    """Start `cmd` and SIGKILL it once its log shows iteration >= at_least; returns the last logged iteration.
+    ``beside`` (the uninterrupted reference run, in this process: one torch import less) runs meanwhile, while a
+    thread watches the log; each run is one thread, so on 2 cores they overlap without changing each other's
+    numbers."""
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.time() + 120
+    watcher = threading.Thread(target=_kill_at, args=(proc, wd, at_least), daemon=True)
+    watcher.start()
     try:
-        while time.time() < deadline and proc.poll() is None:
-            if last_logged_iter(wd) >= at_least:
-                proc.send_signal(signal.SIGKILL)
-                break
-            time.sleep(0.005)
+        if beside is not None:
+            beside()
     finally:
+        watcher.join(timeout=180)
         proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL, f"run ended before the kill: {proc.returncode}"
     return last_logged_iter(wd)
+
+
+def _kill_at(proc: subprocess.Popen, wd: str, at_least: int) -> None:
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if last_logged_iter(wd) >= at_least:
+            proc.send_signal(signal.SIGKILL)
+            return
+        time.sleep(0.005)
 
 
 class BranchSkipMLP(EgoMLP):

@@ -455,9 +455,7 @@ def test_a_reader_that_leaves_early_ends_the_command_quietly() -> None:
     code = ("import sys; import ddeval.eval.compare as c; from ddeval.cli import main\n"
             "def run(args):\n    for _ in range(200000): print('row')\n    return 0\n"
             "c.run = run; sys.exit(main(['compare', '--published']))")
-    proc = subprocess.run(f"{sys.executable} -c \"{code}\" | head -1", shell=True, capture_output=True, text=True,
-                          executable="/bin/bash", timeout=60)
-    assert proc.stdout == "row\n" and proc.stderr == ""
-    status = subprocess.run(f"set -o pipefail; {sys.executable} -c \"{code}\" | head -1 > /dev/null", shell=True,
-                            executable="/bin/bash", timeout=60).returncode
-    assert status == 141
+    # the pipeline's status (pipefail: the command's) goes to the stream's end, after anything the command wrote
+    proc = subprocess.run(f"set -o pipefail; {sys.executable} -c \"{code}\" | head -1; echo status $? >&2",
+                          shell=True, capture_output=True, text=True, executable="/bin/bash", timeout=60)
+    assert proc.stdout == "row\n" and proc.stderr == "status 141\n"

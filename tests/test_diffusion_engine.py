@@ -7,17 +7,23 @@ import os
 from typing import List
 
 import torch
-from engine_utils import ddeval_cmd, finish, kill_mid_run, run, start
+from engine_utils import ddeval_cmd, kill_mid_run, run, torch_threads
 from test_two_stage import FROZEN, HEAD, ROOT, SMALL
 from test_two_stage_engine import BANKS, QUEUE, TOTAL, _curve, _equal, _load, _sets
+
+from ddeval.config import load_config
+from ddeval.engine.train import train
 
 DIFFUSION = os.path.join(ROOT, "configs", "tiny_stage2_diffusion.py")
 
 
+def _settings(infos: str) -> List[str]:
+    return SMALL + HEAD + FROZEN + [f"data.infos_dir={infos}", f"train.iterations={TOTAL}",
+                                    "train.checkpoint_interval=2", "model.init_from=none"]
+
+
 def _train(infos: str, wd: str, *more: str) -> List[str]:
-    return ddeval_cmd("train", DIFFUSION, "--work-dir", wd, "--device", "cpu",
-                      *_sets(SMALL + HEAD + FROZEN + [f"data.infos_dir={infos}", f"train.iterations={TOTAL}",
-                                             "train.checkpoint_interval=2", "model.init_from=none"]), *more)
+    return ddeval_cmd("train", DIFFUSION, "--work-dir", wd, "--device", "cpu", *_sets(_settings(infos)), *more)
 
 
 def test_diffusiondrive_resume_after_sigkill_is_bit_identical(infos, tmp_path):
@@ -28,8 +34,12 @@ def test_diffusiondrive_resume_after_sigkill_is_bit_identical(infos, tmp_path):
     diffusion noise and timesteps, so it covers what separate stage-1 and stage-2 SIGKILL tests checked until the
     suite had to fit 6 minutes."""
     ref, cut = str(tmp_path / "ref"), str(tmp_path / "cut")
-    reference = start(_train(infos, ref))  # runs beside the killed one
-    killed_at = kill_mid_run(_train(infos, cut), cut, at_least=5)
+
+    def reference() -> None:  # in this process, beside the killed run
+        with torch_threads(1):
+            train(load_config(DIFFUSION, _settings(infos)), ref, device="cpu", progress=False)
+
+    killed_at = kill_mid_run(_train(infos, cut), cut, at_least=5, beside=reference)
     saved = _load(cut)
     assert saved["iteration"] == 4 and 5 <= killed_at < TOTAL
     queue = saved["model"][QUEUE]
@@ -38,7 +48,6 @@ def test_diffusiondrive_resume_after_sigkill_is_bit_identical(infos, tmp_path):
     assert all(saved["model"][k]["cached_feature"] is not None for k in BANKS)
     assert saved["model"][BANKS[0]]["cached_feature"].shape == (2, 12, 32)
     run(_train(infos, cut, "--resume"), timeout=300)
-    finish(reference)
     a, b = _load(ref), _load(cut)
     assert a["iteration"] == b["iteration"] == TOTAL
     tensors = [k for k in a["model"] if isinstance(a["model"][k], torch.Tensor)]

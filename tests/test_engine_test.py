@@ -8,7 +8,7 @@ import os
 import numpy as np
 import pytest
 import torch
-from engine_utils import CONST_VEL, EGO_MLP, GT_ORACLE, ddeval_cmd, run, torch_threads
+from engine_utils import CONST_VEL, EGO_MLP, GT_ORACLE, run_ranks, torch_threads
 
 from ddeval.data.info_file import load_infos
 from ddeval.cli import main
@@ -83,8 +83,9 @@ def test_two_processes_write_the_same_predictions(infos, mlp_run, tmp_path):
     common = ["test", EGO_MLP, "--data", infos, "--split", "both", "--checkpoint", mlp_run, "--set",
               "model.hidden=32", "--set", "data.batch_size=4", "--device", "cpu"]
     one, two = str(tmp_path / "one.json"), str(tmp_path / "two.json")
-    run(ddeval_cmd(*common, "--out", one))
-    run(ddeval_cmd(*common, "--out", two, nproc=2), timeout=240)
+    with torch_threads(1):
+        assert main(["--quiet", *common, "--out", one]) == 0
+    run_ranks([*common, "--out", two])
     with open(one) as f1, open(two) as f2:
         a, b = json.load(f1), json.load(f2)
     assert len(a["results"]) == 20 and a["results"] == b["results"]

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 import pytest
 import torch
 from ddeval_plugins.baselines.planners import EgoMLP
-from engine_utils import (EGO_MLP, GT_ORACLE, ddeval_cmd, final_weights, finish, kill_mid_run, model_config_file,
-                          run, start, torch_threads)
+from engine_utils import (EGO_MLP, GT_ORACLE, ddeval_cmd, final_weights, kill_mid_run, model_config_file,
+                          run, run_ranks, torch_threads)
 
 from ddeval.config import ConfigError, load_config
 from ddeval.engine import checkpoint as ck
@@ -109,22 +109,24 @@ def test_a_model_without_loss_is_refused(infos, tmp_path):
         train(exp, str(tmp_path / "w"), progress=False)
 
 
+def _sigkill_sets(infos, iterations):
+    return (f"data.infos_dir={infos}", f"train.iterations={iterations}", "train.checkpoint_interval=25",
+            "train.log_interval=1", "train.deterministic=True", "model.hidden=64")
+
+
 def _train_args(infos, wd, iterations, extra=()):
-    return ddeval_cmd("train", EGO_MLP, "--work-dir", wd, "--set", f"data.infos_dir={infos}",
-                      "--set", f"train.iterations={iterations}", "--set", "train.checkpoint_interval=25",
-                      "--set", "train.log_interval=1", "--set", "train.deterministic=True",
-                      "--set", "model.hidden=64", "--device", "cpu", *extra)
+    return ddeval_cmd("train", EGO_MLP, "--work-dir", wd, *[a for s in _sigkill_sets(infos, iterations)
+                                                            for a in ("--set", s)], "--device", "cpu", *extra)
 
 
 def test_resume_after_sigkill_is_bit_identical(infos, tmp_path):
-    total = 400
+    total = 160
     ref, cut = str(tmp_path / "ref"), str(tmp_path / "cut")
-    reference = start(_train_args(infos, ref, total))  # runs beside the killed one
-    killed_at = kill_mid_run(_train_args(infos, cut, total), cut, at_least=60)  # checkpoints every 25
+    killed_at = kill_mid_run(_train_args(infos, cut, total), cut, at_least=60,  # checkpoints every 25
+                             beside=lambda: _one_process(EGO_MLP, ref, _sigkill_sets(infos, total)))
     saved_at = torch.load(ck.WorkDir(cut).latest(), weights_only=True)["iteration"]
     assert saved_at <= killed_at < total  # iterations past the last checkpoint are lost and are redone
     run(_train_args(infos, cut, total, ["--resume"]))
-    finish(reference)
     a, b = final_weights(ref), final_weights(cut)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     def curve(wd):
@@ -134,16 +136,19 @@ def test_resume_after_sigkill_is_bit_identical(infos, tmp_path):
     assert len(read_jsonl(os.path.join(cut, "log.jsonl"), "resume")) == 1
 
 
+def _one_process(config: str, work_dir: str, sets: tuple = ()) -> None:
+    """The 1-process reference of a 2-process test, in this process (one thread, as the subprocesses run)."""
+    with torch_threads(1):
+        train(load_config(config, list(sets)), work_dir, device="cpu", progress=False)
+
+
 def test_two_processes_match_one_process(infos, tmp_path):
     # train_valid: every waypoint valid, so a per-rank mean of the L1 loss equals the global mean
-    def args(wd):
-        return ["train", EGO_MLP, "--work-dir", wd, "--set", f"data.infos_dir={infos}",
-                "--set", "data.train_split=train_valid", "--set", "data.batch_size=4",
-                "--set", "train.iterations=12", "--set", "train.log_interval=1",
-                "--set", "train.warmup_iters=2", "--set", "model.hidden=32", "--device", "cpu"]
+    sets = (f"data.infos_dir={infos}", "data.train_split=train_valid", "data.batch_size=4", "train.iterations=12",
+            "train.log_interval=1", "train.warmup_iters=2", "model.hidden=32")
     one, two = str(tmp_path / "one"), str(tmp_path / "two")
-    run(ddeval_cmd(*args(one)))
-    run(ddeval_cmd(*args(two), nproc=2), timeout=240)
+    _one_process(EGO_MLP, one, sets)
+    run_ranks(["train", EGO_MLP, "--work-dir", two, *[a for s in sets for a in ("--set", s)], "--device", "cpu"])
     c1 = [r["loss"] for r in read_jsonl(os.path.join(one, "log.jsonl"), "train")]
     c2 = [r["loss"] for r in read_jsonl(os.path.join(two, "log.jsonl"), "train")]
     assert len(c1) == len(c2) == 12
@@ -170,8 +175,8 @@ def test_a_parameter_without_gradient_trains_the_same_on_two_processes(infos, tm
     process does; before DDP the hand-made average filled in zeros and decayed it on 2 processes only."""
     cfg = model_config_file(str(tmp_path), infos, "BranchSkipConfig()", find_unused_parameters=True)
     one, two = str(tmp_path / "one"), str(tmp_path / "two")
-    run(ddeval_cmd("train", cfg, "--work-dir", one, "--device", "cpu"))
-    run(ddeval_cmd("train", cfg, "--work-dir", two, "--device", "cpu", nproc=2), timeout=240)
+    _one_process(cfg, one)
+    run_ranks(["train", cfg, "--work-dir", two, "--device", "cpu"])
     for wd in (one, two):
         steps = [_optimizer_steps(wd, it, "extra.weight") for it in range(1, 7)]
         assert steps == [0, 1, 1, 2, 2, 3]  # updated on iterations 2, 4, 6 only
@@ -186,8 +191,7 @@ def test_a_parameter_without_gradient_trains_the_same_on_two_processes(infos, tm
 
 def test_a_parameter_without_gradient_needs_find_unused_parameters(infos, tmp_path):
     cfg = model_config_file(str(tmp_path), infos, "BranchSkipConfig()", iterations=3)
-    proc = run(ddeval_cmd("train", cfg, "--work-dir", str(tmp_path / "w"), "--device", "cpu", nproc=2),
-               timeout=240, check=False)
+    proc = run_ranks(["train", cfg, "--work-dir", str(tmp_path / "w"), "--device", "cpu"], check=False)
     assert proc.returncode != 0 and "--set train.find_unused_parameters=True" in proc.stdout + proc.stderr
 
 
@@ -200,8 +204,8 @@ def test_a_nan_on_one_rank_skips_the_step_on_every_rank(infos, tmp_path):
     cfg1 = model_config_file(str(one_dir), infos, "RankNaNConfig(bad=(2,), rank=0)", iterations=4)
     cfg2 = model_config_file(str(two_dir), infos, "RankNaNConfig(bad=(2,), rank=1)", iterations=4)
     one, two = str(one_dir / "w"), str(two_dir / "w")
-    run(ddeval_cmd("train", cfg1, "--work-dir", one, "--device", "cpu"))
-    run(ddeval_cmd("train", cfg2, "--work-dir", two, "--device", "cpu", nproc=2), timeout=240)
+    _one_process(cfg1, one)
+    run_ranks(["train", cfg2, "--work-dir", two, "--device", "cpu"])
     for wd in (one, two):
         assert _records(wd, "nonfinite", "iter") == [2] and _records(wd, "train", "iter") == [1, 3, 4]
         w1, w2 = final_weights(wd, 1), final_weights(wd, 2)

@@ -173,3 +173,11 @@ def test_failed_generation_leaves_nothing(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError):
         generate.make_synthetic(str(tmp_path / "out"), "tiny", progress=False)
     assert os.listdir(tmp_path) == []
+
+
+def test_the_slow_first_order_names_existing_test_files():
+    from conftest import SLOW_FIRST
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    assert len(set(SLOW_FIRST)) == len(SLOW_FIRST)
+    assert [n for n in SLOW_FIRST if not os.path.isfile(os.path.join(here, n + ".py"))] == []

@@ -242,11 +242,15 @@ def test_generation_is_deterministic(tmp_path, seed):
                     h.update(open(os.path.join(d, f), "rb").read())
         return h.hexdigest()
 
+    def annotations(root: str) -> bytes:
+        return open(os.path.join(root, preset.version, "sample_annotation.json"), "rb").read()
+
     a = make_synthetic(str(tmp_path / "a"), preset, seed, (320, 180), workers=1, progress=False)
     b = make_synthetic(str(tmp_path / "b"), preset, seed, (320, 180), workers=1, progress=False)
-    c = make_synthetic(str(tmp_path / "c"), preset, seed + 1, (320, 180), workers=1, progress=False)
+    # another seed: another world, seen in its annotations (no JPEGs needed for that)
+    c = make_synthetic(str(tmp_path / "c"), preset, seed + 1, (320, 180), workers=1, progress=False, images=False)
     assert digest(a["path"]) == digest(b["path"])
-    assert digest(a["path"]) != digest(c["path"])
+    assert annotations(a["path"]) != annotations(c["path"])
 
 
 def test_mini_command_mix_covers_every_command():

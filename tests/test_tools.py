@@ -1,11 +1,15 @@
-"""tools/: the SparseDrive-style entry points, each run once for real in a subprocess on the tiny synthetic dataset
-(create_data, the four k-means kinds, train + test + score + compare of a tiny ego-MLP, cache_features of the tiny
-stage-2 model, dist_train.sh on 2 CPU processes), and the --help of each."""
+"""tools/: the SparseDrive-style entry points, each run once for real on the tiny synthetic dataset (create_data, the
+four k-means kinds, train + test + score + compare of a tiny ego-MLP, cache_features of the tiny stage-2 model, as
+`python tools/X.py` runs them but in this process; dist_train.sh and dist_test.sh on 2 CPU processes under torchrun),
+and the --help of each."""
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import pickle
+import runpy
 import shutil
 import subprocess
 import sys
@@ -30,8 +34,25 @@ def _run(*cmd: str, check: bool = True, timeout: float = 120) -> subprocess.Comp
     return proc
 
 
-def _tool(name: str, *args: str, **kw) -> subprocess.CompletedProcess:
-    return _run(sys.executable, os.path.join(ROOT, "tools", name), *args, **kw)
+def _tool(name: str, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+    """`python tools/NAME ARGS`, run as that command runs it (as __main__, with its folder first on sys.path and
+    ARGS in sys.argv) but in this process: each tool is a thin wrapper of `ddeval`, and one torch import serves them
+    all. Returns its exit code and what it printed."""
+    path = os.path.join(ROOT, "tools", name)
+    saved_argv, saved_path = sys.argv, list(sys.path)
+    out, err, code = io.StringIO(), io.StringIO(), 0
+    sys.argv, sys.path = [path, *args], [os.path.dirname(path), *sys.path]
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            runpy.run_path(path, run_name="__main__")
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    finally:
+        sys.argv, sys.path = saved_argv, saved_path
+    proc = subprocess.CompletedProcess([path, *args], code, out.getvalue(), err.getvalue())
+    if check and code != 0:
+        raise AssertionError(f"tools/{name} {' '.join(args)} -> {code}\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    return proc
 
 
 @pytest.fixture(scope="module")
@@ -132,13 +153,14 @@ def test_dist_train_and_dist_test_run_two_processes(infos, tmp_path):
     import torch
 
     assert torch.load(os.path.join(work, "iter_0000002.pt"), weights_only=True)["world_size"] == 2
-    # dist_test.sh: 2 processes write the same predictions as 1
-    two, one = str(tmp_path / "pred2.json"), str(tmp_path / "pred1.json")
+    # dist_test.sh: 2 processes write one file of the split (that 2 processes write what 1 writes is
+    # test_engine_test.py::test_two_processes_write_the_same_predictions)
+    two = str(tmp_path / "pred2.json")
     test_args = ["--data", infos, "--device", "cpu", "--cfg-options", "model.hidden=16", "--quiet"]
     _run("bash", os.path.join(ROOT, "tools", "dist_test.sh"), EGO_MLP, work, "2", "--out", two, *test_args,
          timeout=180)
-    _tool("test.py", EGO_MLP, work, "--out", one, *test_args)
-    assert json.load(open(two))["results"] == json.load(open(one))["results"]
+    written = json.load(open(two))
+    assert written["meta"]["world_size"] == 2 and len(written["results"]) == written["meta"]["num_samples"] == 10
     refused = _run("bash", os.path.join(ROOT, "tools", "dist_test.sh"), EGO_MLP, work, "2", "--eval", check=False)
     assert refused.returncode == 2 and "--eval" in refused.stderr
 

@@ -11,7 +11,7 @@ from typing import Tuple
 import numpy as np
 import pytest
 import torch
-from engine_utils import ROOT, ddeval_cmd, engine_infos, final_weights, run, torch_threads
+from engine_utils import ROOT, engine_infos, final_weights, run_ranks, torch_threads
 from scipy.optimize import linear_sum_assignment
 
 from ddeval.config import load_config
@@ -85,8 +85,8 @@ def test_stage2_two_processes_match_one_process(tiny_root, tmp_path_factory, tmp
     monkeypatch.setattr(targets, "_assign", rounded_assign)
     with torch_threads(1):
         train(load_config(STAGE2, sets), one, device="cpu", progress=False)
-    run(ddeval_cmd("train", _tie_break_config(str(tmp_path)), "--work-dir", two, "--device", "cpu",
-                   *[a for s in sets for a in ("--set", s)], nproc=2), timeout=400)
+    run_ranks(["train", _tie_break_config(str(tmp_path)), "--work-dir", two, "--device", "cpu",
+               *[a for s in sets for a in ("--set", s)]], timeout=400)
     r1, r2 = _records(one), _records(two)
     assert [r["iter"] for r in r1] == [r["iter"] for r in r2] == [1, 2, 3]
     names = sorted(k for k in r1[0] if k.startswith("loss_"))

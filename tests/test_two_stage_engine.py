@@ -9,12 +9,14 @@ import json
 import os
 from typing import Any, Dict, List, Sequence
 
-import pytest
 import torch
-from engine_utils import BackgroundRun, ddeval_cmd, run
+from engine_utils import ddeval_cmd, run_ranks, torch_threads
 from test_two_stage import FROZEN, HEAD, SMALL, STAGE2
 
+from ddeval.config import load_config
 from ddeval.engine import checkpoint as ck
+from ddeval.engine.test import run_test
+from ddeval.engine.train import train
 from ddeval.engine.train_log import read_jsonl
 
 TOTAL = 6  # sequences are 5 frames long: iteration 6 starts new sequences (queue and banks reset for them)
@@ -31,12 +33,6 @@ def _train(infos: str, wd: str, *more: str) -> List[str]:
     return ddeval_cmd("train", STAGE2, "--work-dir", wd, "--device", "cpu",
                       *_sets(SMALL + HEAD + FROZEN + [f"data.infos_dir={infos}", f"train.iterations={TOTAL}",
                                              "train.checkpoint_interval=2", "model.init_from=none"]), *more)
-
-
-@pytest.fixture(scope="module")
-def reference(infos, tmp_path_factory) -> BackgroundRun:
-    wd = str(tmp_path_factory.mktemp("stage2_engine") / "ref")
-    return BackgroundRun(_train(infos, wd), wd)
 
 
 def _curve(wd: str) -> List[tuple]:
@@ -58,18 +54,18 @@ def _load(wd: str) -> Dict[str, Any]:
     return torch.load(ck.WorkDir(wd).latest(), map_location="cpu", weights_only=True)
 
 
-def test_stage2_test_two_processes_write_what_one_writes(infos, reference, tmp_path):
+def test_stage2_test_two_processes_write_what_one_writes(infos, tmp_path):
     """Both tiny scenes (`both` split): each of the 2 processes runs one whole scene with its queue and banks; the
-    results (plans, candidates, detection, map and motion rows) equal the 1-process file's exactly."""
-
-    def test(out: str, nproc: int) -> Dict[str, Any]:
-        args = ["test", STAGE2, "--data", infos, "--checkpoint", reference.wd(), "--split", "both", "--out", out,
-                "--device", "cpu", *_sets(SMALL + HEAD + FROZEN + ["model.init_from=none"])]
-        run(ddeval_cmd(*args, nproc=nproc), timeout=400)
-        with open(out) as f:
-            return json.load(f)
-
-    p1, p2 = test(str(tmp_path / "one.json"), 1), test(str(tmp_path / "two.json"), 2)
+    results (plans, candidates, detection, map and motion rows) equal the 1-process file's exactly. The weights
+    come from a 2-iteration run (any weights prove it); the 1-process side runs in this process."""
+    sets = SMALL + HEAD + FROZEN + [f"data.infos_dir={infos}", "model.init_from=none"]
+    wd, one, two = str(tmp_path / "w"), str(tmp_path / "one.json"), str(tmp_path / "two.json")
+    with torch_threads(1):
+        train(load_config(STAGE2, sets + ["train.iterations=2"]), wd, device="cpu", progress=False)
+        run_test(load_config(STAGE2, sets), one, checkpoint=wd, split="both", device="cpu", progress=False)
+    run_ranks(["test", STAGE2, "--data", infos, "--checkpoint", wd, "--split", "both", "--out", two,
+               "--device", "cpu", *_sets(sets)], timeout=400)
+    p1, p2 = (json.load(open(path)) for path in (one, two))
     assert p1["meta"]["world_size"] == 1 and p2["meta"]["world_size"] == 2
     assert p1["meta"]["num_samples"] == p2["meta"]["num_samples"] == 20
     rows = [r["motion"]["trajectories"] for r in p1["results"].values()]

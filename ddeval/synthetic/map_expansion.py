@@ -1,6 +1,7 @@
 """Write a city as a nuScenes map-expansion JSON (version 1.3) and its semantic-prior PNG (global frame, metres)."""
 from __future__ import annotations
 
+import hashlib
 from typing import Dict, List
 
 import numpy as np
@@ -25,10 +26,13 @@ class _Builder:
         return token(self.location, *key)
 
     def nodes(self, points: np.ndarray, key) -> List[str]:
+        # token(location, "node", key, k) with the tuple's repr built once per ring (the same string, so the same
+        # MD5): this loop writes every map vertex, the bulk of make-synthetic's map time
+        prefix = f"({self.location!r}, 'node', {key!r}, "
         tokens = []
-        for k, (x, y) in enumerate(np.asarray(points, dtype=np.float64)):
-            t = self.token("node", key, k)
-            self.node.append({"token": t, "x": round(float(x), 6), "y": round(float(y), 6)})
+        for k, (x, y) in enumerate(np.asarray(points, dtype=np.float64).tolist()):
+            t = hashlib.md5(f"{prefix}{k!r})".encode()).hexdigest()
+            self.node.append({"token": t, "x": round(x, 6), "y": round(y, 6)})
             tokens.append(t)
         return tokens
 
@@ -38,17 +42,31 @@ class _Builder:
         return t
 
     def add_polygon(self, shape, key) -> str:
-        """`shape`: an (n, 2) ring or a shapely Polygon (holes kept)."""
-        from shapely.geometry import Polygon
+        """`shape`: an (n, 2) ring or a shapely Polygon (holes kept); written counter-clockwise, holes clockwise."""
         from shapely.geometry.polygon import orient
 
-        poly = orient(shape if not isinstance(shape, np.ndarray) else Polygon(shape), 1.0)
         t = self.token("polygon", key)
-        exterior = np.asarray(poly.exterior.coords)[:-1]
-        holes = [{"node_tokens": self.nodes(np.asarray(r.coords)[:-1], ("hole", key, h))}
-                 for h, r in enumerate(poly.interiors)]
+        if isinstance(shape, np.ndarray) or not shape.interiors:
+            ring = shape if isinstance(shape, np.ndarray) else np.asarray(shape.exterior.coords)
+            exterior, holes = _counter_clockwise(ring), []
+        else:
+            poly = orient(shape, 1.0)
+            exterior = np.asarray(poly.exterior.coords)[:-1]
+            holes = [{"node_tokens": self.nodes(np.asarray(r.coords)[:-1], ("hole", key, h))}
+                     for h, r in enumerate(poly.interiors)]
         self.polygon.append({"token": t, "exterior_node_tokens": self.nodes(exterior, ("poly", key)), "holes": holes})
         return t
+
+
+def _counter_clockwise(ring: np.ndarray) -> np.ndarray:
+    """An open (n, 2) ring (float64) counter-clockwise from its first vertex: what shapely's ``orient(Polygon(ring),
+    1.0)`` gives (reversed, first vertex kept, when the shoelace area is negative), without building the polygon."""
+    ring = np.asarray(ring, dtype=np.float64)
+    if len(ring) > 1 and np.array_equal(ring[0], ring[-1]):
+        ring = ring[:-1]
+    x, y = ring[:, 0], ring[:, 1]
+    area = 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+    return ring if area >= 0.0 else np.concatenate([ring[:1], ring[:0:-1]])
 
 
 def city_to_map_json(city: City) -> Dict:
