@@ -19,7 +19,7 @@ $(STAMP): setup.cfg pyproject.toml
 	$(PY) -m pip install --quiet --no-compile -e ".[dev]"
 	@# byte-compile on every core (pip does it on one: half of the set-up time); the few files of other Python
 	@# versions that do not compile (torch's py312 test helpers) are compiled by no one, as pip skips them too
-	-$(PY) -m compileall -q -j 0 $(VENV)/lib > /dev/null 2>&1
+	$(PY) -m compileall -q -j 0 $(VENV)/lib > /dev/null 2>&1 || true
 	touch $(STAMP)
 
 demo: setup

@@ -181,17 +181,24 @@ def test_map_expansion_loads_and_returns_drawn_elements(tiny_root):
         # the arcline paths (Dubins curves) trace the lane centre lines the traffic drives on
         lanes = nmap.discretize_lanes(list(nmap.arcline_path_3), 0.5)
         for lane_token, poses in lanes.items():
-            path = _densify(city.paths[lane_token].points, 0.02)
+            path = np.asarray(city.paths[lane_token].points, dtype=np.float64)
             poses = np.asarray(poses)[:, :2]
-            gap = np.linalg.norm(poses[:, None] - path[None], axis=-1).min(axis=1)
-            assert gap.max() < 0.05, lane_token
+            assert _distance_to_polyline(poses, path).max() < 0.05, lane_token
             assert np.linalg.norm(poses[-1] - path[-1]) < 0.5
 
 
-def _densify(points: np.ndarray, step: float) -> np.ndarray:
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-    grid = np.arange(0.0, s[-1], step)
-    return np.stack([np.interp(grid, s, points[:, 0]), np.interp(grid, s, points[:, 1])], axis=1)
+def _distance_to_polyline(points: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """Distance (m) of each point (n, 2) to the polyline ``line`` (m, 2): to the nearest point of its segments."""
+    start, seg = line[:-1], np.diff(line, axis=0)
+    rel = points[:, None] - start[None]  # (n, m-1, 2)
+    t = np.clip((rel * seg[None]).sum(-1) / np.maximum((seg ** 2).sum(-1), 1e-12)[None], 0.0, 1.0)
+    return np.linalg.norm(rel - t[..., None] * seg[None], axis=-1).min(axis=1)
+
+
+def test_distance_to_polyline_is_to_the_segments_not_the_vertices():
+    line = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
+    points = np.array([[5.0, 2.0], [12.0, 5.0], [-3.0, -4.0], [10.0, 10.0]])
+    assert np.allclose(_distance_to_polyline(points, line), [2.0, 2.0, 5.0, 0.0])
 
 
 def test_can_bus_messages_for_every_scene(tiny_root, tiny_nusc):
