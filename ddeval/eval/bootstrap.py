@@ -21,7 +21,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 import pandas as pd
 
-from ddeval.metrics.planning_results import REPORT_KEYS, convention_of
+from ddeval.metrics.planning_results import COLUMNS, REPORT_KEYS, convention_of
 from ddeval.metrics.protocols import PlanningProtocol
 from ddeval.vocab import COMMANDS
 
@@ -32,8 +32,6 @@ LEVEL = 0.95
 #: from one scene's value to the other's; measured on subsets of a 150-scene val, the width follows 1 / sqrt(S)
 #: within about 5 % from 10-20 scenes on, and is about a third of that at 2: docs/scoring.md).
 FEW_SCENES = 10
-#: The four columns of every figure: the card's report steps (1 / 2 / 3 s) and their mean.
-COLUMNS = ("1s", "2s", "3s", "avg")
 
 
 def method_block(resamples: int, seed: int) -> Dict[str, Any]:

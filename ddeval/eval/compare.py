@@ -37,12 +37,12 @@ from ddeval.eval.data_ref import DataRef
 from ddeval.eval.intervals_table import CI_NOTE, CI_STYLES, ci_suffix
 from ddeval.eval.published import PUBLISHED_ONLY_PROTOCOLS, PUBLISHED_PLANNING, PublishedRow, known_protocol
 from ddeval.eval.timing import load_timing, timing_entries, timing_note
+from ddeval.metrics.planning_results import COLUMNS
 from ddeval.metrics.protocols import PROTOCOLS
 
 __all__ = ["compare", "table_rows", "FORMATS"]
 
 FORMATS = ("markdown", "latex", "csv")
-STEPS = ("1s", "2s", "3s", "avg")
 QUANTITIES = ("L2", "Col")
 UNITS = {"L2": "m", "Col": "%"}
 
@@ -377,7 +377,7 @@ def _render(rows: Sequence[_Row], fmt: str, digits: int, time_note: str = "", ci
     notes = _protocol_notes(groups)
     shown = list(dict.fromkeys(e.note for e in extras if e.note)) + ([CI_NOTE[ci]] if ci else [])
     if fmt == "markdown":
-        head = ["method", "data"] + [f"{q} {s} ({UNITS[q]}) [{p}]" for q, p in groups for s in STEPS] + [
+        head = ["method", "data"] + [f"{q} {s} ({UNITS[q]}) [{p}]" for q, p in groups for s in COLUMNS] + [
             e.md for e in extras]
         lines = [data_line(rows), "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         lines += ["| " + " | ".join([lab, m] + [c or "–" for c in cs]) + " |"
@@ -390,7 +390,7 @@ def _render(rows: Sequence[_Row], fmt: str, digits: int, time_note: str = "", ci
     top = " & ".join(["", ""] + [rf"\multicolumn{{4}}{{c}}{{{q} ({_latex_escape(UNITS[q])}), "
                                  rf"\texttt{{{_latex_escape(p)}}}}}" for q, p in groups]
                      + [e.tex for e in extras])
-    sub = " & ".join(["Method", "Data"] + list(STEPS) * len(groups) + [""] * len(extras))
+    sub = " & ".join(["Method", "Data"] + list(COLUMNS) * len(groups) + [""] * len(extras))
     body = [" & ".join([_latex_escape(lab), m] + [c or "--" for c in cs]) + r" \\"
             for lab, m, cs in zip(labels, markers, cells)]
     lines = ["% " + data_line(rows), rf"\begin{{tabular}}{{{spec}}}", r"\hline", top + r" \\",
@@ -454,7 +454,7 @@ def compare(results: Sequence[Any] = (), published: Union[None, str, Sequence[An
         cells = _cells(every, groups, digits, fmt, extras)
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
-        w.writerow(["method", "kind", "source", "data"] + [f"{q}_{s}[{p}]" for q, p in groups for s in STEPS]
+        w.writerow(["method", "kind", "source", "data"] + [f"{q}_{s}[{p}]" for q, p in groups for s in COLUMNS]
                    + [e.csv for e in extras] + (_ci_header(groups) if ci else []))
         for r, c in zip(every, cells):
             w.writerow([r.name, r.kind, r.source, r.data.label()] + c + (_ci_csv(r, groups, digits) if ci else []))
@@ -468,7 +468,7 @@ def compare(results: Sequence[Any] = (), published: Union[None, str, Sequence[An
 
 def _ci_header(groups: Sequence[Tuple[str, str]]) -> List[str]:
     """CSV ``--ci`` columns: the 95 % interval's ends of every group column."""
-    return [f"{q}_{s}[{p}]_{end}" for q, p in groups for s in STEPS for end in ("lo", "hi")]
+    return [f"{q}_{s}[{p}]_{end}" for q, p in groups for s in COLUMNS for end in ("lo", "hi")]
 
 
 def _ci_csv(row: _Row, groups: Sequence[Tuple[str, str]], digits: int) -> List[str]:

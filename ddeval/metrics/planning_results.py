@@ -21,6 +21,8 @@ from ddeval.vocab import COMMANDS
 _F32 = np.float32
 #: Per-sample flags reported as rates (``per_step`` keys), in table order.
 REPORT_KEYS = ("obj_col", "obj_box_col", "gt_col", "obj_box_col_plus", "obj_col_plus")
+#: The columns of every planning figure (metrics.json, tables, intervals): the three horizons and their average.
+COLUMNS = ("1s", "2s", "3s", "avg")
 
 
 # ---------------------------------------------------------------------------------------- accumulators
