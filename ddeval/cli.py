@@ -48,6 +48,9 @@ COMMANDS: Dict[str, tuple] = {
     "convert-checkpoint": ("ddeval.engine.convert_checkpoint", "add_arguments", "run",
                            "map a released SparseDrive checkpoint (mmcv .pth) onto a config's model, strictly, and "
                            "write a ddeval weights file"),
+    "benchmark": ("ddeval.engine.benchmark", "add_arguments", "run",
+                  "latency, FPS and peak memory of a model per module (backbone, FPN, heads, each denoising call, "
+                  "decoding, copies) on real or synthetic frames; JSON + Markdown"),
     "demo": ("ddeval.demo", "add_arguments", "run", "the main job on the synthetic dataset (generates it if absent)"),
 }
 

@@ -19,7 +19,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EGO_MLP = os.path.join(ROOT, "configs", "baselines", "ego_mlp.py")
 PY_TOOLS = ("train.py", "test.py", "create_data.py", "score.py", "compare.py", "visualize.py", "kmeans/kmeans_plan.py",
             "kmeans/kmeans_motion.py", "kmeans/kmeans_det.py", "kmeans/kmeans_map.py", "cache_features.py",
-            "convert_checkpoint.py")
+            "convert_checkpoint.py", "benchmark.py")
 
 
 def _run(*cmd: str, check: bool = True, timeout: float = 120) -> subprocess.CompletedProcess:

@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from ddeval.errors import InputError
+from ddeval.profiling import section
 from ddeval_plugins.motion_planning.head import MotionPlanningHead, MotionPlanOutput
 from ddeval_plugins.motion_planning.instance_queue import InstanceQueue
 from ddeval_plugins.motion_planning.layers import motion_operation_order
@@ -197,6 +198,11 @@ class DiffusionPlanningHead(MotionPlanningHead):
         """One call of the cascade: traj (B, N, T, 2) per-step displacements (m), timesteps (B,) labels ->
         per cascade layer cls (B, N) and reg (B, N, T, 2). Layer 1 pools at `traj`, layer k + 1 at layer k's reg
         (not detached: gradients reach the sampling locations)."""
+        with section("denoise"):
+            return self._decode(traj, timesteps, ctx)
+
+    def _decode(self, traj: torch.Tensor, timesteps: torch.Tensor,
+                ctx: DecoderContext) -> Tuple[List[torch.Tensor], List[torch.Tensor]]:
         b, n = traj.shape[:2]
         self._call_labels.append(timesteps.detach().long().cpu())
         h = self.plan_pos_encoder(sine_embedding(traj, WAYPOINT_EMBED_DIMS).flatten(-2))
@@ -249,7 +255,8 @@ class DiffusionPlanningHead(MotionPlanningHead):
             clean = anchors if self.prior == "anchors" else self.gt_copies(gt_trajectory, anchors)
             out = self.train_pass(motion, ctx, anchors, clean, noise, generator, timesteps)
         else:
-            out = self.sample(motion, ctx, anchors, noise, generator)
+            with section("sampling"):
+                out = self.sample(motion, ctx, anchors, noise, generator)
         out.call_labels = torch.stack(self._call_labels, 1)
         return out
 
@@ -305,21 +312,30 @@ class DiffusionPlanningHead(MotionPlanningHead):
         b, k = anchors.shape[:2]
         n = self.num_modes
         index = self.start_index(n, k, anchors)
-        eps = self._noise((b, n) + tuple(anchors.shape[2:]), noise, generator, anchors)
+        eps = self._noise((b, n) + tuple(anchors.shape[2:]), noise, generator, anchors).float()
         s = self.schedule
         sample = eps
-        if self.prior == "anchors":
-            start = self.normalizer.normalize(anchors[:, index])
-            sample = self.diffusion.add_noise(start, eps, torch.full((b,), s.start_t))
+        with fp32(anchors):
+            if self.prior == "anchors":
+                start = self.normalizer.normalize(anchors[:, index].float())
+                sample = self.diffusion.add_noise(start, eps, torch.full((b,), s.start_t))
         cls: List[torch.Tensor] = []
         reg: List[torch.Tensor] = []
         for label, target in zip(s.labels, s.targets):
-            traj = self.normalizer.denormalize(sample.clamp(-1.0, 1.0))
+            with fp32(anchors):
+                traj = self.normalizer.denormalize(sample.clamp(-1.0, 1.0))
             cls, reg = self.decode(traj, torch.full((b,), label, device=anchors.device), ctx)
-            sample = self.diffusion.step(self.normalizer.normalize(reg[-1]), label, sample, target)
-        out = reg[-1] if s.raw_output else self.normalizer.denormalize(sample)
+            with fp32(anchors):
+                sample = self.diffusion.step(self.normalizer.normalize(reg[-1].float()), label, sample, target)
+        out = reg[-1].float() if s.raw_output else self.normalizer.denormalize(sample)
         return DiffusionPlanOutput(motion, anchors, cls, reg, out, self.output_logits(cls[-1]), labels=s.labels,
                                    noise=eps, anchor_index=index, prior=self.prior)
+
+
+def fp32(like: torch.Tensor) -> Any:
+    """Autocast off on ``like``'s device: the DDIM arithmetic (noise, normalisation, steps) stays in float32 under
+    ``--amp`` (its small noise levels do not survive fp16)."""
+    return torch.autocast(device_type=like.device.type, enabled=False)
 
 
 def build_diffusion_head(motion_anchor: np.ndarray, plan_anchor: np.ndarray, embed_dims: int = 256,

@@ -21,6 +21,7 @@ from typing import Any, Dict, Mapping, Optional, Tuple
 import torch
 
 from ddeval.errors import InputError
+from ddeval.profiling import section
 from ddeval.interfaces import PlanOutput, Prediction
 from ddeval_plugins.motion_planning.decode import decode_planning
 from ddeval_plugins.motion_planning.model import SparseDrivePlanner
@@ -122,14 +123,15 @@ class DiffusionDrivePlanner(SparseDrivePlanner):
         mode (B,), all_candidates (B, 3, N, T, 2) / all_scores (B, 3, N) (the 3 command rows, as SparseDrive's; only
         the command row is rescored), decoder_calls (B,) long and timestep_labels (B, decoder_calls) long (the label
         of each decoder call of this frame)."""
-        det = out.det
-        logits = dp.logits[:, None].repeat(1, 1, 3)
-        steps = dp.trajectories[:, None].repeat(1, 1, 3, 1, 1)
-        plan = decode_planning(logits, steps, self.command(batch), dp.motion.motion_classification[-1],
-                               dp.motion.motion_prediction[-1], det.prediction[-1], det.classification[-1],
-                               self.use_rescore, self.rescore_reference_bug)
-        labels = dp.call_labels
-        calls = torch.full((labels.shape[0],), labels.shape[1], dtype=torch.long)
+        with section("decode plan + rescore"):
+            det = out.det
+            logits = dp.logits[:, None].repeat(1, 1, 3)
+            steps = dp.trajectories[:, None].repeat(1, 1, 3, 1, 1)
+            plan = decode_planning(logits, steps, self.command(batch), dp.motion.motion_classification[-1],
+                                   dp.motion.motion_prediction[-1], det.prediction[-1], det.classification[-1],
+                                   self.use_rescore, self.rescore_reference_bug)
+            labels = dp.call_labels
+            calls = torch.full((labels.shape[0],), labels.shape[1], dtype=torch.long)
         return PlanOutput(plan["plan"], plan["candidates"], plan["scores"],
                           {"noise": dp.noise, "anchor_index": dp.anchor_index, "mode": plan["mode"],
                            "all_candidates": plan["all_candidates"], "all_scores": plan["all_scores"],

@@ -15,6 +15,7 @@ import torch
 from torch import nn
 
 from ddeval.errors import InputError
+from ddeval.profiling import section
 from ddeval_plugins.sparse_perception.blocks import graph_attention
 from ddeval_plugins.sparse_perception.head import HeadOutput
 from ddeval_plugins.sparse_perception.instance_bank import topk_gather
@@ -122,24 +123,25 @@ class MotionPlanningHead(nn.Module):
         feat, embed = torch.cat([feat, q.ego_feature], 1), torch.cat([embed, ego_embed], 1)
         out = MotionPlanOutput(agent_keys=feat_sel, agent_key_embeds=embed_sel, map_keys=map_sel,
                                map_key_embeds=map_embed_sel, queue=q)
-        for op, layer in zip(self.layers.operation_order, self.layers):
-            if op == "temp_gnn":
-                feat = self._graph(layer, feat.flatten(0, 1)[:, None], temp_feat, temp_feat,
-                                   embed.flatten(0, 1)[:, None], temp_embed, key_padding_mask=temp_mask)
-                feat = feat.reshape(b, a + 1, d)
-            elif op == "gnn":
-                feat = self._graph(layer, feat, feat_sel, feat_sel, embed, embed_sel)
-            elif op == "cross_gnn":
-                feat = layer(feat, map_sel, None, query_pos=embed, key_pos=map_embed_sel)
-            elif op in ("norm", "ffn"):
-                feat = layer(feat)
-            else:  # refine
-                h = feat + embed
-                out.plan_query = plan_q + h[:, a:, None]
-                preds = layer(motion_q + h[:, :a, None], out.plan_query, feat[:, a:], embed[:, a:])
-                for lst, p in zip((out.motion_classification, out.motion_prediction, out.plan_classification,
-                                   out.plan_prediction, out.plan_status), preds):
-                    lst.append(p)
+        with section("interaction"):
+            for op, layer in zip(self.layers.operation_order, self.layers):
+                if op == "temp_gnn":
+                    feat = self._graph(layer, feat.flatten(0, 1)[:, None], temp_feat, temp_feat,
+                                       embed.flatten(0, 1)[:, None], temp_embed, key_padding_mask=temp_mask)
+                    feat = feat.reshape(b, a + 1, d)
+                elif op == "gnn":
+                    feat = self._graph(layer, feat, feat_sel, feat_sel, embed, embed_sel)
+                elif op == "cross_gnn":
+                    feat = layer(feat, map_sel, None, query_pos=embed, key_pos=map_embed_sel)
+                elif op in ("norm", "ffn"):
+                    feat = layer(feat)
+                else:  # refine
+                    h = feat + embed
+                    out.plan_query = plan_q + h[:, a:, None]
+                    preds = layer(motion_q + h[:, :a, None], out.plan_query, feat[:, a:], embed[:, a:])
+                    for lst, p in zip((out.motion_classification, out.motion_prediction, out.plan_classification,
+                                       out.plan_prediction, out.plan_status), preds):
+                        lst.append(p)
         self.instance_queue.cache(det_conf, det.instance_id, metas["T_global"], feat[:, a:], out.plan_status[-1])
         out.period, out.ego_period = self.instance_queue.period, self.instance_queue.ego_period
         return out

@@ -17,6 +17,7 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple
 import torch
 
 from ddeval.errors import InputError
+from ddeval.profiling import section
 from ddeval.interfaces import CACHED_FEATURES, InputSpec, PlanOutput, Prediction
 from ddeval_plugins.sparse_perception.head import HeadOutput
 from ddeval_plugins.sparse_perception.model import OPTIONAL_META_KEYS, PerceptionOutput, SparsePerception
@@ -156,11 +157,13 @@ class SparseDrivePlanner(SparsePerception):
         """`Prediction.extras` of a frame: "motion" (the decoded boxes' forecasts, `decode_motion`), "ego_status"
         (B, 10) and, with `raw_outputs`, "raw" (`raw_motion_outputs`: every slot's motion logits and per-step
         displacements, the periods, the queued boxes and their key mask)."""
-        cls, reg = mp.motion_classification[-1], mp.motion_prediction[-1]
-        extras: Dict[str, Any] = {"motion": decode_motion(cls, reg, decoded), "ego_status": mp.plan_status[-1][:, 0]}
-        if self.raw_outputs:
-            q = mp.queue
-            extras["raw"] = raw_motion_outputs(cls, reg, mp.period, mp.ego_period, q.temp_anchor, q.temp_mask)
+        with section("decode motion"):
+            cls, reg = mp.motion_classification[-1], mp.motion_prediction[-1]
+            extras: Dict[str, Any] = {"motion": decode_motion(cls, reg, decoded),
+                                      "ego_status": mp.plan_status[-1][:, 0]}
+            if self.raw_outputs:
+                q = mp.queue
+                extras["raw"] = raw_motion_outputs(cls, reg, mp.period, mp.ego_period, q.temp_anchor, q.temp_mask)
         return extras
 
     # -- frozen perception: cached planner inputs ----------------------------------------------------------------
@@ -236,12 +239,13 @@ class SparseDrivePlanner(SparsePerception):
         out, mp = self.run(batch)
         decoded = self.decode_perception(out, batch)
         pred = self.perception_prediction(decoded)
-        det = out.det
-        plan = decode_planning(mp.plan_classification[-1], mp.plan_prediction[-1], batch["command"],
-                               mp.motion_classification[-1], mp.motion_prediction[-1], det.prediction[-1],
-                               det.classification[-1], self.use_rescore, self.rescore_reference_bug)
-        plan_out = PlanOutput(plan["plan"], plan["candidates"], plan["scores"],
-                              {"all_candidates": plan["all_candidates"], "all_scores": plan["all_scores"]})
+        with section("decode plan + rescore"):
+            det = out.det
+            plan = decode_planning(mp.plan_classification[-1], mp.plan_prediction[-1], batch["command"],
+                                   mp.motion_classification[-1], mp.motion_prediction[-1], det.prediction[-1],
+                                   det.classification[-1], self.use_rescore, self.rescore_reference_bug)
+            plan_out = PlanOutput(plan["plan"], plan["candidates"], plan["scores"],
+                                  {"all_candidates": plan["all_candidates"], "all_scores": plan["all_scores"]})
         return Prediction(plan=plan_out, detection=pred.detection, map=pred.map,
                           extras=self.frame_extras(mp, decoded))
 

@@ -46,8 +46,15 @@ def aggregate(feature_maps: Sequence[torch.Tensor], points_2d: torch.Tensor, wei
         weights: (B, A, N, L, K, G) with C divisible by G; group g owns channels g*C/G ... (g+1)*C/G - 1.
 
     Returns:
-        (B, A, C).
+        (B, A, C) float32: autocast is off inside (the deformable sampling is kept in fp32, as SparseDrive's
+        maintainers advise for its CUDA op).
     """
+    with torch.autocast(device_type=points_2d.device.type, enabled=False):  # sampling stays fp32 under --amp
+        return _aggregate_fp32([f.float() for f in feature_maps], points_2d.float(), weights.float())
+
+
+def _aggregate_fp32(feature_maps: Sequence[torch.Tensor], points_2d: torch.Tensor,
+                    weights: torch.Tensor) -> torch.Tensor:
     b, n, a, k, _ = points_2d.shape
     g = weights.shape[-1]
     valid = ((points_2d > 0) & (points_2d < 1)).all(dim=-1)  # (B, N, A, K)

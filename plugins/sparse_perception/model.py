@@ -16,6 +16,7 @@ from typing import Any, Dict, List, Mapping, Optional
 import torch
 
 from ddeval.errors import InputError
+from ddeval.profiling import section
 from ddeval.interfaces import Detections, DrivingModel, InputSpec, MapPolylines, Prediction
 from ddeval.vocab import DETECTION_CLASSES, MAP_CLASSES
 
@@ -142,15 +143,16 @@ class SparsePerception(DrivingModel):
 
     def decode_perception(self, out: PerceptionOutput, batch: Mapping[str, Any]) -> List[Dict[str, Any]]:
         """What `predict` returns, from an existing `perceive` output."""
-        dets = self.det_head.decode(out.det)
-        maps = self.map_head.decode(out.map) if self.map_head is not None else [{} for _ in dets]
-        tokens = batch.get("token", [None] * len(dets))
-        results = []
-        for token, d, m in zip(tokens, dets, maps):
-            r: Dict[str, Any] = {"token": token, **d}
-            if m:
-                r.update({"vectors": m["vectors"], "map_scores": m["scores"], "map_labels": m["labels"]})
-            results.append(r)
+        with section("decode detection + map"):
+            dets = self.det_head.decode(out.det)
+            maps = self.map_head.decode(out.map) if self.map_head is not None else [{} for _ in dets]
+            tokens = batch.get("token", [None] * len(dets))
+            results = []
+            for token, d, m in zip(tokens, dets, maps):
+                r: Dict[str, Any] = {"token": token, **d}
+                if m:
+                    r.update({"vectors": m["vectors"], "map_scores": m["scores"], "map_labels": m["labels"]})
+                results.append(r)
         return results
 
     @torch.no_grad()

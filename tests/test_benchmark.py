@@ -1,0 +1,191 @@
+"""`ddeval benchmark` with known answers: a model that sleeps a known time per module shows the warm-up dropped and
+each timed iteration counted once, its per-module times add up to the frame with the reported remainder, repeated
+calls get one row each; the span bookkeeping, the synthetic cameras, the fp32 deformable sampling under autocast,
+the CLI's errors and files."""
+import json
+import math
+import time
+
+import pytest
+import torch
+from torch import nn
+
+from ddeval.cli import main
+from ddeval.engine.bench_frames import camera_projections, synthetic_stream
+from ddeval.engine.benchmark import Settings, benchmark_model, summarise
+from ddeval.interfaces import DrivingModel, InputSpec, PlanOutput, Prediction
+from ddeval.profiling import Clock, SpanRecorder, per_iteration_totals, section
+
+MS = 1e-3
+WARMUP, ITERS = 2, 4
+GLUE_MS = 6.0  # slept in the model's own forward, outside every module and section
+
+
+class Sleeper(nn.Module):
+    """Sleeps `base_ms + step_ms * k` on its k-th call (k from 0): the time of every call is known."""
+
+    def __init__(self, base_ms: float, step_ms: float = 0.0):
+        super().__init__()
+        self.base_ms, self.step_ms, self.calls = base_ms, step_ms, 0
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        time.sleep((self.base_ms + self.step_ms * self.calls) * MS)
+        self.calls += 1
+        return x
+
+
+class SleepyPlanner(DrivingModel):
+    """`encoder` 20 ms + 20 ms per call so far, `head` 5 ms called twice a frame, a 4 ms "decode" section and
+    GLUE_MS of its own."""
+
+    inputs = InputSpec(ego_status=True)
+    tasks = ("planning",)
+
+    def __init__(self):
+        super().__init__()
+        self.encoder, self.head = Sleeper(20.0, 20.0), Sleeper(5.0)
+        self.frames = 0
+
+    def reset(self) -> None:
+        pass
+
+    def infer(self, batch):
+        self.frames += 1
+        x = self.head(self.head(self.encoder(batch["ego_status"])))
+        with section("decode"):
+            time.sleep(4 * MS)
+        time.sleep(GLUE_MS * MS)
+        return Prediction(plan=PlanOutput(plan=x.new_zeros(x.shape[0], 6, 2)))
+
+
+def _run(model):
+    frames = synthetic_stream(1, (64, 32))
+    return benchmark_model(model.eval(), frames, Settings(warmup=WARMUP, iters=ITERS), progress=False)
+
+
+def _row(result, path):
+    return next(r for r in result["rows"] if r["path"] == path)
+
+
+def test_warmup_is_dropped_and_each_timed_iteration_counted_once():
+    model = SleepyPlanner()
+    result = _run(model)
+    assert model.frames == WARMUP + ITERS and result["timed_iterations"] == ITERS
+    enc = _row(result, "frame/encoder")["ms_per_iteration"]
+    # call k sleeps 20 + 20 k ms: the timed calls are k = 2..5 (60, 80, 100, 120 ms), once each and in order; the
+    # warm-up calls (20, 40 ms) are not among them (time.sleep only overshoots; a loaded machine may add ms)
+    assert len(enc) == ITERS
+    assert all(want <= got < want + 20 for got, want in zip(enc, (60, 80, 100, 120)))
+    frame = _row(result, "frame")["ms_per_iteration"]
+    assert len(frame) == ITERS and all(f > e for f, e in zip(frame, enc))
+    assert result["fps"] == pytest.approx(1e3 / result["frame_ms"]["median"])
+
+
+def test_module_times_add_up_to_the_frame_with_the_reported_remainder():
+    result = _run(SleepyPlanner())
+    frame = _row(result, "frame")
+    children = [r for r in result["rows"] if r["path"].count("/") == 1 and "#" not in r["path"]]
+    names = [r["path"] for r in children]
+    assert names == ["frame/host-to-device copy", "frame/encoder", "frame/head", "frame/decode",
+                     "frame/device-to-host copy", "frame/unattributed"]
+    total = sum(r["ms"]["mean"] for r in children)
+    assert total == pytest.approx(frame["ms"]["mean"], rel=1e-9)
+    assert sum(r["share_of_frame"] for r in children) == pytest.approx(1.0)
+    rest = _row(result, "frame/unattributed")["ms"]
+    assert GLUE_MS <= rest["median"] < GLUE_MS + 20  # the model's own sleep is what the modules do not cover
+    per_iteration = [r["ms_per_iteration"] for r in children]
+    assert [sum(v) for v in zip(*per_iteration)] == pytest.approx(frame["ms_per_iteration"], abs=1e-3)
+    head = _row(result, "frame/head")
+    assert head["calls_per_iter"] == 2 and 10 <= head["ms"]["median"] < 50
+    calls = [_row(result, f"frame/head#{k}")["ms_per_iteration"] for k in (1, 2)]
+    assert [a + b for a, b in zip(*calls)] == pytest.approx(head["ms_per_iteration"], abs=1e-3)
+    assert all(5 <= c < 30 for c in calls[0] + calls[1])
+    assert 4 <= _row(result, "frame/decode")["ms"]["median"] < 30
+
+
+def test_per_iteration_totals_rows_and_nested_remainders():
+    spans = [("frame", 10.0), ("frame/a", 3.0), ("frame/a/x", 1.0), ("frame/a/x", 1.5), ("frame/b", 2.0)]
+    totals = per_iteration_totals(spans)
+    assert totals == {"frame": (10.0, 1), "frame/a": (3.0, 1), "frame/a/x": (2.5, 2), "frame/b": (2.0, 1),
+                      "frame/a/x#1": (1.0, 1), "frame/a/x#2": (1.5, 1)}
+    rows = {r["path"]: r for r in summarise([totals, totals])}
+    assert rows["frame/unattributed"]["ms"]["median"] == pytest.approx(5.0)
+    assert rows["frame/a/unattributed"]["ms"]["median"] == pytest.approx(0.5)
+    assert "frame/a/x/unattributed" not in rows  # x has no children
+    order = list(rows)
+    assert order.index("frame/a/x#2") < order.index("frame/a/unattributed") < order.index("frame/b")
+
+
+def test_span_recorder_nesting_and_mismatch():
+    rec = SpanRecorder(Clock(torch.device("cpu")))
+    with rec:
+        rec.begin()
+        with section("outer"):
+            with section("inner"):
+                pass
+        assert [p for p, _ in rec.end()] == ["outer", "outer/inner"]
+        rec.begin()
+        rec.open("a")
+        with pytest.raises(RuntimeError, match="closed while"):
+            rec.close("b")
+        with pytest.raises(RuntimeError, match="already active"):
+            with SpanRecorder(Clock(torch.device("cpu"))):
+                pass
+    with section("no recorder"):  # a no-op outside a recorder
+        pass
+
+
+def test_synthetic_cameras_look_at_their_yaw():
+    w, h = 704, 256
+    proj = camera_projections(w, h)
+    for cam, yaw in ((0, 0.0), (2, 55.0), (3, 180.0), (5, -110.0)):
+        a = math.radians(yaw)
+        point = torch.tensor([-10 * math.sin(a), 10 * math.cos(a), 0.0, 1.0])  # 10 m along the camera's view
+        uvw = proj[cam] @ point
+        assert uvw[2] == pytest.approx(10.0, abs=1e-5)
+        assert (uvw[:2] / uvw[2]).tolist() == pytest.approx([w / 2, h / 2], abs=1e-3)
+
+
+def test_deformable_sampling_stays_fp32_under_autocast():
+    from ddeval_plugins.sparse_perception.deformable import aggregate
+
+    g = torch.Generator().manual_seed(0)
+    maps = [torch.randn(1, 2, 8, 6, 10, generator=g), torch.randn(1, 2, 8, 3, 5, generator=g)]
+    points = torch.rand(1, 2, 5, 3, 2, generator=g)
+    weights = torch.rand(1, 5, 2, 2, 3, 4, generator=g)
+    want = aggregate(maps, points, weights)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = aggregate([m.bfloat16() for m in maps], points, weights)
+    assert got.dtype == torch.float32
+    assert torch.allclose(got, aggregate([m.bfloat16().float() for m in maps], points, weights))
+    assert torch.allclose(got, want, atol=0.1)
+
+
+CV = "configs/baselines/constant_velocity.py"
+
+
+def test_cli_writes_json_and_markdown_and_refuses_to_overwrite(tmp_path, capsys):
+    out = tmp_path / "cv.json"
+    assert main(["--quiet", "benchmark", CV, "--iters", "3", "--warmup", "1", "--threads", "1",
+                 "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["schema"] == "ddeval.benchmark" and doc["settings"]["iters"] == 3
+    assert doc["result"]["timed_iterations"] == 3 and doc["frames"]["kind"] == "synthetic"
+    assert doc["environment"]["torch_threads"] == 1 and "load_average_1_5_15" in doc["environment"]
+    table = (tmp_path / "cv.md").read_text()
+    assert "| frame | 1 |" in table and "FPS" in table
+    before = out.read_text()
+    assert main(["benchmark", CV, "--iters", "1", "--out", str(out)]) == 2
+    assert "--overwrite" in capsys.readouterr().err and out.read_text() == before
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error of a machine without CUDA")
+def test_cli_refuses_cuda_without_a_gpu(capsys):
+    assert main(["benchmark", CV, "--device", "cuda"]) == 2
+    err = capsys.readouterr().err
+    assert "--device cuda" in err and "--device cpu" in err
+
+
+def test_cli_refuses_unknown_modules(capsys):
+    assert main(["benchmark", CV, "--iters", "1", "--modules", "nope"]) == 2
+    assert "--modules nope" in capsys.readouterr().err
