@@ -32,18 +32,24 @@ def section(name: str) -> Iterator[None]:
         recorder.close(name)
 
 
-class Clock:
-    """Time stamps of one device: ``perf_counter`` seconds on the CPU, recorded CUDA events on a CUDA device."""
+#: CPU clocks: "wall" = time.perf_counter (latency); "thread-cpu" = time.thread_time, the CPU time of the calling
+#: thread, which other jobs on a shared machine do not inflate (the latency of a 1-thread run on an idle core)
+CPU_CLOCKS = {"wall": time.perf_counter, "thread-cpu": time.thread_time}
 
-    def __init__(self, device: torch.device):
+
+class Clock:
+    """Time stamps of one device: a CPU clock (``CPU_CLOCKS``) on the CPU, recorded CUDA events on a CUDA device."""
+
+    def __init__(self, device: torch.device, cpu_clock: str = "wall"):
         self.cuda = device.type == "cuda"
+        self._cpu = CPU_CLOCKS[cpu_clock]
 
     def stamp(self) -> Any:
         if self.cuda:
             event = torch.cuda.Event(enable_timing=True)
             event.record()
             return event
-        return time.perf_counter()
+        return self._cpu()
 
     def sync(self) -> None:
         """Wait for the device (CUDA) so that every recorded event can be read."""

@@ -189,3 +189,42 @@ def test_cli_refuses_cuda_without_a_gpu(capsys):
 def test_cli_refuses_unknown_modules(capsys):
     assert main(["benchmark", CV, "--iters", "1", "--modules", "nope"]) == 2
     assert "--modules nope" in capsys.readouterr().err
+
+
+def _bench_tool(name):
+    import importlib
+    import sys
+    from pathlib import Path
+
+    folder = str(Path(__file__).resolve().parents[1] / "tools" / "benchmarks")
+    if folder not in sys.path:
+        sys.path.insert(0, folder)
+    return importlib.import_module(name)
+
+
+def test_planner_fit_recovers_known_costs_and_the_rows_are_the_issues():
+    tool = _bench_tool("planners_time")
+    rows = tool.planners([1, 2, 3, 5], [6, 18, 40, 80])
+    names = [r.name for r in rows]
+    assert names[:3] == ["sparsedrive", "vanilla_dp_20steps", "truncated_single_layer"]
+    fit_rows = [(r.steps, r.samples) for r in rows if r.fit]
+    assert fit_rows == [(1, 6), (2, 6), (3, 6), (5, 6), (2, 18), (2, 40), (2, 80)]  # (2, 6) once
+    # times exactly 12 + s (3 + 0.25 n) ms: the fit returns those costs and no residual
+    timed = [{"name": f"{s}x{n}", "steps": s, "samples": n, "time_ms": {"median": 12 + s * (3 + 0.25 * n)}}
+             for s, n in fit_rows]
+    fit = tool.fit_costs(timed)
+    assert (fit["base_ms"], fit["per_step_ms"], fit["per_sample_step_ms"]) == pytest.approx((12, 3, 0.25))
+    assert fit["rms_residual_ms"] < 1e-9 and tool.predict(fit, 20, 20) == pytest.approx(12 + 20 * 8)
+
+
+def test_deformable_memory_fit_and_single_sample_agreement():
+    tool = _bench_tool("deformable_scale")
+    rows = [{"batch": b, "working_mib": 5 + 3 * b, "input_mib": 2 * b} for b in (1, 2, 4, 8)]
+    fit = tool.memory_fit(rows)
+    assert fit["mib_per_sample"] == pytest.approx(5) and fit["intercept_mib"] == pytest.approx(5)
+    with torch.inference_mode():
+        dfa = tool.block()
+        x = tool.inputs(3, 7, (64, 32))
+        out = dfa(**x)
+        last = dfa(**{k: ([t[2:] for t in v] if isinstance(v, list) else v[2:]) for k, v in x.items()})
+    assert out.shape == (3, 7, 512) and torch.allclose(out[2:], last, atol=1e-5)

@@ -36,7 +36,7 @@ from ddeval.engine.inputs import restricted_batch
 from ddeval.engine.loaders import to_device
 from ddeval.errors import InputError
 from ddeval.fileio import atomic_write_json, atomic_write_text
-from ddeval.profiling import Clock, SpanRecorder, hook_modules, per_iteration_totals, section
+from ddeval.profiling import CPU_CLOCKS, Clock, SpanRecorder, hook_modules, per_iteration_totals, section
 
 SCHEMA = "ddeval.benchmark"
 SCHEMA_VERSION = 1
@@ -49,7 +49,8 @@ COMPILE_DEFAULT = ("backbone", "neck")
 @dataclasses.dataclass
 class Settings:
     """What one benchmark run does: device, batch (frames of B samples), warm-up and timed iterations, autocast
-    dtype (None: fp32), compiled submodules, extra hooked submodules, torch threads (CPU)."""
+    dtype (None: fp32), compiled submodules, extra hooked submodules, torch threads (CPU), the CPU clock
+    (``ddeval.profiling.CPU_CLOCKS``; CUDA always times with events)."""
 
     device: str = "cpu"
     batch_size: int = 1
@@ -60,6 +61,7 @@ class Settings:
     modules: Tuple[str, ...] = ()
     threads: Optional[int] = None
     seed: int = 0
+    clock: str = "wall"
 
 
 # ----- the model --------------------------------------------------------------------------------------------------
@@ -147,7 +149,7 @@ def time_iterations(model: nn.Module, frames: Iterator[Tuple[Mapping[str, Any], 
     """Per timed iteration its rows {path: (ms, calls)} (``per_iteration_totals``); the model is reset at each new
     scene; warm-up iterations run identically and are dropped."""
     device = torch.device(settings.device)
-    recorder = SpanRecorder(Clock(device))
+    recorder = SpanRecorder(Clock(device, settings.clock))
     timed: List[Dict[str, Tuple[float, int]]] = []
     total = settings.warmup + settings.iters
     bar = tqdm(range(total), desc="benchmark", unit="frame", disable=not progress)
@@ -319,7 +321,8 @@ def markdown(doc: Mapping[str, Any]) -> str:
             f"{doc['frames']['input_wh'][0]} x {doc['frames']['input_wh'][1]}",
             "",
             f"{doc['date']}; {env.get('cuda_device') or env['cpu']}, {env['cpu_count']} cores, torch {env['torch']}, "
-            f"{env['torch_threads']} thread(s), load average {env['load_average_1_5_15'][0]}; device {s['device']}, "
+            f"{env['torch_threads']} thread(s), load average {env['load_average_1_5_15'][0]}; device {s['device']}"
+            + (f" ({s['clock']} clock)" if s["device"] == "cpu" else " (CUDA events)") + ", "
             f"batch {s['batch_size']}, {amp}" + (f", compiled {', '.join(s['compile_modules'])}"
                                                   if s["compile_modules"] else "")
             + f"; {s['warmup']} warm-up + {s['iters']} timed iterations. **Frame {r['frame_ms']['median']:.1f} ms "
@@ -368,6 +371,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup", type=non_negative_int, default=3, help="untimed iterations before them")
     p.add_argument("--threads", type=positive_int, default=None, help="torch intra-op CPU threads (recorded)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the fresh weights and the frames")
+    p.add_argument("--clock", choices=sorted(CPU_CLOCKS), default="wall",
+                   help="CPU timer: wall (latency, perf_counter) or thread-cpu (the CPU time of the main thread: "
+                        "needs --threads 1; other jobs on a shared machine do not inflate it)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
     p.add_argument("--out", default=None, help="write the JSON here and the Markdown table beside it (.md)")
     p.add_argument("--overwrite", action="store_true", help="replace --out (and its .md) if they exist")
@@ -383,7 +389,15 @@ def settings_from(args: argparse.Namespace, model: Optional[nn.Module] = None) -
             else tuple(wanted)
     return Settings(device=args.device, batch_size=args.batch, warmup=args.warmup, iters=args.iters,
                     amp_dtype=args.amp_dtype if args.amp else None, compile_modules=compiled,
-                    modules=tuple(n for n in args.modules.split(",") if n), threads=args.threads, seed=args.seed)
+                    modules=tuple(n for n in args.modules.split(",") if n), threads=args.threads, seed=args.seed,
+                    clock=args.clock)
+
+
+def check_clock(args: argparse.Namespace) -> None:
+    """thread-cpu measures one thread: refuse it with other than --threads 1 on the CPU."""
+    if args.clock == "thread-cpu" and args.device == "cpu" and args.threads != 1:
+        raise InputError("--clock thread-cpu", "--threads 1 (it times the main thread's CPU only)",
+                         f"--threads {args.threads}", "add --threads 1, or use --clock wall")
 
 
 def check_device(device: str) -> None:
@@ -406,6 +420,7 @@ def benchmark_document(experiment: Any, config_path: str, args: argparse.Namespa
                        progress: bool = True) -> Dict[str, Any]:
     """Build the model, time it, return the benchmark document (schema ``ddeval.benchmark`` v1)."""
     check_device(args.device)
+    check_clock(args)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)

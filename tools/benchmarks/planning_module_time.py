@@ -169,9 +169,10 @@ def prepare(spec: Spec, infos: Optional[str], features: Optional[str], split: Op
                                     "data": exp.data.loader}}
 
 
-def time_interleaved(calls: Mapping[str, Callable[[], Any]], warmup: int, runs: int, block: int
-                     ) -> Dict[str, List[float]]:
-    """Per model `runs` call times (ms) after `warmup` untimed calls, in interleaved blocks of `block` calls."""
+def time_interleaved(calls: Mapping[str, Callable[[], Any]], warmup: int, runs: int, block: int,
+                     clock: Callable[[], float] = time.perf_counter) -> Dict[str, List[float]]:
+    """Per model `runs` call times (ms, by `clock`) after `warmup` untimed calls, in interleaved blocks of `block`
+    calls."""
     out: Dict[str, List[float]] = {name: [] for name in calls}
     for call in calls.values():
         for _ in range(warmup):
@@ -179,9 +180,9 @@ def time_interleaved(calls: Mapping[str, Callable[[], Any]], warmup: int, runs: 
     while any(len(v) < runs for v in out.values()):
         for name, call in calls.items():
             for _ in range(min(block, runs - len(out[name]))):
-                t0 = time.perf_counter()
+                t0 = clock()
                 call()
-                out[name].append((time.perf_counter() - t0) * 1e3)
+                out[name].append((clock() - t0) * 1e3)
     return out
 
 
