@@ -11,6 +11,7 @@
 # script itself is checked; the CPU-vs-device comparisons are then CPU against CPU (fp16 autocast on the CPU).
 #
 #   bash tools/benchmarks/gpu_check.sh [--device cuda|cpu] [--size reference|tiny] [--out DIR] [--iters N]
+#   (environment: PYTHON, THREADS=N torch threads, CLOCK=thread-cpu for the CPU benchmarks)
 set -euo pipefail
 
 usage() { echo "usage: bash tools/benchmarks/gpu_check.sh [--device cuda|cpu] [--size reference|tiny] [--out DIR]" \
@@ -42,6 +43,8 @@ case "$SIZE" in
   *) echo "gpu_check.sh: error: --size: expected reference or tiny, found $SIZE" >&2; exit 2 ;;
 esac
 THREAD_ARGS=(); [ -n "$THREADS" ] && THREAD_ARGS=(--threads "$THREADS")
+# CLOCK=thread-cpu (with THREADS=1) times the CPU benchmarks by the main thread's CPU time (a shared machine)
+CLOCK_ARGS=(); [ -n "${CLOCK:-}" ] && CLOCK_ARGS=(--clock "$CLOCK")
 mkdir -p "$OUT"
 START=$(date +%s)
 step() { echo; echo "== [$(( $(date +%s) - START )) s] $*"; }
@@ -64,7 +67,7 @@ for variant in fp32 fp16 compiled_fp32 compiled_fp16; do
   case $variant in *fp16) extra+=(--amp --amp-dtype float16) ;; esac
   case $variant in compiled*) extra+=(--compile) ;; esac
   "${DDEVAL[@]}" benchmark "$DD" "${FRESH[@]}" --data "$OUT/infos" --device "$DEVICE" --iters "$ITERS" \
-    --warmup "$WARMUP" "${THREAD_ARGS[@]}" "${extra[@]}" --out "$OUT/bench_$variant.json" --overwrite
+    --warmup "$WARMUP" "${THREAD_ARGS[@]}" "${CLOCK_ARGS[@]}" "${extra[@]}" --out "$OUT/bench_$variant.json" --overwrite
 done
 "${CHECK[@]}" fps "$OUT"/bench_fp32.json "$OUT"/bench_fp16.json "$OUT"/bench_compiled_fp32.json \
   "$OUT"/bench_compiled_fp16.json

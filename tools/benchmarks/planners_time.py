@@ -104,10 +104,12 @@ def prepare(args: argparse.Namespace, rows: Sequence[Planner]) -> Dict[str, Dict
         model = exp.model.build().eval()
         captured[base] = head_call(model, frames_for(exp, args.data, args.frames))
         del model
+        print(f"captured the {base} head's inputs", file=sys.stderr, flush=True)
     prepared: Dict[str, Dict[str, Any]] = {}
     for row in rows:
         head, params = build_head(configs[row.base], args.set + row.overrides, args.seed)
         call_args, call_kwargs = captured[row.base]
+        print(f"built {row.name}", file=sys.stderr, flush=True)
         prepared[row.name] = {"call": _bound(head, call_args, call_kwargs),
                               "entry": {"base": os.path.abspath(configs[row.base]), "overrides": row.overrides,
                                         "steps": row.steps, "samples": row.samples, "fit": row.fit,
