@@ -22,6 +22,7 @@ from ddeval_plugins.motion_planning.instance_queue import InstanceQueue
 from ddeval_plugins.motion_planning.layers import motion_operation_order
 from ddeval_plugins.motion_planning.losses import absolute_to_steps, select_command
 from ddeval_plugins.motion_planning.mode_queries import NUM_COMMANDS, sine_embedding
+from ddeval_plugins.sparse_perception.deformable import at_least_fp32
 from ddeval_plugins.sparse_perception.head import HeadOutput
 
 from .decoder import (WAYPOINT_EMBED_DIMS, DiffusionLayers, diffusion_layer_builders, diffusion_operation_order,
@@ -312,12 +313,12 @@ class DiffusionPlanningHead(MotionPlanningHead):
         b, k = anchors.shape[:2]
         n = self.num_modes
         index = self.start_index(n, k, anchors)
-        eps = self._noise((b, n) + tuple(anchors.shape[2:]), noise, generator, anchors).float()
+        eps = at_least_fp32(self._noise((b, n) + tuple(anchors.shape[2:]), noise, generator, anchors))
         s = self.schedule
         sample = eps
         with fp32(anchors):
             if self.prior == "anchors":
-                start = self.normalizer.normalize(anchors[:, index].float())
+                start = self.normalizer.normalize(at_least_fp32(anchors[:, index]))
                 sample = self.diffusion.add_noise(start, eps, torch.full((b,), s.start_t))
         cls: List[torch.Tensor] = []
         reg: List[torch.Tensor] = []
@@ -326,8 +327,8 @@ class DiffusionPlanningHead(MotionPlanningHead):
                 traj = self.normalizer.denormalize(sample.clamp(-1.0, 1.0))
             cls, reg = self.decode(traj, torch.full((b,), label, device=anchors.device), ctx)
             with fp32(anchors):
-                sample = self.diffusion.step(self.normalizer.normalize(reg[-1].float()), label, sample, target)
-        out = reg[-1].float() if s.raw_output else self.normalizer.denormalize(sample)
+                sample = self.diffusion.step(self.normalizer.normalize(at_least_fp32(reg[-1])), label, sample, target)
+        out = at_least_fp32(reg[-1]) if s.raw_output else self.normalizer.denormalize(sample)
         return DiffusionPlanOutput(motion, anchors, cls, reg, out, self.output_logits(cls[-1]), labels=s.labels,
                                    noise=eps, anchor_index=index, prior=self.prior)
 

@@ -46,11 +46,17 @@ def aggregate(feature_maps: Sequence[torch.Tensor], points_2d: torch.Tensor, wei
         weights: (B, A, N, L, K, G) with C divisible by G; group g owns channels g*C/G ... (g+1)*C/G - 1.
 
     Returns:
-        (B, A, C) float32: autocast is off inside (the deformable sampling is kept in fp32, as SparseDrive's
-        maintainers advise for its CUDA op).
+        (B, A, C); half-precision inputs are computed in float32 (float64 stays float64) and autocast is off
+        inside: the deformable sampling is kept in fp32, as SparseDrive's maintainers advise for its CUDA op.
     """
     with torch.autocast(device_type=points_2d.device.type, enabled=False):  # sampling stays fp32 under --amp
-        return _aggregate_fp32([f.float() for f in feature_maps], points_2d.float(), weights.float())
+        return _aggregate_fp32([at_least_fp32(f) for f in feature_maps], at_least_fp32(points_2d),
+                               at_least_fp32(weights))
+
+
+def at_least_fp32(t: torch.Tensor) -> torch.Tensor:
+    """``t`` as float32 when it is a half type (fp16, bf16); float32 and float64 unchanged."""
+    return t.float() if t.dtype in (torch.float16, torch.bfloat16) else t
 
 
 def _aggregate_fp32(feature_maps: Sequence[torch.Tensor], points_2d: torch.Tensor,
