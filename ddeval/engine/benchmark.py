@@ -145,12 +145,14 @@ def autocast_context(device: torch.device, amp_dtype: Optional[str]) -> Any:
 
 
 def time_iterations(model: nn.Module, frames: Iterator[Tuple[Mapping[str, Any], bool]], settings: Settings,
-                    progress: bool = True) -> List[Dict[str, Tuple[float, int]]]:
-    """Per timed iteration its rows {path: (ms, calls)} (``per_iteration_totals``); the model is reset at each new
-    scene; warm-up iterations run identically and are dropped."""
+                    progress: bool = True) -> Tuple[List[Dict[str, Tuple[float, int]]], List[int]]:
+    """Per timed iteration its rows {path: (ms, calls)} (``per_iteration_totals``) and its samples (a scene's last
+    real batch may be short); the model is reset at each new scene; warm-up iterations run identically and are
+    dropped."""
     device = torch.device(settings.device)
     recorder = SpanRecorder(Clock(device, settings.clock))
     timed: List[Dict[str, Tuple[float, int]]] = []
+    samples: List[int] = []
     total = settings.warmup + settings.iters
     bar = tqdm(range(total), desc="benchmark", unit="frame", disable=not progress)
     with recorder, torch.inference_mode():
@@ -164,7 +166,8 @@ def time_iterations(model: nn.Module, frames: Iterator[Tuple[Mapping[str, Any], 
             spans = recorder.end()
             if i >= settings.warmup:
                 timed.append(per_iteration_totals(spans))
-    return timed
+                samples.append(len(batch["token"]) if "token" in batch else settings.batch_size)
+    return timed, samples
 
 
 # ----- memory -------------------------------------------------------------------------------------------------------
@@ -296,19 +299,21 @@ def _cpu_name() -> str:
 def benchmark_model(model: nn.Module, frames: Iterator[Tuple[Mapping[str, Any], bool]], settings: Settings,
                     progress: bool = True) -> Dict[str, Any]:
     """Hook the model's submodules, run the iterations and summarise them: {"rows", "frame_ms", "fps",
-    "memory"} (FPS = samples per second at the median frame time)."""
+    "samples_per_iteration", "timed_iterations", "memory"} (FPS = the median samples of an iteration per second at
+    the median frame time)."""
     device = torch.device(settings.device)
     handles = hook_modules(model, timed_module_names(model, settings.modules))
     try:
         rss_reset = reset_peak_memory(device)
-        timed = time_iterations(model, frames, settings, progress)
+        timed, samples = time_iterations(model, frames, settings, progress)
     finally:
         for h in handles:
             h.remove()
     rows = summarise(timed)
     frame = next(r for r in rows if r["path"] == FRAME)["ms"]
-    return {"rows": rows, "frame_ms": frame, "fps": 1e3 * settings.batch_size / frame["median"],
-            "timed_iterations": len(timed), "memory": peak_memory(device, rss_reset)}
+    return {"rows": rows, "frame_ms": frame, "fps": 1e3 * float(np.median(samples)) / frame["median"],
+            "samples_per_iteration": samples, "timed_iterations": len(timed),
+            "memory": peak_memory(device, rss_reset)}
 
 
 # ----- tables -------------------------------------------------------------------------------------------------------
