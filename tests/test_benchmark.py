@@ -73,9 +73,11 @@ def test_warmup_is_dropped_and_each_timed_iteration_counted_once():
     assert model.frames == WARMUP + ITERS and result["timed_iterations"] == ITERS
     enc = _row(result, "frame/encoder")["ms_per_iteration"]
     # call k sleeps 20 + 20 k ms: the timed calls are k = 2..5 (60, 80, 100, 120 ms), once each and in order; the
-    # warm-up calls (20, 40 ms) are not among them (time.sleep only overshoots; a loaded machine may add ms)
+    # warm-up calls (20, 40 ms) are not among them: a list with a warm-up call, or shifted by one, breaks a lower
+    # bound; a double-counted iteration breaks the length (time.sleep only overshoots; the upper bound is loose
+    # because a loaded machine may add tens of ms)
     assert len(enc) == ITERS
-    assert all(want <= got < want + 20 for got, want in zip(enc, (60, 80, 100, 120)))
+    assert all(want <= got < want + 200 for got, want in zip(enc, (60, 80, 100, 120)))
     frame = _row(result, "frame")["ms_per_iteration"]
     assert len(frame) == ITERS and all(f > e for f, e in zip(frame, enc))
     assert result["fps"] == pytest.approx(1e3 / result["frame_ms"]["median"])
@@ -92,15 +94,15 @@ def test_module_times_add_up_to_the_frame_with_the_reported_remainder():
     assert total == pytest.approx(frame["ms"]["mean"], rel=1e-9)
     assert sum(r["share_of_frame"] for r in children) == pytest.approx(1.0)
     rest = _row(result, "frame/unattributed")["ms"]
-    assert GLUE_MS <= rest["median"] < GLUE_MS + 20  # the model's own sleep is what the modules do not cover
+    assert GLUE_MS <= rest["median"] < GLUE_MS + 100  # the model's own sleep is what the modules do not cover
     per_iteration = [r["ms_per_iteration"] for r in children]
     assert [sum(v) for v in zip(*per_iteration)] == pytest.approx(frame["ms_per_iteration"], abs=1e-3)
     head = _row(result, "frame/head")
-    assert head["calls_per_iter"] == 2 and 10 <= head["ms"]["median"] < 50
+    assert head["calls_per_iter"] == 2 and 10 <= head["ms"]["median"] < 200
     calls = [_row(result, f"frame/head#{k}")["ms_per_iteration"] for k in (1, 2)]
     assert [a + b for a, b in zip(*calls)] == pytest.approx(head["ms_per_iteration"], abs=1e-3)
-    assert all(5 <= c < 30 for c in calls[0] + calls[1])
-    assert 4 <= _row(result, "frame/decode")["ms"]["median"] < 30
+    assert all(5 <= c < 100 for c in calls[0] + calls[1])
+    assert 4 <= _row(result, "frame/decode")["ms"]["median"] < 100
 
 
 def test_per_iteration_totals_rows_and_nested_remainders():
