@@ -43,8 +43,12 @@ COMMANDS: Dict[str, tuple] = {
               "L2 / collision tables of a predictions file under every published protocol"),
     "compare": ("ddeval.eval.compare", "add_arguments", "run",
                 "one table of several runs (and the published rows), one column group per protocol"),
-    "visualize": ("ddeval.viz.preview", "add_arguments", "run",
-                  "the six cameras (with their boxes) and a bird's-eye view of one keyframe of a dataroot"),
+    "visualize": ("ddeval.viz.command", "add_arguments", "run",
+                  "pictures of a predictions file (BEV from the GT cache alone; CAM_FRONT and the six cameras with a "
+                  "dataroot; a scene as a video), or the preview of one keyframe of a dataroot"),
+    "figures": ("ddeval.viz.figures", "add_arguments", "run",
+                "figures of runs: top-1 vs all candidates over a scene, mode diversity D per method, the robustness "
+                "curve (L2 / collision against perception noise)"),
     "convert-checkpoint": ("ddeval.engine.convert_checkpoint", "add_arguments", "run",
                            "map a released SparseDrive checkpoint (mmcv .pth) onto a config's model, strictly, and "
                            "write a ddeval weights file"),

@@ -7,12 +7,11 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from ddeval.argtypes import check_output_folder, non_negative_int
+from ddeval.argtypes import check_output_folder
 from ddeval.data.summary import lidar_poses
-from ddeval.errors import InputError
+from ddeval.errors import InputError, OutputExistsError
 from ddeval.geometry import apply_transform
 
-CAMERA_GRID = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
 BOX_COLOURS = {"vehicle": "tab:blue", "human": "tab:red", "movable_object": "tab:orange"}
 
 
@@ -23,29 +22,11 @@ def _atomic_savefig(fig, path: str, dpi: int) -> None:
 
 
 def camera_mosaic(nusc, sample_token: str, path: str) -> str:
-    """The six camera images of one keyframe with their projected annotation boxes, as one PNG."""
-    import matplotlib
+    """The six camera images of one keyframe with their projected annotation boxes, as one PNG (equal tiles of the
+    images' aspect, boxes clipped to their image: ``ddeval.viz.cameras.mosaic_figure``)."""
+    from ddeval.viz.cameras import mosaic_figure, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from PIL import Image
-
-    sample = nusc.get("sample", sample_token)
-    fig, axes = plt.subplots(2, 3, figsize=(15, 5.6))
-    for r, row in enumerate(CAMERA_GRID):
-        for c, channel in enumerate(row):
-            image_path, boxes, K = nusc.get_sample_data(sample["data"][channel])
-            ax = axes[r][c]
-            ax.imshow(Image.open(image_path))
-            for box in boxes:
-                colour = BOX_COLOURS.get(box.name.split(".")[0], "white")
-                box.render(ax, view=K, normalize=True, colors=(colour, colour, colour), linewidth=1)
-            ax.set_title(channel, fontsize=9)
-            ax.axis("off")
-    fig.tight_layout()
-    _atomic_savefig(fig, path, dpi=80)
-    plt.close(fig)
-    return path
+    return save_figure(mosaic_figure(nusc, sample_token), path, dpi=80)
 
 
 def bev_preview(nusc, scene_token: str, path: str, sample_index: int = 0, radius: float = 60.0,
@@ -123,30 +104,28 @@ def preview_keyframe(nusc, scene: dict, sample_index: int, out: str) -> Tuple[st
 
 
 # ------------------------------------------------------------------------------------------- `ddeval visualize`
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """Options of ``ddeval visualize``."""
-    p.add_argument("--dataroot", required=True, help="nuScenes folder (real or `ddeval make-synthetic`'s)")
-    p.add_argument("--version", default="v1.0-mini", help="dataset version (the tables' folder name)")
-    p.add_argument("--scene", default=None, help="scene name, e.g. scene-0061 (default: the first scene)")
-    p.add_argument("--sample-index", type=non_negative_int, default=0, help="keyframe of the scene (0 = first)")
-    p.add_argument("--out", required=True,
-                   help="folder for cameras.png and bev.png (those two files are replaced if present)")
-
-
-def run(args: argparse.Namespace) -> int:
-    """``ddeval visualize``: the camera mosaic and the bird's-eye preview of one keyframe."""
-    if not os.path.isdir(os.path.join(args.dataroot, args.version)):
-        raise InputError(f"--dataroot {args.dataroot}", f"a nuScenes folder with {args.version}/ tables",
+def run_preview(args: argparse.Namespace) -> int:
+    """``ddeval visualize`` without ``--pred``: the camera mosaic and the bird's-eye preview of one keyframe."""
+    version = args.version or "v1.0-mini"
+    if args.dataroot is None:
+        raise InputError("ddeval visualize", "--pred PRED.json --gt INFOS_DIR, or --dataroot D for a preview",
+                         "neither", "see `ddeval visualize --help`")
+    if not os.path.isdir(os.path.join(args.dataroot, version)):
+        raise InputError(f"--dataroot {args.dataroot}", f"a nuScenes folder with {version}/ tables",
                          "no such folder", "pass the nuScenes folder and its --version")
     check_output_folder(args.out, "--out")
     from nuscenes.nuscenes import NuScenes
 
-    nusc = NuScenes(version=args.version, dataroot=args.dataroot, verbose=False)
+    nusc = NuScenes(version=version, dataroot=args.dataroot, verbose=False)
     scenes = {s["name"]: s for s in nusc.scene}
     if args.scene is not None and args.scene not in scenes:
         raise InputError(f"--scene {args.scene}", f"a scene of {args.dataroot}", "no such scene",
                          f"choose one of {sorted(scenes)[:5]}{' ...' if len(scenes) > 5 else ''}")
     scene = scenes[args.scene] if args.scene else nusc.scene[0]
+    targets = [os.path.join(args.out, name) for name in ("cameras.png", "bev.png")]
+    existing = [t for t in targets if os.path.exists(t)]
+    if existing and not args.overwrite:
+        raise OutputExistsError(existing[0])
     for path in preview_keyframe(nusc, scene, min(args.sample_index, scene["nbr_samples"] - 1), args.out):
         print(path)
     return 0
