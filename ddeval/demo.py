@@ -3,8 +3,10 @@
 Steps (each is a `ddeval` command, printed before it runs; finished steps are skipped on a second run):
 synthetic data (if absent) -> summary + previews -> create-data -> kmeans -> three sensor-free baselines
 (constant velocity, GT oracle, the ego-status MLP trained with `ddeval train`) -> score under every protocol ->
-compare table under two protocols. A GT cache of another format version is re-created (``--overwrite``), and scores
-older than the GT cache are recomputed from the existing predictions.
+compare table under two protocols -> `ddeval visualize` of the learnt baseline (the ego MLP): BEV pictures of its
+best and worst samples and a video of its first val scene, under OUT/pictures/. A GT cache of another format version
+is re-created (``--overwrite``), scores older than the GT cache are recomputed from the existing predictions, and
+pictures older than their predictions are redrawn.
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ from ddeval.data.summary import dataset_summary, format_summary
 
 log = logging.getLogger(__name__)
 BASELINES = ("constant_velocity", "gt_oracle", "ego_mlp")
+PICTURED = "ego_mlp"  # the baseline whose plans the demo draws (the one that learns)
 COMPARE_PROTOCOLS = ("sparsedrive", "vad")
 
 
@@ -80,7 +83,30 @@ def run_demo(data: str, preset: str, out: str, seed: int, workers: int, progress
     atomic_write_text(os.path.join(out, "tables.md"), text)
     print("\n" + text)
     print(f"wrote {os.path.join(out, 'tables.md')}")
+    _pictures(os.path.join(out, "baselines", PICTURED, "predictions.json"), infos, os.path.join(out, "pictures"),
+              quiet)
     return 0
+
+
+def _first_scene(infos: str) -> str:
+    """Name of the first val scene of the GT cache (timestamp order)."""
+    from ddeval.data.gt_cache import load_gt_cache
+
+    return str(load_gt_cache(infos, "val").arrays["scene_name"][0])
+
+
+def _pictures(pred: str, infos: str, out: str, quiet: bool) -> None:
+    """BEV pictures of the 3 best and 3 worst (by collision) samples and a BEV video of the first val scene; each
+    selection is redrawn only when its selection.json is missing or older than the predictions."""
+    base = ["visualize", "--pred", pred, "--gt", infos, "--overwrite"]
+    jobs = {"best": ["--best", "3"], "worst": ["--worst", "3", "--by", "collision"],
+            "video": ["--scene", _first_scene(infos), "--video", "--no-pictures", "--fps", "4"]}
+    for name, selection in jobs.items():
+        folder = os.path.join(out, name)
+        index = os.path.join(folder, "selection.json")
+        if os.path.isfile(index) and os.path.getmtime(index) >= os.path.getmtime(pred):
+            continue
+        _ddeval(base + selection + ["--out", folder], quiet)
 
 
 def _cache_is_current(index: str) -> bool:

@@ -32,8 +32,11 @@ def test_demo_runs_the_whole_evaluation_path(tiny_root, tmp_path, capsys):
     for name in ("constant_velocity", "gt_oracle", "ego_mlp"):
         assert (out / "baselines" / name / "score" / "metrics.json").is_file()
     assert (out / "bev.png").is_file()
+    for name in ("best", "worst"):  # the ego MLP's 3 best and 3 worst samples, drawn from its predictions file
+        assert len(list((out / "pictures" / name).glob("0?_*_bev.png"))) == 3
+    assert len(list((out / "pictures" / "video").glob("scene-0103.*"))) == 1
     printed = capsys.readouterr().out
-    assert "$ ddeval create-data" in printed and "$ ddeval train" in printed
+    assert "$ ddeval create-data" in printed and "$ ddeval train" in printed and "$ ddeval visualize" in printed
     # a second run reuses every finished step
     assert run_demo(tiny_root, "tiny", str(out), 0, 1, progress=False, configs=str(configs), anchors=False) == 0
     assert "$ ddeval" not in capsys.readouterr().out

@@ -221,7 +221,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--worst", type=positive_int, default=None, metavar="K",
                    help="draw the K samples the protocol scores worst (--by)")
     p.add_argument("--best", type=positive_int, default=None, metavar="K",
-                   help="draw the K samples with the lowest mean L2 and no counted collision")
+                   help="draw the K samples the protocol scores best (fewest colliding steps, then lowest mean L2)")
     p.add_argument("--by", default="l2", choices=list(selection.RANK_KEYS),
                    help="--worst ranking: mean L2 over the 6 steps, or colliding steps (then mean L2)")
     p.add_argument("--protocol", default=DEFAULT_PROTOCOL, help=f"scoring protocol, one of {sorted(PROTOCOLS)}")

@@ -99,9 +99,10 @@ def worst(scores: Dict[str, SampleScore], k: int, by: str) -> List[str]:
 
 
 def best(scores: Dict[str, SampleScore], k: int) -> List[str]:
-    """The ``k`` evaluated tokens with the lowest mean L2 among those without a counted collision."""
-    tokens = [t for t, s in scores.items() if s.l2 is not None and s.collision_steps == 0]
-    return sorted(tokens, key=lambda t: scores[t].l2_avg)[:k]
+    """The ``k`` evaluated tokens ranked best: fewest colliding steps, then lowest mean L2 (the mirror of
+    ``worst(by="collision")``); ties keep cache order."""
+    tokens = [t for t, s in scores.items() if s.l2 is not None]
+    return sorted(tokens, key=lambda t: (scores[t].collision_steps, scores[t].l2_avg))[:k]
 
 
 def scene_tokens(cache: GTCache, preds: Predictions, scene: str) -> List[str]:
