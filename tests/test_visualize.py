@@ -69,7 +69,11 @@ def _sha(path: str) -> str:
 
 
 def _ddeval(argv: List[str], capsys) -> Tuple[int, str, str]:
-    code = main(["--quiet", *argv])
+    """(exit status, stdout, stderr) of one in-process command (argparse errors exit through SystemExit)."""
+    try:
+        code = main(["--quiet", *argv])
+    except SystemExit as exc:
+        code = exc.code
     captured = capsys.readouterr()
     return int(code), captured.out, captured.err
 
@@ -127,6 +131,11 @@ def test_token_and_best_without_and_with_dataroot(kind, files, gt_dir, tiny_root
     written = out.split()
     assert [os.path.basename(p) for p in written] == [f"01_{token}_bev.png", "selection.json"]
     assert Path(written[0]).read_bytes()[:8] == PNG
+    anchors = tmp_path / "plan.npy"  # SparseDrive's bare (3, K, 6, 2) plan-anchor array
+    np.save(anchors, np.stack([np.stack([np.c_[np.full(6, dx), np.arange(1, 7.0) * 2] for dx in (-2, 0, 2)])] * 3))
+    code, out, err = _ddeval(["visualize", "--pred", files[kind], "--gt", gt_dir, "--token", token, "--anchors",
+                              str(anchors), "--out", str(tmp_path / "bev"), "--dpi", "30", "--overwrite"], capsys)
+    assert code == 0 and out.split() == written, err
     code, out, err = _ddeval(["visualize", "--pred", files[kind], "--gt", gt_dir, "--best", "1", "--dataroot",
                               tiny_root, "--protocol", "uniad", "--out", str(tmp_path / "cams"), "--dpi", "30"],
                              capsys)
@@ -140,6 +149,8 @@ def test_token_and_best_without_and_with_dataroot(kind, files, gt_dir, tiny_root
 def test_scene_video(kind, fmt, files, gt_dir, tiny_root, cache, tmp_path, capsys):
     args = ["visualize", "--pred", files[kind], "--gt", gt_dir, "--scene", "scene-0103", "--video",
             "--video-format", fmt, "--no-pictures", "--video-dpi", "30", "--out", str(tmp_path / "v")]
+    if fmt == "gif":  # stp3 drops the scene's first 2 keyframes before evaluating: drawn as "not evaluated"
+        args += ["--protocol", "stp3"]
     if fmt == "mp4":
         args += ["--dataroot", tiny_root, "--anchors", "none-given"]
         code, _, err = _ddeval(args, capsys)

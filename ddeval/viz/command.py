@@ -19,7 +19,7 @@ import numpy as np
 from ddeval.argtypes import check_output_folder, non_negative_int, positive_float, positive_int
 from ddeval.data.gt_cache import GTCache, load_gt_cache
 from ddeval.errors import InputError, OutputExistsError
-from ddeval.eval.predictions import Predictions, load_predictions
+from ddeval.eval.predictions import load_predictions
 from ddeval.fileio import atomic_write_json
 from ddeval.viz import selection
 from ddeval.viz.sample_view import SampleView, sample_view
@@ -192,8 +192,8 @@ def visualize_predictions(args: argparse.Namespace) -> Dict[str, Any]:
     files = planned_files(args.out, tokens, nusc is not None, video)
     check_overwrite(files, args.overwrite)
     os.makedirs(args.out, exist_ok=True)
-    views = [sample_view(cache, t, preds.results[t], scores[t], card.name, card.reported_col_key, anchors)
-             for t in tokens]
+    views = [sample_view(cache, t, preds.results[t], selection.score_of(scores, t), card.name,
+                         card.reported_col_key, anchors) for t in tokens]
     for view in views:
         if not (video and args.no_pictures):
             draw_sample(view, files[view.gt.token], nusc, args.dpi)

@@ -87,7 +87,8 @@ def scene_views(args: argparse.Namespace) -> List[SampleView]:
     scene = args.scene or str(cache[with_cands[0]].scene_name)
     tokens = spread(selection.scene_tokens(cache, preds, scene), args.panels)
     scores = selection.sample_scores(selection.planning_scores(preds, cache, card))
-    return [sample_view(cache, t, preds.results[t], scores[t], card.name, card.reported_col_key) for t in tokens]
+    return [sample_view(cache, t, preds.results[t], selection.score_of(scores, t), card.name, card.reported_col_key)
+            for t in tokens]
 
 
 # --------------------------------------------------------------------------------------------- diversity

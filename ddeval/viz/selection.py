@@ -84,6 +84,12 @@ def sample_scores(result: PlanningResult) -> Dict[str, SampleScore]:
     return out
 
 
+def score_of(scores: Dict[str, SampleScore], token: str) -> SampleScore:
+    """The token's scores; a sample the protocol dropped before evaluating (too few earlier keyframes in its scene,
+    the card's ``min_past_frames``) gets an empty record saying so."""
+    return scores.get(token) or SampleScore(None, None, None, "too few earlier keyframes (min_past_frames)")
+
+
 def worst(scores: Dict[str, SampleScore], k: int, by: str) -> List[str]:
     """The ``k`` evaluated tokens ranked worst ``by`` "l2" (mean L2) or "collision" (colliding steps, then mean
     L2); ties keep cache order."""

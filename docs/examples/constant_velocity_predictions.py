@@ -28,7 +28,9 @@ def lidar_pose(nusc: NuScenes, sample: dict) -> np.ndarray:
     """4 x 4 LIDAR_TOP -> global of a keyframe."""
     sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
     out = np.eye(4)
-    for rec in (nusc.get("ego_pose", sd["ego_pose_token"]), nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])):
+    ego = nusc.get("ego_pose", sd["ego_pose_token"])
+    sensor = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    for rec in (ego, sensor):
         m = np.eye(4)
         m[:3, :3], m[:3, 3] = Quaternion(rec["rotation"]).rotation_matrix, rec["translation"]
         out = out @ m
