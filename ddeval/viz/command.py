@@ -76,13 +76,16 @@ def check_images(nusc, tokens: List[str], dataroot: str) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ outputs
-def planned_files(out: str, tokens: List[str], cameras: bool, video: Optional[str]) -> Dict[str, List[str]]:
-    """{token: its picture paths} plus ``"_video"`` and ``"_index"``: every file this run writes."""
+def planned_files(out: str, tokens: List[str], cameras: bool, video: Optional[str], pictures: bool = True
+                  ) -> Dict[str, List[str]]:
+    """{token: its picture paths (none when ``pictures`` is False)} plus ``"_video"`` and ``"_index"``: every file
+    this run writes."""
     files: Dict[str, List[str]] = {}
     width = max(2, len(str(len(tokens))))
     for n, token in enumerate(tokens, 1):
         stem = os.path.join(out, f"{n:0{width}d}_{token}")
         files[token] = [f"{stem}_bev.png"] + ([f"{stem}_cam_front.png", f"{stem}_cameras.png"] if cameras else [])
+        files[token] = files[token] if pictures else []
     files["_video"] = [video] if video else []
     files["_index"] = [os.path.join(out, "selection.json")]
     return files
@@ -178,6 +181,7 @@ def visualize_predictions(args: argparse.Namespace) -> Dict[str, Any]:
     if args.video and args.scene is None:
         raise InputError("--video", "--scene S (a video shows a scene's keyframes)", "another selection",
                          "add --scene NAME")
+    selection.check_one_selection(args.token, args.scene, args.worst, args.best)
     check_output_folder(args.out, "--out")
     fmt = resolve_video_format(args.video_format) if args.video else None
     cache, preds = load_inputs(args)
@@ -189,13 +193,13 @@ def visualize_predictions(args: argparse.Namespace) -> Dict[str, Any]:
     if nusc is not None:
         check_images(nusc, tokens, args.dataroot)
     video = os.path.join(args.out, f"{cache[tokens[0]].scene_name}.{fmt}") if fmt else None
-    files = planned_files(args.out, tokens, nusc is not None, video)
+    files = planned_files(args.out, tokens, nusc is not None, video, pictures=not (video and args.no_pictures))
     check_overwrite(files, args.overwrite)
     os.makedirs(args.out, exist_ok=True)
     views = [sample_view(cache, t, preds.results[t], selection.score_of(scores, t), card.name,
                          card.reported_col_key, anchors) for t in tokens]
     for view in views:
-        if not (video and args.no_pictures):
+        if files[view.gt.token]:
             draw_sample(view, files[view.gt.token], nusc, args.dpi)
     if video:
         write_scene_video(views, video, nusc, args)

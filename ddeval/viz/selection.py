@@ -136,15 +136,21 @@ def check_token(cache: GTCache, preds: Predictions, token: str) -> str:
     return token
 
 
-def select(cache: GTCache, preds: Predictions, scores: Dict[str, SampleScore], token: Optional[str] = None,
-           scene: Optional[str] = None, worst_k: Optional[int] = None, best_k: Optional[int] = None,
-           by: str = "l2") -> List[str]:
-    """The tokens of the one selection given (``--token``, ``--scene``, ``--worst``, ``--best``)."""
+def check_one_selection(token: Optional[str], scene: Optional[str], worst_k: Optional[int],
+                        best_k: Optional[int]) -> None:
+    """One-line error unless exactly one of the four selections is given."""
     given = [n for n, v in (("--token", token), ("--scene", scene), ("--worst", worst_k), ("--best", best_k))
              if v is not None]
     if len(given) != 1:
         raise InputError("the selection", "exactly one of --token, --scene, --worst K, --best K",
                          "none" if not given else " and ".join(given))
+
+
+def select(cache: GTCache, preds: Predictions, scores: Dict[str, SampleScore], token: Optional[str] = None,
+           scene: Optional[str] = None, worst_k: Optional[int] = None, best_k: Optional[int] = None,
+           by: str = "l2") -> List[str]:
+    """The tokens of the one selection given (``--token``, ``--scene``, ``--worst``, ``--best``)."""
+    check_one_selection(token, scene, worst_k, best_k)
     if token is not None:
         return [check_token(cache, preds, token)]
     if scene is not None:
