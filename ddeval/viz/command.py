@@ -149,15 +149,15 @@ def video_frame(view: SampleView, nusc, dpi: int) -> np.ndarray:
     return side_by_side([bev, cam])
 
 
-def write_scene_video(views: List[SampleView], path: str, nusc, args: argparse.Namespace) -> str:
-    """Every keyframe's frame (progress bar), then the video file."""
+def write_scene_video(views: List[SampleView], path: str, nusc, args: argparse.Namespace, fmt: str) -> str:
+    """Every keyframe's frame (progress bar), then the video file in ``fmt`` (resolved: mp4 or gif)."""
     from tqdm import tqdm
 
     from ddeval.viz.video import write_video
 
     frames = [video_frame(v, nusc, args.video_dpi)
               for v in tqdm(views, desc=f"video {os.path.basename(path)}", unit="frame", disable=args.quiet)]
-    return write_video(path, frames, args.fps, args.video_format)
+    return write_video(path, frames, args.fps, fmt)
 
 
 def resolve_video_format(fmt: str) -> str:
@@ -202,7 +202,7 @@ def visualize_predictions(args: argparse.Namespace) -> Dict[str, Any]:
         if files[view.gt.token]:
             draw_sample(view, files[view.gt.token], nusc, args.dpi)
     if video:
-        write_scene_video(views, video, nusc, args)
+        write_scene_video(views, video, nusc, args, fmt)
     record = selection_record(args, card, tokens, scores, files)
     atomic_write_json(files["_index"][0], record, indent=2)
     return record
