@@ -149,7 +149,8 @@ def test_token_and_best_without_and_with_dataroot(kind, files, gt_dir, tiny_root
 def test_scene_video(kind, fmt, files, gt_dir, tiny_root, cache, tmp_path, capsys):
     # mp4 through "auto" (imageio-ffmpeg is installed by `make setup`), gif named
     args = ["visualize", "--pred", files[kind], "--gt", gt_dir, "--scene", "scene-0103", "--video",
-            "--video-format", "auto" if fmt == "mp4" else fmt, "--no-pictures", "--video-dpi", "30", "--out", str(tmp_path / "v")]
+            "--video-format", "auto" if fmt == "mp4" else fmt, "--no-pictures", "--video-dpi", "30",
+            "--out", str(tmp_path / "v")]
     if fmt == "gif":  # stp3 drops the scene's first 2 keyframes before evaluating: drawn as "not evaluated"
         args += ["--protocol", "stp3"]
     if fmt == "mp4":
