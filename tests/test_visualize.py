@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 from ddeval.cli import main
-from ddeval.data.convert import create_data
 from ddeval.data.gt_cache import load_gt_cache
 from ddeval.eval.predictions import make_meta, write_predictions
 from ddeval.eval.score import score
@@ -24,10 +23,9 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="module")
-def gt_dir(tiny_root, tmp_path_factory) -> str:
-    out = str(tmp_path_factory.mktemp("viz") / "infos")
-    create_data(tiny_root, "v1.0-mini", out, workers=1, progress=False)
-    return out
+def gt_dir(infos) -> str:
+    """The shared tiny INFOS_DIR (conftest `infos`: `create-data` of the tiny dataroot, gt_cache/ included)."""
+    return infos
 
 
 @pytest.fixture(scope="module")
