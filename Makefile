@@ -16,7 +16,7 @@ $(STAMP): setup.cfg pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet --no-compile "$(TORCH_SPEC)"
-	$(PY) -m pip install --quiet --no-compile -e ".[dev]"
+	$(PY) -m pip install --quiet --no-compile -e ".[dev,video]"
 	@# byte-compile on every core (pip does it on one: half of the set-up time); the few files of other Python
 	@# versions that do not compile (torch's py312 test helpers) are compiled by no one, as pip skips them too
 	$(PY) -m compileall -q -j 0 $(VENV)/lib > /dev/null 2>&1 || true
