@@ -5,6 +5,7 @@ from dataclasses import dataclass, field
 from typing import Any, List, Literal, Optional, Tuple
 
 from ddeval.config import in_range, non_negative, positive
+from ddeval.data.perception_noise import PerceptionNoise
 
 
 @dataclass(frozen=True)
@@ -15,7 +16,11 @@ class DataConfig:
             'images' = the full camera Dataset (ddeval.data.dataset);
             'features' = a stage-2 model's cached perception outputs (`ddeval cache-features`,
             ddeval.data.feature_cache): only the planner trains / runs, perception stays at the cached stage-1
-            weights (docs/stage2.md).
+            weights (docs/stage2.md);
+            'gt_perception' = the ground-truth-perception track of a stage-2 model (ddeval.data.gt_perception): the
+            planner trains / runs on the GT boxes, ids and polylines, no images (docs/gt_perception.md).
+    perception_noise: a ddeval.data.perception_noise.PerceptionNoise, the seeded noise of loader 'gt_perception'
+            (all zero: the clean track), e.g. --set data.perception_noise.position_m=0.5.
     features_dir: the `ddeval cache-features --out` folder (its <split>/ subfolders) for loader 'features'.
     batch_size: the global batch (all processes together); `torchrun` with W processes gives each
             batch_size / W of the sampler's batch slots (docs/training.md).
@@ -26,13 +31,14 @@ class DataConfig:
     infos_dir: str = "data/infos"
     train_split: str = "train"
     test_split: str = "val"
-    loader: Literal["infos", "images", "features"] = "infos"
+    loader: Literal["infos", "images", "features", "gt_perception"] = "infos"
     batch_size: int = 8
     num_workers: int = 0
     input_size: Tuple[int, int] = (704, 256)  # W, H of the network input (images loader)
     sequences_split_num: int = 2
     dataset: Any = None
     features_dir: Optional[str] = None
+    perception_noise: PerceptionNoise = field(default_factory=PerceptionNoise)
 
     def validate(self) -> List[str]:
         """Out-of-range values ("field: expected ..., found ...", see :func:`ddeval.config.validate_config`)."""
@@ -45,6 +51,9 @@ class DataConfig:
         if self.loader == "features" and not (isinstance(self.features_dir, str) and self.features_dir):
             problems.append(f"features_dir: expected the `ddeval cache-features --out` folder for loader 'features', "
                             f"found {self.features_dir!r}")
+        if self.loader != "gt_perception" and not self.perception_noise.clean:
+            problems.append(f"perception_noise: expected all zero unless loader is 'gt_perception' (it perturbs the GT "
+                            f"perception only), found {self.perception_noise.summary()} with loader {self.loader!r}")
         return problems
 
 

@@ -59,6 +59,10 @@ BATCH_FIELDS: Dict[str, str] = {
 #: cached `planner_inputs` (stage 1's outputs, written by `ddeval cache-features`) instead of camera images, plus
 #: `token`, `index` and `new_sequence`; the model then runs only its planner (docs/stage2.md).
 CACHED_FEATURES = "cached_features"
+#: A batch of loader 'gt_perception' (`ddeval.data.gt_perception`) has this field set to True: its perception is the
+#: ground truth (`percept_*` fields: GT boxes, tracking ids and polylines, optionally perturbed) instead of camera
+#: images; a stage-2 model then runs only its planner on them (docs/gt_perception.md).
+GT_PERCEPTION = "gt_perception"
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,7 @@ from ddeval.engine.inputs import restricted_batch
 from ddeval.engine.loaders import Source, infer_loader, scene_batches, to_device
 from ddeval.engine.seeding import scene_seed, seed_everything
 from ddeval.errors import InputError
+from ddeval.engine.gt_track import switch_to_gt_perception
 from ddeval.fileio import sha256_file
 from ddeval.interfaces import Prediction
 
@@ -44,6 +45,7 @@ def build_model(experiment: Any, checkpoint: Optional[str], device: torch.device
     "checkpoint" (abs path or None), "sha256", "iteration", "init_from"}. A model with parameters needs a checkpoint;
     the parameter-free baselines run without one."""
     model = experiment.model.build()
+    switch_to_gt_perception(model, experiment.data)  # before the weights load: the GT track's encoders
     info: Dict[str, Any] = {"model": model, "checkpoint": None, "sha256": None, "iteration": None,
                             "init_from": None}
     if checkpoint is None:

@@ -23,12 +23,13 @@ from __future__ import annotations
 from typing import Any, Dict, FrozenSet, Iterator, Mapping, Optional
 
 from ddeval.errors import InputError
-from ddeval.interfaces import CACHED_FEATURES, InputSpec
+from ddeval.interfaces import CACHED_FEATURES, GT_PERCEPTION, InputSpec
 
 #: Fields every model may read at test time, whatever its InputSpec: bookkeeping (token, index, sequence starts,
 #: scene, sampler step, augmentation record), the timestamp, the lidar pose and the camera calibration.
 ALWAYS_ALLOWED: FrozenSet[str] = frozenset({
     "token", "index", "new_sequence", "scene_token", "sampler_step", "aug", CACHED_FEATURES,  # bookkeeping
+    GT_PERCEPTION,
     "timestamp",  # float64 seconds
     "T_global", "T_global_inv",  # pose: lidar -> global and back
     "projection_mat", "image_wh", "cam_intrinsic", "focal",  # camera calibration
@@ -42,12 +43,13 @@ FLAG_FIELDS: Dict[str, FrozenSet[str]] = {
     "ego_history": frozenset({"ego_hist_trajs", "ego_hist_masks"}),
     "gt_future": frozenset({"ego_fut_trajs", "ego_fut_masks"}),
 }
-#: Loader-"features" fields made by stage 1 from the images (``planner_inputs``): allowed with ``camera``.
-CAMERA_PREFIXES = ("feature_map_", "det_", "map_")
+#: Loader-"features" fields made by stage 1 from the images (``planner_inputs``), and loader-"gt_perception" fields
+#: that stand in for them (``percept_*``: the GT perception): allowed with ``camera``.
+CAMERA_PREFIXES = ("feature_map_", "det_", "map_", "percept_")
 #: Training targets (camera dataset, feature cache): never an input at test time, whatever the flags.
 TRAINING_TARGETS: FrozenSet[str] = frozenset({
     "gt_bboxes_3d", "gt_labels_3d", "instance_ids", "agent_fut_trajs", "agent_fut_masks", "agent_fut_offsets",
-    "gt_map_labels", "gt_map_pts", "gt_depth", "fut_boxes", "det_indices"})
+    "gt_map_labels", "gt_map_pts", "gt_depth", "fut_boxes", "det_indices", "percept_gt_index"})
 
 
 class UndeclaredInputError(InputError):

@@ -5,7 +5,10 @@ scenes per rank), for both loaders of ``DataConfig.loader``.
   ``index`` (B,) int64 and ``new_sequence`` (B,) bool;
 * ``"images"``: the camera dataset (:class:`ddeval.data.dataset.NuScenesE2EDataset`) and its collate;
 * ``"features"``: a stage-2 model's cached planner inputs (:class:`ddeval.data.feature_cache.FeatureDataset`, from
-  ``data.features_dir``), in the images dataset's sample order, so the sequences and scenes are the same.
+  ``data.features_dir``), in the images dataset's sample order, so the sequences and scenes are the same;
+* ``"gt_perception"``: the ground-truth-perception items (:class:`ddeval.data.gt_perception.GTPerceptionDataset`:
+  the images dataset's targets without images, plus the GT boxes / ids / polylines as the planner's perception,
+  perturbed by ``data.perception_noise``), in the same order.
 
 Training: ``SequenceStreamSampler`` over the sequences of the split (scenes cut in ``sequences_split_num``
 chunks), with ``batch_size / world_size`` slots per rank; the batch of iteration ``it`` is a pure function of
@@ -101,7 +104,9 @@ def build_source(data_cfg: Any, split: str, train: bool, seed: int = 0) -> Sourc
                       ds.base.infos)
     if data_cfg.loader == "images":
         return _image_source(data_cfg, path, train, seed, split_num)
-    raise InputError("data.loader", "'infos', 'images' or 'features'", repr(data_cfg.loader))
+    if data_cfg.loader == "gt_perception":
+        return _gt_perception_source(data_cfg, path, train, seed, split_num)
+    raise InputError("data.loader", "'infos', 'images', 'features' or 'gt_perception'", repr(data_cfg.loader))
 
 
 def check_split(data_cfg: Any, split: str, infos_dir: Optional[str] = None) -> None:
@@ -124,6 +129,18 @@ def _image_source(data_cfg: Any, path: str, train: bool, seed: int, split_num: i
     cfg = replace(cfg, sequences_split_num=split_num)
     ds = NuScenesE2EDataset(path, cfg, train=train, seed=seed)
     return Source(ds, collate, ds.scene_id, ds.groups, [i["token"] for i in ds.infos], ds.infos)
+
+
+def _gt_perception_source(data_cfg: Any, path: str, train: bool, seed: int, split_num: int) -> Source:
+    from dataclasses import replace
+
+    from ddeval.data.dataset import DatasetConfig
+    from ddeval.data.gt_perception import GTPerceptionDataset
+
+    cfg = getattr(data_cfg, "dataset", None) or DatasetConfig(input_wh=tuple(data_cfg.input_size))
+    ds = GTPerceptionDataset(path, replace(cfg, sequences_split_num=split_num), data_cfg.perception_noise, train,
+                             seed)
+    return Source(ds, ds.collate, ds.scene_id, ds.groups, [i["token"] for i in ds.infos], ds.infos)
 
 
 def make_train_sampler(source: Source, local_batch: int, rank: int, world_size: int,

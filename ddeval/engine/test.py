@@ -14,7 +14,8 @@ and the detection / map rows are decoded from the cached perception.
 config (``config_to_dict``), ``checkpoint`` (absolute path) and ``checkpoint_sha256``, ``checkpoint_iteration``,
 ``init_from`` (the checkpoint's record of the stage-1 checkpoint it started from, with its sha256, or None),
 ``feature_cache`` (loader "features": the cache's folder, split, stage-1 checkpoint and perception digest, else None),
-``inputs`` = ``model.inputs.to_dict()`` (``command_source`` "gt_future" / "navigation" / "none"), ``model_class``,
+``inputs`` = ``model.inputs.to_dict()`` (``command_source`` "gt_future" / "navigation" / "none"; on loader
+"gt_perception" also ``perception: "ground_truth"``, ``perception_noise`` and ``image_features``), ``model_class``,
 ``split``, ``num_samples``, ``world_size``, ``ddeval_version``, ``tasks``.
 """
 from __future__ import annotations
@@ -28,6 +29,7 @@ from ddeval import __version__
 from ddeval.config import config_to_dict
 from ddeval.engine import distributed as D
 from ddeval.engine.features import check_feature_source
+from ddeval.engine.gt_track import perception_inputs
 from ddeval.engine.inference import build_model, infer_batch, run_model, shard
 from ddeval.engine.loaders import Source, build_source
 from ddeval.errors import InputError, OutputExistsError
@@ -62,7 +64,7 @@ def make_test_meta(experiment: Any, model: Any, info: Dict[str, Any], config_pat
                      config=os.path.abspath(config_path) if config_path else None,
                      camera=bool(inputs.get("camera")), ego_status=bool(inputs.get("ego_status")),
                      command=bool(inputs.get("command")), command_source=source, tasks=list(model_tasks(model)))
-    meta["inputs"] = {**inputs, "command_source": source}
+    meta["inputs"] = {**inputs, "command_source": source, **perception_inputs(experiment.data, model)}
     meta.update(checkpoint_sha256=info["sha256"], checkpoint_iteration=info["iteration"],
                 init_from=info.get("init_from"), feature_cache=info.get("feature_cache"),
                 config_resolved=config_to_dict(experiment), model_class=f"{type(model).__module__}:"

@@ -37,6 +37,7 @@ from ddeval.config import ConfigError, config_to_dict
 from ddeval.engine import checkpoint as ck
 from ddeval.engine import distributed as D
 from ddeval.engine.features import check_feature_source, features_init_from, freeze_for_features
+from ddeval.engine.gt_track import switch_to_gt_perception
 from ddeval.engine.loaders import build_source, make_train_sampler, to_device
 from ddeval.engine.seeding import seed_everything
 from ddeval.engine.train_log import JsonlLog, Meter, Progress, eta_seconds
@@ -129,6 +130,7 @@ class Trainer:
             self.init_from = self._init_weights(init_from)
         if experiment.data.loader == "features":  # planner only: the optimiser gets the planner's parameters
             freeze_for_features(self.module)
+        switch_to_gt_perception(self.module, experiment.data)  # the GT track: its encoders, the rest frozen
         self.module = self.module.to(ctx.device)
         if not getattr(self.module, "trainable", True) or not hasattr(self.module, "loss"):
             raise ConfigError(f"model {type(self.module).__name__} has nothing to train (no loss); evaluate it "

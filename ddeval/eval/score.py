@@ -24,7 +24,7 @@ from ddeval.argtypes import check_output_folder, non_negative_int
 from ddeval.fileio import atomic_write_json, atomic_write_text, staged_folder
 from ddeval.eval.bootstrap import (DEFAULT_RESAMPLES, DEFAULT_SEED, format_events, method_block, planning_events,
                                    protocol_intervals)
-from ddeval.eval.data_ref import data_block
+from ddeval.eval.data_ref import data_block, perception_track
 from ddeval.eval.intervals_table import format_intervals
 from ddeval.eval.multimode import format_multimode, score_multimode
 from ddeval.eval.predictions import Predictions, load_predictions
@@ -230,7 +230,8 @@ def metrics_document(pred_path: str, preds: Predictions, cache: GTCache, gt_dir:
     doc = {"schema": METRICS_SCHEMA, "schema_version": METRICS_VERSION, "predictions": os.path.abspath(pred_path),
            "model": preds.meta.get("model"), "inputs": preds.meta.get("inputs"), "tasks": preds.tasks,
            "meta": preds.meta,
-           "data": data_block(cache.meta.get("source") or {}, cache.split, len(cache), scored),
+           "data": data_block(cache.meta.get("source") or {}, cache.split, len(cache), scored,
+                              perception_track(preds.meta.get("inputs"))),
            "gt": {"dir": os.path.abspath(gt_dir), "split": cache.split, "samples": len(cache), "scored": scored},
            "planning": {name: r.to_dict() for name, r in planning.items()}}
     doc.update(extra or {})

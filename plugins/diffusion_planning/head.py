@@ -69,6 +69,7 @@ class DecoderContext:
     ego_embed (B, 1, D): the ego anchor embed. navigation (B, K, D): the navigation queries of the anchors used.
     map_feature / map_embed (B, M, D): the top map elements (used only with map cross-attention).
     feature_maps: FPN levels (B, N_cam, D, h, w). projection_mat (B, N_cam, 4, 4), image_wh (B, N_cam, 2).
+    agent_mask / map_mask: (B, S) / (B, M) key padding masks of part 1 (True = padding; the GT track), or None.
     """
 
     feat_sel: torch.Tensor
@@ -80,6 +81,8 @@ class DecoderContext:
     feature_maps: Sequence[torch.Tensor]
     projection_mat: torch.Tensor
     image_wh: torch.Tensor
+    agent_mask: Optional[torch.Tensor] = None
+    map_mask: Optional[torch.Tensor] = None
 
 
 @dataclass
@@ -177,7 +180,7 @@ class DiffusionPlanningHead(MotionPlanningHead):
         navigation = self.select(motion.plan_query[:, 0], command)
         return DecoderContext(motion.agent_keys, motion.agent_key_embeds, motion.agent_key_embeds[:, -1:], navigation,
                               motion.map_keys, motion.map_key_embeds, feature_maps, metas["projection_mat"],
-                              metas["image_wh"])
+                              metas["image_wh"], motion.agent_key_mask, motion.map_key_mask)
 
     def select(self, per_command: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
         """(B, 3 K_e, ...) ordered by command -> (B, K, ...): the GT command's row ("gt_command") or all ("all")."""
@@ -207,9 +210,10 @@ class DiffusionPlanningHead(MotionPlanningHead):
                 h = layer(h, pool_at.flatten(-2), torch.zeros_like(h), ctx.feature_maps, ctx.projection_mat,
                           ctx.image_wh)
             elif op == "agent_cross_gnn":
-                h = self._graph(layer, h, ctx.feat_sel, ctx.feat_sel, ctx.ego_embed.expand(b, n, -1), ctx.embed_sel)
+                h = self._graph(layer, h, ctx.feat_sel, ctx.feat_sel, ctx.ego_embed.expand(b, n, -1), ctx.embed_sel,
+                                key_padding_mask=ctx.agent_mask)
             elif op == "map_cross_gnn":
-                h = layer(h, ctx.map_feature, None, key_pos=ctx.map_embed)
+                h = layer(h, ctx.map_feature, None, key_pos=ctx.map_embed, key_padding_mask=ctx.map_mask)
             elif op == "anchor_cross_gnn":
                 h = layer(h, ctx.navigation)
             elif op == "modulation":

@@ -39,6 +39,8 @@ class MotionPlanOutput:
             last refine's plan query (mode queries + the refined ego feature and embed). A later planning branch
             (DiffusionDrive's decoder) attends to these instead of selecting them again.
         queue: the instance queue's `QueueOutput` of this frame (queued features, projected anchors, key mask).
+        agent_key_mask / map_key_mask: (B, S) / (B, M) bool key padding masks (True = not a real instance) of the
+            agent and map keys when the perception marks its instances (`HeadOutput.valid`, the GT track), else None.
     """
 
     motion_classification: List[torch.Tensor] = field(default_factory=list)
@@ -54,6 +56,21 @@ class MotionPlanOutput:
     map_key_embeds: Optional[torch.Tensor] = None
     plan_query: Optional[torch.Tensor] = None
     queue: Optional[QueueOutput] = None
+    agent_key_mask: Optional[torch.Tensor] = None
+    map_key_mask: Optional[torch.Tensor] = None
+
+
+def selected_key_mask(valid: Optional[torch.Tensor], conf: torch.Tensor, k: int,
+                      extra: int = 0) -> Optional[torch.Tensor]:
+    """Key padding mask (B, k + extra) of the top-k of `conf` (B, A) under `valid` (B, A) bool (None: no mask): True
+    where the selected instance is padding; `extra` always-real keys (the ego) follow. A row with no real key at all
+    is left unmasked (attention needs one key; it then sees the zero padding features, as a camera perception's
+    low-score instances)."""
+    if valid is None:
+        return None
+    _, (sel,) = topk_gather(conf, k, valid.float())
+    mask = torch.cat([sel < 0.5, sel.new_zeros(sel.shape[0], extra, dtype=torch.bool)], dim=1)
+    return mask & ~mask.all(dim=1, keepdim=True)
 
 
 class MotionPlanningHead(nn.Module):
@@ -110,6 +127,8 @@ class MotionPlanningHead(nn.Module):
         map_conf = map_out.classification[-1].sigmoid().max(dim=-1).values
         _, (map_sel, map_embed_sel) = topk_gather(map_conf, self.num_map, map_out.instance_feature,
                                                   map_out.anchor_embed)
+        agent_mask = selected_key_mask(det.valid, det_conf, self.num_det, extra=1)
+        map_mask = selected_key_mask(map_out.valid, map_conf, self.num_map)
         b, a, d = feat.shape
         q = self.instance_queue.get(feat, det_boxes, det.instance_id, feature_maps[-1][:, 0], metas["T_global_inv"],
                                     mask, metas.get("ego_status"))
@@ -121,16 +140,17 @@ class MotionPlanningHead(nn.Module):
         feat_sel, embed_sel = torch.cat([feat_sel, q.ego_feature], 1), torch.cat([embed_sel, ego_embed], 1)
         feat, embed = torch.cat([feat, q.ego_feature], 1), torch.cat([embed, ego_embed], 1)
         out = MotionPlanOutput(agent_keys=feat_sel, agent_key_embeds=embed_sel, map_keys=map_sel,
-                               map_key_embeds=map_embed_sel, queue=q)
+                               map_key_embeds=map_embed_sel, queue=q, agent_key_mask=agent_mask,
+                               map_key_mask=map_mask)
         for op, layer in zip(self.layers.operation_order, self.layers):
             if op == "temp_gnn":
                 feat = self._graph(layer, feat.flatten(0, 1)[:, None], temp_feat, temp_feat,
                                    embed.flatten(0, 1)[:, None], temp_embed, key_padding_mask=temp_mask)
                 feat = feat.reshape(b, a + 1, d)
             elif op == "gnn":
-                feat = self._graph(layer, feat, feat_sel, feat_sel, embed, embed_sel)
+                feat = self._graph(layer, feat, feat_sel, feat_sel, embed, embed_sel, key_padding_mask=agent_mask)
             elif op == "cross_gnn":
-                feat = layer(feat, map_sel, None, query_pos=embed, key_pos=map_embed_sel)
+                feat = layer(feat, map_sel, None, query_pos=embed, key_pos=map_embed_sel, key_padding_mask=map_mask)
             elif op in ("norm", "ffn"):
                 feat = layer(feat)
             else:  # refine

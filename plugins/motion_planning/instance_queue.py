@@ -127,6 +127,7 @@ class InstanceQueue(nn.Module):
                              repr(ego_anchor_speed))
         self.ego_anchor_speed = ego_anchor_speed
         self.embed_dims, self.queue_length, self.tracking_threshold = embed_dims, queue_length, tracking_threshold
+        self.feature_map_scale = (int(feature_map_scale[0]), int(feature_map_scale[1]))
         kernel = tuple(max(int(s) // 2, 1) for s in feature_map_scale)
         self.ego_feature_encoder = nn.Sequential(
             nn.Conv2d(embed_dims, embed_dims, 3, stride=1, padding=1, bias=False),

@@ -9,6 +9,10 @@ and in `extras` the motion forecasts of the decoded boxes ({"motion": B {"trajec
 Frozen perception (loader "features", docs/stage2.md): `planner_inputs(batch)` runs perception once and returns
 what the planner, its losses and the decoding consume (`ddeval cache-features` stores it); a batch of those
 (`batch["cached_features"]`) makes `model(batch)` run only `motion_plan_head` on them.
+
+Ground-truth perception (loader "gt_perception", docs/gt_perception.md): after `use_ground_truth_perception()` a
+batch of GT boxes / ids / polylines (`batch["gt_perception"]`) becomes the perception output (`gt_perception.py`:
+the heads' own states, learnt instance features, zero image features) and only the planner runs on it.
 """
 from __future__ import annotations
 
@@ -17,12 +21,14 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple
 import torch
 
 from ddeval.errors import InputError
-from ddeval.interfaces import CACHED_FEATURES, InputSpec, PlanOutput, Prediction
+from ddeval.interfaces import CACHED_FEATURES, GT_PERCEPTION, InputSpec, PlanOutput, Prediction
+from ddeval.vocab import DETECTION_CLASSES, MAP_CLASSES
 from ddeval_plugins.sparse_perception.head import HeadOutput
 from ddeval_plugins.sparse_perception.model import OPTIONAL_META_KEYS, PerceptionOutput, SparsePerception
 from ddeval_plugins.sparse_perception.resnet import freeze_norms
 
 from .decode import decode_motion, decode_planning, raw_motion_outputs
+from .gt_perception import IMAGE_FEATURES, GTPerception, centre_projection, gt_det_indices, zero_feature_maps
 from .head import MotionPlanningHead, MotionPlanOutput
 from .losses import head_losses
 
@@ -76,6 +82,11 @@ class SparseDrivePlanner(SparsePerception):
     raw_outputs: bool = False
     #: the target assignment of the last `loss` call (`assignment`): None before the first
     last_assignment: Optional[Dict[str, Any]] = None
+    #: the parameters that train on the ground-truth-perception track (`use_ground_truth_perception`): the planner,
+    #: the GT instance encoders and the two heads' anchor encoders (which embed the GT states)
+    gt_track_prefixes = ("motion_plan_head.", "gt_perception.", "det_head.anchor_encoder.", "map_head.anchor_encoder.")
+    #: what the image features are on the GT track (meta.inputs.image_features)
+    gt_image_features = IMAGE_FEATURES
 
     def __init__(self, stage1: SparsePerception, motion_plan_head: MotionPlanningHead, use_rescore: bool = True,
                  rescore_reference_bug: bool = True, anchor_metadata: Optional[Dict[str, Any]] = None,
@@ -106,8 +117,11 @@ class SparseDrivePlanner(SparsePerception):
 
     def perception_pass(self, batch: Mapping[str, Any]) -> Tuple[PerceptionOutput, Dict[str, Any],
                                                                   Optional[torch.Tensor]]:
-        """The perception output of a frame (a live pass, or the cached one of a loader-"features" batch), the
-        metas the head reads and the detection bank's history mask (B,) (None without history)."""
+        """The perception output of a frame (a live pass, the cached one of a loader-"features" batch or the GT one
+        of a loader-"gt_perception" batch), the metas the head reads and the detection bank's history mask (B,)
+        (None without history)."""
+        if batch.get(GT_PERCEPTION):
+            return self.gt_perception_pass(batch)
         if batch.get(CACHED_FEATURES):
             out, mask = self.cached_perception(batch)
             return out, {k: batch[k] for k in self.cached_metas + OPTIONAL_META_KEYS if k in batch}, mask
@@ -123,9 +137,16 @@ class SparseDrivePlanner(SparsePerception):
     def stage1_losses(self, out: PerceptionOutput, batch: Mapping[str, Any]) -> Tuple[Dict[str, torch.Tensor], List]:
         """The perception losses of a live pass and the det head's last-layer Hungarian (pred, GT) indices (the
         motion targets); on cached features no losses (perception is frozen) and the cached indices."""
-        if batch.get(CACHED_FEATURES):
-            return {}, [(idx[0], idx[1]) for idx in batch["det_indices"]]
+        if batch.get(GT_PERCEPTION) or batch.get(CACHED_FEATURES):
+            return {}, self.fixed_det_indices(batch)
         return self.perception_losses(out, batch), self.det_head.last_indices
+
+    def fixed_det_indices(self, batch: Mapping[str, Any]) -> List[Tuple[torch.Tensor, torch.Tensor]]:
+        """The motion targets' (slot, GT) pairs when perception does not train: the cached Hungarian match of a
+        loader-"features" batch, or the GT boxes' own slots on the GT track."""
+        if batch.get(GT_PERCEPTION):
+            return gt_det_indices(batch["percept_gt_index"], self.det_head.instance_bank.num_anchor)
+        return [(idx[0], idx[1]) for idx in batch["det_indices"]]
 
     def loss(self, batch: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
         """Stage-1 losses + `loss_motion_*` / `loss_plan_*` (motion targets through the det head's last-layer
@@ -145,9 +166,10 @@ class SparseDrivePlanner(SparsePerception):
         the GT ordering each matched polyline's target takes, or None), plus the `planner` entries (its losses'
         positive modes: "motion_mode" per refine (B, A), -1 for no target, and "plan_mode" (B,) / DiffusionDrive's
         "plan_positive"). On cached features the det matches are the cached last-layer ones (one entry) and there
-        are no map matches (None): perception is frozen and has no losses."""
-        if batch.get(CACHED_FEATURES):
-            det = [[(idx[0], idx[1]) for idx in batch["det_indices"]]]
+        are no map matches (None): perception is frozen and has no losses. On GT perception the det matches are the
+        GT boxes' own slots (`gt_det_indices`)."""
+        if batch.get(GT_PERCEPTION) or batch.get(CACHED_FEATURES):
+            det = [self.fixed_det_indices(batch)]
             return {"det_indices": det, "map_indices": None, "map_permutation": None, **planner}
         return {"det_indices": list(self.det_head.layer_indices), "map_indices": list(self.map_head.layer_indices),
                 "map_permutation": list(self.map_head.layer_permutations), **planner}
@@ -195,12 +217,48 @@ class SparseDrivePlanner(SparsePerception):
         forgets its tracks (previous ids -1), as the fresh instance ids of a live pass make it do."""
         levels = sorted((int(k.rsplit("_", 1)[1]), k) for k in batch if k.startswith("feature_map_"))
         maps = [batch[k].float() for _, k in levels]
-        mask = self.stream_mask(batch["timestamp"])
+        return PerceptionOutput(maps, cached_head("det", batch), cached_head("map", batch)), \
+            self.history_mask(batch["timestamp"])
+
+    def history_mask(self, timestamp: torch.Tensor) -> Optional[torch.Tensor]:
+        """`stream_mask` of a frame that does not run the detection bank; where it says the history breaks, the
+        agent queue forgets its tracks (previous ids -1), as the fresh instance ids of a live pass make it do."""
+        mask = self.stream_mask(timestamp)
         queue = self.motion_plan_head.instance_queue
         prev = queue.prev_instance_id
         if prev is not None and mask is not None and prev.shape[0] == mask.shape[0]:
             queue.prev_instance_id = torch.where(mask[:, None].to(prev.device), prev, prev.new_tensor(-1))
-        return PerceptionOutput(maps, cached_head("det", batch), cached_head("map", batch)), mask
+        return mask
+
+    # -- the ground-truth-perception track -----------------------------------------------------------------------
+    def use_ground_truth_perception(self) -> List[str]:
+        """Switch to the GT track (loader "gt_perception"): add `gt_perception` (the learnt GT instance encoders,
+        in the heads' D) and train only `gt_track_prefixes`; returns the names of the parameters that train."""
+        if getattr(self, "gt_perception", None) is None:
+            map_points = self.map_head.instance_bank.anchor.shape[-1] // 2
+            self.gt_perception = GTPerception(len(DETECTION_CLASSES), len(MAP_CLASSES), map_points,
+                                              self.det_head.embed_dims).to(self.det_head.instance_bank.anchor.device)
+        return self.train_only(self.gt_track_prefixes)
+
+    def gt_perception_pass(self, batch: Mapping[str, Any]) -> Tuple[PerceptionOutput, Dict[str, Any],
+                                                                    Optional[torch.Tensor]]:
+        """`perception_pass` of a loader-"gt_perception" batch: the GT `HeadOutput`s, zero image features (the
+        levels and cameras of `feature_levels`) and the metas the head reads (camera matrices that project to the
+        image centre where the planner reads `projection_mat`)."""
+        if getattr(self, "gt_perception", None) is None:
+            raise InputError(f"{type(self).__name__} batch", "a model switched to the GT track "
+                             "(use_ground_truth_perception)", "a loader-'gt_perception' batch",
+                             "train and test with data.loader=gt_perception (ddeval train / test do the switch)")
+        det, mp = self.gt_perception.heads(batch, self.det_head, self.map_head)
+        b, device = len(batch["percept_boxes"]), det.prediction[-1].device
+        levels, cams = read_levels(self.feature_levels)
+        hw = self.motion_plan_head.instance_queue.feature_map_scale
+        maps = zero_feature_maps(b, levels, cams, self.det_head.embed_dims, hw, device)
+        metas = {k: batch[k] for k in ("T_global", "T_global_inv") + OPTIONAL_META_KEYS if k in batch}
+        if "projection_mat" in self.cached_metas:
+            metas["projection_mat"], metas["image_wh"] = centre_projection(b, cams, (32.0 * hw[1], 32.0 * hw[0]),
+                                                                           device)
+        return PerceptionOutput(maps, det, mp), metas, self.history_mask(batch["timestamp"])
 
     def stream_mask(self, timestamp: torch.Tensor) -> Optional[torch.Tensor]:
         """(B,) bool "history usable" (|dt| <= the bank's max interval to this slot's previous frame) or None (no
@@ -219,9 +277,14 @@ class SparseDrivePlanner(SparsePerception):
     def freeze_perception(self) -> List[str]:
         """Turn off the gradients of every parameter outside `init_new_prefixes` (planner-only training on cached
         features); returns the names of the parameters that still train."""
+        return self.train_only(self.init_new_prefixes)
+
+    def train_only(self, prefixes: Tuple[str, ...]) -> List[str]:
+        """Turn off the gradients of every parameter whose name starts with none of `prefixes`; returns the names
+        of the parameters that still train."""
         names = []
         for name, p in self.named_parameters():
-            if not name.startswith(self.init_new_prefixes):
+            if not name.startswith(prefixes):
                 p.requires_grad_(False)
             elif p.requires_grad:
                 names.append(name)
@@ -252,6 +315,14 @@ class SparseDrivePlanner(SparsePerception):
                                          if p.requires_grad or not trainable_only)
         counts["total"] += counts["motion_plan_head"]
         return counts
+
+
+def read_levels(feature_levels: Tuple[Tuple[int, Tuple[int, ...]], ...]) -> Tuple[int, int]:
+    """(FPN levels, cameras) a planner's `feature_levels` need: every level up to the highest one named (just one
+    when it names only the last, -1) and every camera up to the highest."""
+    named = [level for level, _ in feature_levels]
+    levels = max(named) + 1 if min(named) >= 0 else 1
+    return levels, max(max(cams) for _, cams in feature_levels) + 1
 
 
 def _index_pair(idx: Optional[Tuple[torch.Tensor, torch.Tensor]], device: torch.device) -> torch.Tensor:

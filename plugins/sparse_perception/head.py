@@ -44,6 +44,8 @@ class HeadOutput:
         time_interval: (B,) float seconds since the cached frame (the default interval when there is none).
         instance_id: (B, A) int64 tracking ids, eval mode only (None in training) unless the head's
             `ids_in_training` is set (stage 2's instance queue needs them in training too, as the reference).
+        valid: (B, A) bool, which instances are real (the ground-truth-perception track pads to A; stage 2 then
+            masks the others out of its attention), None = all (a camera perception's head).
     """
 
     classification: List[torch.Tensor] = field(default_factory=list)
@@ -53,6 +55,7 @@ class HeadOutput:
     anchor_embed: Optional[torch.Tensor] = None
     time_interval: Optional[torch.Tensor] = None
     instance_id: Optional[torch.Tensor] = None
+    valid: Optional[torch.Tensor] = None
 
 
 class Sparse4DHead(nn.Module):
