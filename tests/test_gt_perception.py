@@ -129,6 +129,15 @@ def test_gt_instances_decode_back_to_the_gt_boxes_and_polylines(model_and_source
     assert torch.all(res["scores_3d"][:n] > 0.99) and torch.all(res["scores_3d"][n:] < 1e-4)
 
 
+def test_the_gt_encoders_parameter_count_is_the_documented_one():
+    from ddeval_plugins.motion_planning.gt_perception import GTPerception
+
+    d = 64  # the tiny configs' D (docs/gt_perception.md)
+    mlp = lambda s: s * d + d + d * d + d + 2 * d  # noqa: E731  Linear(s, D), Linear(D, D), LayerNorm(D)
+    assert sum(p.numel() for p in GTPerception(10, 3, 20, d).parameters()) == 10 * d + mlp(11) + 3 * d + mlp(40)
+    assert 10 * d + mlp(11) + 3 * d + mlp(40) == 12_800
+
+
 def test_padding_is_never_selected():
     conf = torch.tensor([[0.9, 0.1, 0.8, 0.0, 0.7, 0.95]])
     valid = torch.tensor([[True, False, True, False, True, False]])

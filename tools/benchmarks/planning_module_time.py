@@ -39,9 +39,10 @@ import torch
 from torch import nn
 
 from ddeval.config import load_config
+from ddeval.engine.gt_track import switch_to_gt_perception
+from ddeval.engine.inference import build_model
 from ddeval.engine.inputs import restricted_batch
 from ddeval.engine.loaders import build_source, infer_loader
-from ddeval.engine.inference import build_model
 from ddeval.errors import InputError
 from ddeval.eval.timing import MIN_RUNS, TIMING_SCHEMA, TIMING_VERSION, check_timing
 from ddeval.fileio import atomic_write_json
@@ -141,8 +142,11 @@ def prepare(spec: Spec, infos: Optional[str], features: Optional[str], split: Op
             ) -> Dict[str, Any]:
     """Build one model and the call to time (the planning module on captured inputs, or the whole forward)."""
     exp = experiment_for(spec, infos, features)
-    model = build_model(exp, spec.checkpoint, torch.device("cpu"))["model"] if spec.checkpoint else \
-        exp.model.build().eval()
+    if spec.checkpoint:
+        model = build_model(exp, spec.checkpoint, torch.device("cpu"))["model"]
+    else:
+        model = exp.model.build().eval()
+        switch_to_gt_perception(model, exp.data)  # loader "gt_perception": the GT track's encoders
     batches = [restricted_batch(b, model) for b in first_frames(exp, split or exp.data.test_split, frames)]
     module, label = planning_module(model)
     try:
