@@ -108,6 +108,10 @@ class SparseDrivePlanner(SparsePerception):
 
     @property
     def tasks(self) -> Tuple[str, ...]:  # type: ignore[override]
+        """Planning, detection, map and motion; on the GT track planning only (its detection and map would be the
+        GT it was given, and the motion rows follow the detection rows)."""
+        if getattr(self, "gt_perception", None) is not None:
+            return ("planning",)
         return ("planning", "detection", "map", "motion")
 
     def reset(self) -> None:
