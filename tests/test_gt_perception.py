@@ -187,6 +187,7 @@ def test_train_test_score_mark_the_track_and_compare_refuses_to_rank_it(infos, t
     assert meta["inputs"]["perception"] == "ground_truth" and meta["inputs"]["image_features"] == "zeros"
     assert meta["inputs"]["perception_noise"]["position_m"] == 0.5
     assert meta["inputs"]["perception_noise"]["miss_rate"] == 0.2
+    assert meta["tasks"] == ["planning"]  # its detection / map would be the GT it was given
     state = torch.load(str(tmp_path / "w" / "iter_0000002.pt"), weights_only=True)["model"]
     assert any(k.startswith("gt_perception.") for k in state)
     doc = score(str(tmp_path / "val.json"), infos, protocols=("sparsedrive",), bootstrap=0)
