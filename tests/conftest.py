@@ -18,10 +18,12 @@ import pytest
 #: workers never end on one long file while the other idles; the first two need no dataset, so the first worker
 #: runs them while the second builds the session's tiny dataset. Every other file follows in collection order.
 SLOW_FIRST = ("test_synthetic_seeds", "test_engine_train", "test_synthetic_trainval", "test_synthetic_dataset",
-              "test_tools", "test_two_stage_engine", "test_diffusion_engine", "test_sparse_perception_model",
+              "test_tools", "test_two_stage_engine", "test_diffusion_engine", "test_visualize",
+              "test_sparse_perception_model",
               "test_feature_cache", "test_two_stage_dist", "test_two_stage", "test_cli_errors",
               "test_convert_checkpoint", "test_diffusion_features", "test_sigkill_writers",
-              "test_architecture_parity", "test_stage2_checkable", "test_engine_test_perception")
+              "test_architecture_parity", "test_stage2_checkable", "test_engine_test_perception", "test_gt_perception",
+              "test_demo")
 
 
 def pytest_collection_modifyitems(config, items) -> None:
