@@ -218,3 +218,20 @@ def test_clip_polygon_near_plane():
     assert out.shape == (4, 3)
     assert np.allclose(sorted(out[:, 2]), [1, 1, 3, 3])
     assert clip_polygon(square, np.array([0.0, 0.0, 1.0]), -5.0).shape == (0, 3)
+
+
+@pytest.mark.parametrize("shape, dtype", [((4, 1), np.int32), ((1, 4), np.int32), ((4, 1, 3), np.uint8),
+                                          ((5, 7, 3), np.uint8)])
+def test_masked_fill_of_any_window(shape, dtype):
+    """A face's window of 4 x 1 pixels made OpenCV read the 4-tuple value as an array (make-synthetic --preset mini
+    --image-size 800 450 failed in scene-0061): every window shape fills its masked pixels only."""
+    from ddeval.synthetic.camera import _set_masked
+
+    dst = np.full(shape, 9, dtype)
+    mask = np.zeros(shape[:2], np.uint8)
+    mask.flat[::2] = 255
+    value = (3.0, 4.0, 5.0, 0.0)
+    _set_masked(dst, mask, value)
+    expected = np.full(shape, 9, dtype)
+    expected[mask > 0] = value[:shape[2]] if len(shape) == 3 else value[0]
+    assert np.array_equal(dst, expected)

@@ -442,7 +442,14 @@ class _Canvas:
 
 
 def _set_masked(dst: np.ndarray, mask: np.ndarray, value: tuple) -> None:
-    """dst[mask != 0] = value, in place (dst may be a view of a larger image)."""
+    """dst[mask != 0] = value, in place (dst may be a view of a larger image). Windows of up to 4 pixels are set in
+    numpy: beside a 4 x 1 window OpenCV reads the 4-tuple as a 4 x 1 array (an error, or other values)."""
+    if dst.shape[0] * dst.shape[1] <= 4:
+        fill = np.asarray(value[:dst.shape[2] if dst.ndim == 3 else 1], np.float64)
+        if dst.dtype.kind in "iu":  # as cv2.add does: round half to even, saturate
+            fill = np.clip(np.rint(fill), np.iinfo(dst.dtype).min, np.iinfo(dst.dtype).max)
+        dst[mask != 0] = fill.astype(dst.dtype) if dst.ndim == 3 else fill.astype(dst.dtype)[0]
+        return
     cv2.bitwise_and(dst, 0, dst=dst, mask=mask)
     cv2.add(dst, value, dst=dst, mask=mask)
 
