@@ -15,6 +15,8 @@ from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 import torch
 from torch import nn
 
+from ddeval.errors import InputError
+
 _ACTIVE: Optional["SpanRecorder"] = None
 
 
@@ -35,6 +37,13 @@ def section(name: str) -> Iterator[None]:
 #: CPU clocks: "wall" = time.perf_counter (latency); "thread-cpu" = time.thread_time, the CPU time of the calling
 #: thread, which other jobs on a shared machine do not inflate (the latency of a 1-thread run on an idle core)
 CPU_CLOCKS = {"wall": time.perf_counter, "thread-cpu": time.thread_time}
+
+
+def check_clock(clock: str, threads: int, device: str = "cpu") -> None:
+    """thread-cpu measures one thread: refuse it with other than one torch thread on the CPU (InputError)."""
+    if clock == "thread-cpu" and device == "cpu" and threads != 1:
+        raise InputError("--clock thread-cpu", "--threads 1 (it times the main thread's CPU only)",
+                         f"--threads {threads}", "add --threads 1, or use --clock wall")
 
 
 class Clock:

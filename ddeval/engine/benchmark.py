@@ -36,7 +36,8 @@ from ddeval.engine.inputs import restricted_batch
 from ddeval.engine.loaders import to_device
 from ddeval.errors import InputError
 from ddeval.fileio import atomic_write_json, atomic_write_text
-from ddeval.profiling import CPU_CLOCKS, Clock, SpanRecorder, hook_modules, per_iteration_totals, section
+from ddeval.profiling import (CPU_CLOCKS, Clock, SpanRecorder, check_clock, hook_modules, per_iteration_totals,
+                              section)
 
 SCHEMA = "ddeval.benchmark"
 SCHEMA_VERSION = 1
@@ -398,13 +399,6 @@ def settings_from(args: argparse.Namespace, model: Optional[nn.Module] = None) -
                     clock=args.clock)
 
 
-def check_clock(args: argparse.Namespace) -> None:
-    """thread-cpu measures one thread: refuse it with other than --threads 1 on the CPU."""
-    if args.clock == "thread-cpu" and args.device == "cpu" and args.threads != 1:
-        raise InputError("--clock thread-cpu", "--threads 1 (it times the main thread's CPU only)",
-                         f"--threads {args.threads}", "add --threads 1, or use --clock wall")
-
-
 def check_device(device: str) -> None:
     if device == "cuda" and not torch.cuda.is_available():
         raise InputError("--device cuda", "a CUDA device", "none (torch.cuda.is_available() is False)",
@@ -425,7 +419,7 @@ def benchmark_document(experiment: Any, config_path: str, args: argparse.Namespa
                        progress: bool = True) -> Dict[str, Any]:
     """Build the model, time it, return the benchmark document (schema ``ddeval.benchmark`` v1)."""
     check_device(args.device)
-    check_clock(args)
+    check_clock(args.clock, args.threads, args.device)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)

@@ -29,7 +29,9 @@ import torch
 
 from ddeval.engine.bench_frames import camera_projections
 from ddeval.engine.benchmark import reset_peak_memory
-from ddeval.profiling import CPU_CLOCKS
+from ddeval.errors import InputError
+from ddeval.profiling import CPU_CLOCKS, check_clock
+from planning_module_time import publish_report
 from ddeval_plugins.sparse_perception.deformable import DeformableFeatureAggregation
 from ddeval_plugins.sparse_perception.keypoints import BoxKeyPointsGenerator
 
@@ -202,18 +204,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                            "settings": {"anchors": args.anchors, "input": args.input, "iters": args.iters,
                                         "threads": args.threads, "clock": args.clock, "sizes": args.sizes,
                                         "size_anchors": args.size_anchors, "torch": torch.__version__}}
-    if args.clock == "thread-cpu" and args.threads != 1:
-        p.error("--clock thread-cpu times the main thread only: use it with --threads 1")
+    try:
+        check_clock(args.clock, args.threads)
+    except InputError as exc:
+        p.error(str(exc))
     doc["batch_sweep"] = sweep(args.batches, args.anchors, parse_size(args.input), args.iters, args.threads,
                                args.clock)
     doc["memory_fit"] = memory_fit(doc["batch_sweep"]) if len(doc["batch_sweep"]) > 1 else None
     doc["input_sizes"] = sizes([parse_size(s) for s in args.sizes], args.size_anchors, args.iters, args.clock)
-    print(report(doc))
-    if args.out:
-        from ddeval.fileio import atomic_write_json
-
-        atomic_write_json(args.out, doc, indent=2)
-        print(f"wrote {args.out}")
+    publish_report(report(doc), doc, args.out)
     return 0
 
 

@@ -31,13 +31,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from planning_module_time import capture_inputs, summary, time_interleaved
+from planning_module_time import capture_inputs, publish_report, summary, time_interleaved
 
 from ddeval.config import load_config
 from ddeval.engine.bench_frames import real_stream, synthetic_stream
 from ddeval.engine.inputs import restricted_batch
-from ddeval.fileio import atomic_write_json
-from ddeval.profiling import CPU_CLOCKS
+from ddeval.errors import InputError
+from ddeval.profiling import CPU_CLOCKS, check_clock
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 FRESH = ["model.det_anchors=None", "model.map_anchors=None", "model.motion_anchors=None", "model.plan_anchors=None",
@@ -209,13 +209,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an override of both configs")
     p.add_argument("--out", default=None, help="the JSON")
     args = p.parse_args(argv)
-    if args.clock == "thread-cpu" and args.threads != 1:
-        p.error("--clock thread-cpu times the main thread only: use it with --threads 1")
+    try:
+        check_clock(args.clock, args.threads)
+    except InputError as exc:
+        p.error(str(exc))
     doc = run(args)
-    print(table(doc))
-    if args.out:
-        atomic_write_json(args.out, doc, indent=2)
-        print(f"wrote {args.out}")
+    publish_report(table(doc), doc, args.out)
     return 0
 
 

@@ -235,6 +235,14 @@ def table(doc: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def publish_report(text: str, doc: Mapping[str, Any], out: Optional[str]) -> None:
+    """Print a benchmark's table and, with --out, write its JSON (atomically) and say where (the scripts' ending)."""
+    print(text)
+    if out:
+        atomic_write_json(out, doc, indent=2)
+        print(f"wrote {out}")
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("models", nargs="+", metavar="NAME=CONFIG[:CHECKPOINT]",
@@ -256,10 +264,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(table(doc))
-    if args.out:
-        atomic_write_json(args.out, doc, indent=2)
-        print(f"wrote {args.out}")
+    publish_report(table(doc), doc, args.out)
     return 0
 
 
