@@ -174,29 +174,12 @@ def test_visualize_writes_both_pictures(tiny_root, tmp_path):
     assert bad.returncode == 2 and "--scene scene-9999" in bad.stderr and "['scene-0061', 'scene-0103']" in bad.stderr
 
 
-#: Runs every tool script as __main__ in one interpreter (one torch import, not eleven) and prints, per tool, its
-#: exit code and whether its output starts with "usage:".
-_ALL_HELP = """
-import contextlib, io, json, os, runpy, sys
-out = {}
-for path in sys.argv[1:]:
-    sys.argv, sys.path[0] = [path, "--help"], os.path.dirname(path)  # as `python path --help` sets them
-    buf = io.StringIO()
-    try:
-        with contextlib.redirect_stdout(buf):
-            runpy.run_path(path, run_name="__main__")
-        code = 0
-    except SystemExit as exc:
-        code = exc.code or 0
-    out[path] = [code, buf.getvalue().startswith("usage:")]
-print(json.dumps(out))
-"""
-
-
 def test_every_tool_has_help():
-    paths = [os.path.join(ROOT, "tools", name) for name in PY_TOOLS]
-    found = json.loads(_run(sys.executable, "-c", _ALL_HELP, *paths).stdout.splitlines()[-1])
-    assert found == {p: [0, True] for p in paths}
+    found = {}
+    for name in PY_TOOLS:
+        proc = _tool(name, "--help", check=False)
+        found[name] = (proc.returncode, proc.stdout.startswith("usage:"))
+    assert found == {name: (0, True) for name in PY_TOOLS}
     usage = _run("bash", os.path.join(ROOT, "tools", "dist_train.sh"), "--help").stdout
     assert usage.startswith("usage: bash tools/dist_train.sh CONFIG NPROC")
     assert _run("bash", os.path.join(ROOT, "tools", "dist_train.sh"), check=False).returncode == 2
