@@ -270,3 +270,15 @@ def test_mini_command_mix_covers_every_command():
     assert len(commands) == 404
     for name in ("right", "left", "straight"):
         assert commands.count(name) / len(commands) >= 0.15, name
+
+
+def test_map_node_tokens_are_the_shared_token_of_their_key():
+    """map_expansion builds the node tokens' repr once per ring: they must stay `token(location, "node", key, k)`."""
+    from ddeval.synthetic.map_expansion import _Builder
+    from ddeval.synthetic.tokens import token
+
+    builder = _Builder("boston-seaport")
+    key = ("poly", ("rs", "road-3"), 2)
+    tokens = builder.nodes(np.array([[0.0, 1.0], [2.5, -3.25], [1e-7, 4.0]]), key)
+    assert tokens == [token("boston-seaport", "node", key, k) for k in range(3)]
+    assert [(n["x"], n["y"]) for n in builder.node] == [(0.0, 1.0), (2.5, -3.25), (0.0, 4.0)]
