@@ -11,6 +11,7 @@ from typing import List, Tuple
 
 import numpy as np
 import pytest
+from test_score import _cv_plan
 
 from ddeval.cli import main
 from ddeval.data.gt_cache import load_gt_cache
@@ -23,19 +24,8 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="module")
-def gt_dir(infos) -> str:
-    """The shared tiny INFOS_DIR (conftest `infos`: `create-data` of the tiny dataroot, gt_cache/ included)."""
-    return infos
-
-
-@pytest.fixture(scope="module")
-def cache(gt_dir):
-    return load_gt_cache(gt_dir, "val")
-
-
-def _cv(ego_fut: np.ndarray) -> np.ndarray:
-    """Constant velocity from the first GT step (6, 2)."""
-    return np.arange(1, 7, dtype=np.float64)[:, None] * ego_fut[0][None, :]
+def cache(infos):
+    return load_gt_cache(infos, "val")
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +36,7 @@ def files(cache, tiny_nusc, tmp_path_factory) -> dict:
     plain, full = {}, {}
     for i, tok in enumerate(cache.tokens):
         s = cache[i]
-        plan = _cv(s.ego_fut)
+        plan = _cv_plan(s.ego_fut)
         plain[tok] = {"plan": plan.tolist()}
         shifts = np.linspace(-3.0, 3.0, 6)
         cands = np.stack([s.ego_fut + np.array([dx, 0.0]) * np.linspace(0.2, 1.0, 6)[:, None] for dx in shifts])
@@ -81,30 +71,30 @@ def _planning_numbers(doc: dict) -> dict:
 
 
 # -------------------------------------------------------------------------------------- numbers untouched
-def test_drawing_never_changes_a_number(files, gt_dir, tiny_root, tmp_path, capsys):
-    before = {k: score(p, gt_dir, bootstrap=0) for k, p in files.items()}
+def test_drawing_never_changes_a_number(files, infos, tiny_root, tmp_path, capsys):
+    before = {k: score(p, infos, bootstrap=0) for k, p in files.items()}
     shas = {k: _sha(p) for k, p in files.items()}
-    cache_sha = {n: _sha(os.path.join(gt_dir, "gt_cache", n)) for n in ("val.npz", "index.json")}
+    cache_sha = {n: _sha(os.path.join(infos, "gt_cache", n)) for n in ("val.npz", "index.json")}
     for kind, path in files.items():
-        code, out, err = _ddeval(["visualize", "--pred", path, "--gt", gt_dir, "--worst", "2", "--by", "collision",
+        code, out, err = _ddeval(["visualize", "--pred", path, "--gt", infos, "--worst", "2", "--by", "collision",
                                   "--dataroot", tiny_root, "--out", str(tmp_path / kind), "--dpi", "40"], capsys)
         assert code == 0, err
     for kind, path in files.items():
         assert _sha(path) == shas[kind]
-        after = score(path, gt_dir, bootstrap=0)
+        after = score(path, infos, bootstrap=0)
         assert _planning_numbers(after) == _planning_numbers(before[kind])
         assert after.get("multimode", {}).get("diversity") == before[kind].get("multimode", {}).get("diversity")
-    assert {n: _sha(os.path.join(gt_dir, "gt_cache", n)) for n in cache_sha} == cache_sha
+    assert {n: _sha(os.path.join(infos, "gt_cache", n)) for n in cache_sha} == cache_sha
 
 
-def test_selection_scores_are_the_score_commands(files, gt_dir, tmp_path, capsys):
+def test_selection_scores_are_the_score_commands(files, infos, tmp_path, capsys):
     """selection.json's per-step L2 and collision flags are the rows of `ddeval score`'s per-sample CSV."""
     import pandas as pd
 
     sc = tmp_path / "score"
-    assert _ddeval(["score", "--pred", files["plain"], "--gt", gt_dir, "--protocol", "stp3", "--out", str(sc),
+    assert _ddeval(["score", "--pred", files["plain"], "--gt", infos, "--protocol", "stp3", "--out", str(sc),
                     "--bootstrap", "0"], capsys)[0] == 0
-    code, _, err = _ddeval(["visualize", "--pred", files["plain"], "--gt", gt_dir, "--worst", "3", "--by", "l2",
+    code, _, err = _ddeval(["visualize", "--pred", files["plain"], "--gt", infos, "--worst", "3", "--by", "l2",
                             "--protocol", "stp3", "--out", str(tmp_path / "v"), "--dpi", "30"], capsys)
     assert code == 0, err
     record = json.loads((tmp_path / "v" / "selection.json").read_text())
@@ -121,9 +111,9 @@ def test_selection_scores_are_the_score_commands(files, gt_dir, tmp_path, capsys
 
 # ------------------------------------------------------------------------------------------ every option
 @pytest.mark.parametrize("kind", ["plain", "full"])
-def test_token_and_best_without_and_with_dataroot(kind, files, gt_dir, tiny_root, cache, tmp_path, capsys):
+def test_token_and_best_without_and_with_dataroot(kind, files, infos, tiny_root, cache, tmp_path, capsys):
     token = cache.tokens[4]
-    code, out, err = _ddeval(["visualize", "--pred", files[kind], "--gt", gt_dir, "--token", token,
+    code, out, err = _ddeval(["visualize", "--pred", files[kind], "--gt", infos, "--token", token,
                               "--out", str(tmp_path / "bev"), "--dpi", "30"], capsys)
     assert code == 0, err
     written = out.split()
@@ -131,10 +121,10 @@ def test_token_and_best_without_and_with_dataroot(kind, files, gt_dir, tiny_root
     assert Path(written[0]).read_bytes()[:8] == PNG
     anchors = tmp_path / "plan.npy"  # SparseDrive's bare (3, K, 6, 2) plan-anchor array
     np.save(anchors, np.stack([np.stack([np.c_[np.full(6, dx), np.arange(1, 7.0) * 2] for dx in (-2, 0, 2)])] * 3))
-    code, out, err = _ddeval(["visualize", "--pred", files[kind], "--gt", gt_dir, "--token", token, "--anchors",
+    code, out, err = _ddeval(["visualize", "--pred", files[kind], "--gt", infos, "--token", token, "--anchors",
                               str(anchors), "--out", str(tmp_path / "bev"), "--dpi", "30", "--overwrite"], capsys)
     assert code == 0 and out.split() == written, err
-    code, out, err = _ddeval(["visualize", "--pred", files[kind], "--gt", gt_dir, "--best", "1", "--dataroot",
+    code, out, err = _ddeval(["visualize", "--pred", files[kind], "--gt", infos, "--best", "1", "--dataroot",
                               tiny_root, "--protocol", "uniad", "--out", str(tmp_path / "cams"), "--dpi", "30"],
                              capsys)
     assert code == 0, err
@@ -144,9 +134,9 @@ def test_token_and_best_without_and_with_dataroot(kind, files, gt_dir, tiny_root
 
 
 @pytest.mark.parametrize("kind,fmt", [("plain", "gif"), ("full", "mp4")])
-def test_scene_video(kind, fmt, files, gt_dir, tiny_root, cache, tmp_path, capsys):
+def test_scene_video(kind, fmt, files, infos, tiny_root, cache, tmp_path, capsys):
     # mp4 through "auto" (imageio-ffmpeg is installed by `make setup`), gif named
-    args = ["visualize", "--pred", files[kind], "--gt", gt_dir, "--scene", "scene-0103", "--video",
+    args = ["visualize", "--pred", files[kind], "--gt", infos, "--scene", "scene-0103", "--video",
             "--video-format", "auto" if fmt == "mp4" else fmt, "--no-pictures", "--video-dpi", "30",
             "--out", str(tmp_path / "v")]
     if fmt == "gif":  # stp3 drops the scene's first 2 keyframes before evaluating: drawn as "not evaluated"
@@ -178,15 +168,15 @@ def test_scene_video(kind, fmt, files, gt_dir, tiny_root, cache, tmp_path, capsy
     (["--worst", "2", "--video"], "--video: expected --scene S"),
     (["--worst", "0"], "error: argument --worst"),
 ])
-def test_bad_selection_is_one_line_exit_2(extra, needle, files, gt_dir, tmp_path, capsys):
-    code, out, err = _ddeval(["visualize", "--pred", files["plain"], "--gt", gt_dir, "--out",
+def test_bad_selection_is_one_line_exit_2(extra, needle, files, infos, tmp_path, capsys):
+    code, out, err = _ddeval(["visualize", "--pred", files["plain"], "--gt", infos, "--out",
                               str(tmp_path / "o"), *extra], capsys)
     assert code == 2 and needle in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "o").exists()
 
 
-def test_nothing_is_overwritten_without_overwrite(files, gt_dir, cache, tmp_path, capsys):
-    argv = ["visualize", "--pred", files["plain"], "--gt", gt_dir, "--token", cache.tokens[0], "--out",
+def test_nothing_is_overwritten_without_overwrite(files, infos, cache, tmp_path, capsys):
+    argv = ["visualize", "--pred", files["plain"], "--gt", infos, "--token", cache.tokens[0], "--out",
             str(tmp_path), "--dpi", "30"]
     assert _ddeval(argv, capsys)[0] == 0
     bev = tmp_path / f"01_{cache.tokens[0]}_bev.png"
@@ -196,8 +186,8 @@ def test_nothing_is_overwritten_without_overwrite(files, gt_dir, cache, tmp_path
     assert _ddeval(argv + ["--overwrite"], capsys)[0] == 0
 
 
-def test_dataroot_that_is_not_one_is_refused(files, gt_dir, tmp_path, capsys):
-    code, _, err = _ddeval(["visualize", "--pred", files["plain"], "--gt", gt_dir, "--worst", "1", "--dataroot",
+def test_dataroot_that_is_not_one_is_refused(files, infos, tmp_path, capsys):
+    code, _, err = _ddeval(["visualize", "--pred", files["plain"], "--gt", infos, "--worst", "1", "--dataroot",
                             str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")], capsys)
     assert code == 2 and "--dataroot" in err and "no such folder" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "o").exists()
@@ -246,15 +236,15 @@ def test_mosaic_tiles_are_equal_and_clip_to_their_images(tiny_nusc, cache):
 
 
 # ------------------------------------------------------------------------------------------ figures
-def test_figures_modes_diversity_robustness(files, gt_dir, tmp_path, capsys):
+def test_figures_modes_diversity_robustness(files, infos, tmp_path, capsys):
     runs = {}
     for name in ("a", "b"):
         runs[name] = tmp_path / name
-        assert _ddeval(["score", "--pred", files["full"], "--gt", gt_dir, "--out", str(runs[name]), "--bootstrap",
+        assert _ddeval(["score", "--pred", files["full"], "--gt", infos, "--out", str(runs[name]), "--bootstrap",
                         "0"], capsys)[0] == 0
     spec = tmp_path / "sweep.csv"
     spec.write_text("method,noise,metrics\nm1,0.0,a/metrics.json\nm1,0.5,b/metrics.json\n")
-    code, out, err = _ddeval(["figures", "--out", str(tmp_path / "fig"), "--pred", files["full"], "--gt", gt_dir,
+    code, out, err = _ddeval(["figures", "--out", str(tmp_path / "fig"), "--pred", files["full"], "--gt", infos,
                               "--metrics", str(runs["a"] / "metrics.json"), "--labels", "mine", "--robustness",
                               str(spec), "--dpi", "40"], capsys)
     assert code == 0, err
@@ -262,11 +252,11 @@ def test_figures_modes_diversity_robustness(files, gt_dir, tmp_path, capsys):
     assert all(Path(p).read_bytes()[:8] == PNG for p in out.split())
 
 
-def test_figures_read_their_numbers_from_metrics(files, gt_dir, tmp_path, capsys):
+def test_figures_read_their_numbers_from_metrics(files, infos, tmp_path, capsys):
     from ddeval.viz.figures import diversity_rows, robustness_points
 
-    full = score(files["full"], gt_dir, out_dir=str(tmp_path / "full"), bootstrap=0)
-    score(files["plain"], gt_dir, out_dir=str(tmp_path / "plain"), bootstrap=0)
+    full = score(files["full"], infos, out_dir=str(tmp_path / "full"), bootstrap=0)
+    score(files["plain"], infos, out_dir=str(tmp_path / "plain"), bootstrap=0)
     rows = diversity_rows([str(tmp_path / "full" / "metrics.json")], "sparsedrive", None)
     assert rows[0][1] == pytest.approx(100 * full["multimode"]["diversity"]["D"])
     pts = robustness_points([("m", 1.0, str(tmp_path / "full" / "metrics.json"))], "vad")
@@ -288,7 +278,7 @@ def test_bad_robustness_spec_is_one_line(text, needle, tmp_path, capsys):
     assert code == 2 and needle in err and len(err.strip().splitlines()) == 1, err
 
 
-def test_noise_from_the_metrics_meta(files, gt_dir, tmp_path):
+def test_noise_from_the_metrics_meta(files, infos, tmp_path):
     from ddeval.viz.figures import noise_from_meta
 
     path = tmp_path / "m.json"
