@@ -1,12 +1,14 @@
 """`ddeval demo` / `make demo`: the whole evaluation path on the synthetic dataset, as a user would run it.
 
 Steps (each is a `ddeval` command, printed before it runs; finished steps are skipped on a second run):
-synthetic data (if absent) -> summary + previews -> create-data -> kmeans -> three sensor-free baselines
-(constant velocity, GT oracle, the ego-status MLP trained with `ddeval train`) -> score under every protocol ->
-compare table under two protocols -> `ddeval visualize` of the learnt baseline (the ego MLP): BEV pictures of its
-best and worst samples and a video of its first val scene, under OUT/pictures/. A GT cache of another format version
-is re-created (``--overwrite``), scores older than the GT cache are recomputed from the existing predictions, and
-pictures older than their predictions are redrawn.
+synthetic data (if absent) -> summary + previews -> create-data -> kmeans (plan, motion) -> three sensor-free
+baselines (constant velocity, GT oracle, the ego-status MLP trained with `ddeval train`) -> DiffusionDrive (w/ ego
+status) trained on the ground-truth-perception track (`configs/gt_track/diffusiondrive_ego.py`, `DEMO_ITERATIONS`
+iterations: the path, not the converged recipe) -> score under every protocol -> compare table under two protocols
+-> `ddeval visualize` of DiffusionDrive's predictions: BEV pictures of its best and worst samples and a video of the
+first val scene, under OUT/pictures/. A GT cache of another format version is re-created (``--overwrite``), scores
+older than the GT cache are recomputed from the existing predictions, and pictures older than their predictions
+are redrawn.
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ import json
 import logging
 import os
 import shlex
-from typing import List
+from typing import List, Optional, Sequence
 
 from ddeval.argtypes import check_output_folder, integer, positive_int
 from ddeval.errors import InputError
@@ -24,7 +26,9 @@ from ddeval.data.summary import dataset_summary, format_summary
 
 log = logging.getLogger(__name__)
 BASELINES = ("constant_velocity", "gt_oracle", "ego_mlp")
-PICTURED = "ego_mlp"  # the baseline whose plans the demo draws (the one that learns)
+#: The planner the demo ends in (a configs/gt_track/ file) and its training length in the demo: about 3 minutes on
+#: 2 cores. It is the end of the path, not a converged planner (docs/gt_perception.md: 1,500 iterations).
+PLANNER, DEMO_ITERATIONS = "diffusiondrive_ego", 300
 COMPARE_PROTOCOLS = ("sparsedrive", "vad")
 
 
@@ -50,10 +54,12 @@ def _previews(data: str, out: str) -> None:
 
 
 def run_demo(data: str, preset: str, out: str, seed: int, workers: int, progress: bool = True,
-             configs: str = "configs/baselines", anchors: bool = True) -> int:
-    """Run the pipeline; outputs go under `out` (infos/, anchors/, baselines/, tables.md).
+             configs: str = "configs/baselines", anchors: bool = True, planner_iterations: int = DEMO_ITERATIONS,
+             planner_configs: str = "configs/gt_track") -> int:
+    """Run the pipeline; outputs go under `out` (infos/, anchors/, baselines/, PLANNER/, tables.md, pictures/).
 
-    anchors=False skips the k-means step (the tiny preset has too few turning samples for 6 anchors per command).
+    anchors=False skips the k-means step (the tiny preset has too few turning samples for 6 anchors per command);
+    the planner then starts from generated arcs.
     """
     quiet = not progress
     if not os.path.isdir(os.path.join(data, "v1.0-mini")):
@@ -70,10 +76,13 @@ def run_demo(data: str, preset: str, out: str, seed: int, workers: int, progress
         _ddeval(["create-data", "--dataroot", data, "--version", "v1.0-mini", "--out", infos,
                  "--workers", str(workers)] + (["--overwrite"] if os.path.exists(index) else []), quiet)
     anchor_dir = os.path.join(out, "anchors")
-    if anchors and not os.path.isfile(os.path.join(anchor_dir, "kmeans_plan_6.npz")):
-        _ddeval(["kmeans", "--infos", os.path.join(infos, "train.pkl"), "--kind", "plan", "--out", anchor_dir],
-                quiet)
+    for kind in ("plan", "motion") if anchors else ():
+        if not os.path.isfile(os.path.join(anchor_dir, f"kmeans_{kind}_6.npz")):
+            _ddeval(["kmeans", "--infos", os.path.join(infos, "train.pkl"), "--kind", kind, "--out", anchor_dir],
+                    quiet)
     metrics = [_baseline(name, configs, infos, out, quiet) for name in BASELINES]
+    metrics.append(_planner(planner_configs, infos, anchor_dir if anchors else None, out, planner_iterations,
+                            quiet))
     tables = []
     for protocol in COMPARE_PROTOCOLS:
         from ddeval.eval.compare import compare, load_metrics_runs
@@ -83,8 +92,7 @@ def run_demo(data: str, preset: str, out: str, seed: int, workers: int, progress
     atomic_write_text(os.path.join(out, "tables.md"), text)
     print("\n" + text)
     print(f"wrote {os.path.join(out, 'tables.md')}")
-    _pictures(os.path.join(out, "baselines", PICTURED, "predictions.json"), infos, os.path.join(out, "pictures"),
-              quiet)
+    _pictures(os.path.join(out, PLANNER, "predictions.json"), infos, os.path.join(out, "pictures"), quiet)
     return 0
 
 
@@ -130,10 +138,29 @@ def _has_data_block(metrics: str) -> bool:
 
 
 def _baseline(name: str, configs: str, infos: str, out: str, quiet: bool) -> str:
-    """Predictions and metrics of one baseline (training it first when it has something to learn). Metrics older
-    than the GT cache or without a ``data`` block are recomputed from the existing predictions."""
-    config = os.path.join(configs, f"{name}.py")
-    folder = os.path.join(out, "baselines", name)
+    """Predictions and metrics of one baseline (training it first when it has something to learn)."""
+    return _evaluated(os.path.join(configs, f"{name}.py"), os.path.join(out, "baselines", name), infos, quiet,
+                      trained=name == "ego_mlp")
+
+
+def _planner(configs: str, infos: str, anchor_dir: Optional[str], out: str, iterations: int, quiet: bool) -> str:
+    """Predictions and metrics of PLANNER on the ground-truth-perception track, trained `iterations` on the demo's
+    infos and k-means anchors (None: generated arcs); the perception heads' own anchors are not read on the track,
+    so they are grid-initialised rather than clustered."""
+    def anchor(kind: str) -> str:
+        return "None" if anchor_dir is None else os.path.join(anchor_dir, f"kmeans_{kind}_6.npz")
+
+    sets = [f"model.motion_anchors={anchor('motion')}", f"model.plan_anchors={anchor('plan')}",
+            "model.det_anchors=None", "model.map_anchors=None", f"train.iterations={iterations}",
+            f"train.checkpoint_interval={iterations}", f"name={PLANNER}"]
+    return _evaluated(os.path.join(configs, f"{PLANNER}.py"), os.path.join(out, PLANNER), infos, quiet,
+                      trained=True, sets=sets)
+
+
+def _evaluated(config: str, folder: str, infos: str, quiet: bool, trained: bool = False,
+               sets: Sequence[str] = ()) -> str:
+    """metrics.json of `config` under `folder` (train/ when `trained`, predictions.json, score/), running what is
+    missing; metrics older than the GT cache or without a ``data`` block are recomputed from the predictions."""
     pred = os.path.join(folder, "predictions.json")
     metrics = os.path.join(folder, "score", "metrics.json")
     score = ["score", "--pred", pred, "--gt", infos, "--protocol", "all", "--out", os.path.dirname(metrics),
@@ -143,11 +170,12 @@ def _baseline(name: str, configs: str, infos: str, out: str, quiet: bool) -> str
                 not _has_data_block(metrics):
             _ddeval(score, quiet)
         return metrics
-    test = ["test", config, "--data", infos, "--out", pred, "--overwrite"]
-    if name == "ego_mlp":
+    options = [a for s in sets for a in ("--set", s)]
+    test = ["test", config, "--data", infos, "--out", pred, "--overwrite"] + options
+    if trained:
         work = os.path.join(folder, "train")
         _ddeval(["train", config, "--work-dir", work, "--overwrite", "--threads", "1",
-                 "--set", f"data.infos_dir={infos}"], quiet)
+                 "--set", f"data.infos_dir={infos}"] + options, quiet)
         test += ["--checkpoint", work]
     _ddeval(test, quiet)
     _ddeval(score, quiet)

@@ -1,6 +1,8 @@
-"""`ddeval demo` end to end on the tiny synthetic dataset: infos, anchors, three baselines, scores, tables."""
+"""`ddeval demo` end to end on the tiny synthetic dataset: infos, anchors, three baselines, DiffusionDrive on the
+GT-perception track, scores, tables, pictures."""
 from __future__ import annotations
 
+import json
 import os
 import shutil
 
@@ -21,24 +23,34 @@ def test_demo_runs_the_whole_evaluation_path(tiny_root, tmp_path, capsys):
         "                             checkpoint_interval=10, warmup_iters=2))\n")
     out = tmp_path / "demo"
     # (tiny has too few turning samples for 6 plan anchors per command: the k-means step is tested elsewhere)
-    assert run_demo(tiny_root, "tiny", str(out), 0, 1, progress=False, configs=str(configs), anchors=False) == 0
+    planner = dict(planner_iterations=2, planner_configs=os.path.join(ROOT, "configs", "gt_track"))
+    assert run_demo(tiny_root, "tiny", str(out), 0, 1, progress=False, configs=str(configs), anchors=False,
+                    **planner) == 0
     tables = (out / "tables.md").read_text()
-    for name in ("constant_velocity", "gt_oracle", "ego_mlp", "protocol `sparsedrive`", "protocol `vad`"):
+    for name in ("constant_velocity", "gt_oracle", "ego_mlp", "diffusiondrive_ego", "protocol `sparsedrive`",
+                 "protocol `vad`"):
         assert name in tables
+    assert tables.count("[A] ddeval-synthetic (seed 0, preset tiny) v1.0-mini val, 10 samples (3 rows); [B] "
+                        "ddeval-synthetic (seed 0, preset tiny) v1.0-mini val, 10 samples, perception: ground truth "
+                        "(clean) (1 row).") == 2
+    planner_row = next(line for line in tables.splitlines() if line.startswith("| diffusiondrive_ego"))
+    assert planner_row.split("|")[2].strip() == "B"  # GT perception: another data group, never ranked with [A]
     oracle = next(line for line in tables.splitlines() if line.startswith("| gt_oracle"))
     assert oracle.split("|")[2].strip() == "A"  # all rows on the same data
     assert oracle.split("|")[3].strip() == "**0.00**"  # the oracle's L2 at 1 s (the best: bold)
-    assert tables.count("Data: [A] ddeval-synthetic (seed 0, preset tiny) v1.0-mini val, 10 samples (all rows).") == 2
     for name in ("constant_velocity", "gt_oracle", "ego_mlp"):
         assert (out / "baselines" / name / "score" / "metrics.json").is_file()
+    meta = json.loads((out / "diffusiondrive_ego" / "predictions.json").read_text())["meta"]
+    assert meta["inputs"]["perception"] == "ground_truth" and meta["checkpoint_iteration"] == 2
     assert (out / "bev.png").is_file()
-    for name in ("best", "worst"):  # the ego MLP's 3 best and 3 worst samples, drawn from its predictions file
+    for name in ("best", "worst"):  # DiffusionDrive's 3 best and 3 worst samples, drawn from its predictions file
         assert len(list((out / "pictures" / name).glob("0?_*_bev.png"))) == 3
     assert len(list((out / "pictures" / "video").glob("scene-0103.*"))) == 1
     printed = capsys.readouterr().out
     assert "$ ddeval create-data" in printed and "$ ddeval train" in printed and "$ ddeval visualize" in printed
     # a second run reuses every finished step
-    assert run_demo(tiny_root, "tiny", str(out), 0, 1, progress=False, configs=str(configs), anchors=False) == 0
+    assert run_demo(tiny_root, "tiny", str(out), 0, 1, progress=False, configs=str(configs), anchors=False,
+                    **planner) == 0
     assert "$ ddeval" not in capsys.readouterr().out
 
 

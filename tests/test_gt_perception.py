@@ -201,3 +201,32 @@ def test_train_test_score_mark_the_track_and_compare_refuses_to_rank_it(infos, t
     assert md.splitlines()[0].startswith("Rows on different data")
     assert f"perception: {label}" in md.splitlines()[0]
     assert "**" not in md  # two groups of one row each: nothing is ranked
+
+
+def test_gt_track_configs_are_their_base_on_the_track():
+    """configs/gt_track/*.py: each is its stage-2 base config with only the track's settings changed (loader,
+    init_from, batch, the training recipe, and for `_ego` the two CAN-bus inputs), so a row's change is the track."""
+    import dataclasses
+    import glob
+
+    from ddeval_plugins.motion_planning.configs import GT_TRACK_TRAIN
+
+    bases = {"sparsedrive": "tiny_stage2_sparsedrive", "diffusiondrive": "tiny_stage2_diffusiondrive",
+             "single_layer": "tiny_stage2_diffusiondrive_single", "vanilla_dp": "tiny_stage2_vanilla_dp"}
+    paths = sorted(glob.glob(os.path.join(ROOT, "configs", "gt_track", "*.py")))
+    assert len(paths) == 9
+    for path in paths:
+        name = os.path.basename(path)[:-3]
+        row = name.replace("_train_noise", "").replace("_ego", "")
+        got = load_config(path)
+        base = load_config(os.path.join(ROOT, "configs", f"{bases[row]}.py"))
+        assert got.name == f"gt_{name}" and got.data.loader == "gt_perception" and got.data.batch_size == 8
+        assert {k: getattr(got.train, k) for k in GT_TRACK_TRAIN} == GT_TRACK_TRAIN
+        ego = "_ego" in name
+        expected_model = dataclasses.replace(base.model, init_from="none", ego_status_embed=ego,
+                                             ego_anchor_speed="can_bus" if ego else "predicted")
+        assert got.model == expected_model, name
+        noisy = name.endswith("_train_noise")
+        assert (got.data.perception_noise == PerceptionNoise()) != noisy
+        expected_train = dataclasses.replace(base.train, **GT_TRACK_TRAIN)
+        assert got.train == expected_train

@@ -120,3 +120,21 @@ class SparseDriveConfig(SparsePerceptionConfig):
         meta = {**stage1.anchor_metadata, **anchor_meta}
         planner = SparseDrivePlanner(stage1, head, self.use_rescore, self.rescore_reference_bug, meta, self.norm_eval)
         return self.finish_build(planner)
+
+
+#: The ground-truth-perception track's training recipe (docs/gt_perception.md): planner-only, from scratch, batch 8.
+GT_TRACK_TRAIN = dict(iterations=1500, lr=1e-3, base_batch_size=8, warmup_iters=50, checkpoint_interval=250,
+                      log_interval=50)
+
+
+def on_gt_track(experiment: Any, name: str, ego_status: bool = False, batch_size: int = 8) -> Any:
+    """A stage-2 `Experiment` moved to the ground-truth-perception track (`data.loader="gt_perception"`,
+    `model.init_from="none"`: no stage-1 run is read) with `GT_TRACK_TRAIN`; `ego_status` adds the CAN-bus input
+    (`ego_status_embed` and the ego anchor's speed from the CAN bus, the "w/ ego status" rows)."""
+    model = dataclasses.replace(experiment.model, init_from="none")
+    if ego_status:
+        model = dataclasses.replace(model, ego_status_embed=True, ego_anchor_speed="can_bus")
+    return dataclasses.replace(experiment, name=name, model=model,
+                               data=dataclasses.replace(experiment.data, loader="gt_perception",
+                                                        batch_size=batch_size),
+                               train=dataclasses.replace(experiment.train, **GT_TRACK_TRAIN))
