@@ -7,7 +7,7 @@ import os
 from typing import List
 
 import torch
-from engine_utils import ddeval_cmd, kill_mid_run, run, torch_threads
+from engine_utils import ddeval_cmd, kill_mid_run, torch_threads
 from test_two_stage import FROZEN, HEAD, ROOT, SMALL
 from test_two_stage_engine import BANKS, QUEUE, TOTAL, _curve, _equal, _load, _sets
 
@@ -19,11 +19,11 @@ DIFFUSION = os.path.join(ROOT, "configs", "tiny_stage2_diffusion.py")
 
 def _settings(infos: str) -> List[str]:
     return SMALL + HEAD + FROZEN + [f"data.infos_dir={infos}", f"train.iterations={TOTAL}",
-                                    "train.checkpoint_interval=2", "model.init_from=none"]
+                                    "train.checkpoint_interval=4", "model.init_from=none"]
 
 
-def _train(infos: str, wd: str, *more: str) -> List[str]:
-    return ddeval_cmd("train", DIFFUSION, "--work-dir", wd, "--device", "cpu", *_sets(_settings(infos)), *more)
+def _train(infos: str, wd: str) -> List[str]:
+    return ddeval_cmd("train", DIFFUSION, "--work-dir", wd, "--device", "cpu", *_sets(_settings(infos)))
 
 
 def test_diffusiondrive_resume_after_sigkill_is_bit_identical(infos, tmp_path):
@@ -32,14 +32,15 @@ def test_diffusiondrive_resume_after_sigkill_is_bit_identical(infos, tmp_path):
     The one SIGKILL test of the camera models: DiffusionDrive's model holds stage 1's detection and map heads with
     their banks, GridMask, dropout and augmentation, SparseDrive's instance queue and ego query, and adds the
     diffusion noise and timesteps, so it covers what separate stage-1 and stage-2 SIGKILL tests checked until the
-    suite had to fit 6 minutes."""
+    suite had to fit 6 minutes. The resume runs in this process (after the reference, whose RNG state it must not
+    inherit), one torch import less; `ddeval train --resume` itself is test_engine_train's SIGKILL test's."""
     ref, cut = str(tmp_path / "ref"), str(tmp_path / "cut")
 
-    def reference() -> None:  # in this process, beside the killed run
+    def in_process(work_dir: str, resume: bool = False) -> None:
         with torch_threads(1):
-            train(load_config(DIFFUSION, _settings(infos)), ref, device="cpu", progress=False)
+            train(load_config(DIFFUSION, _settings(infos)), work_dir, resume=resume, device="cpu", progress=False)
 
-    killed_at = kill_mid_run(_train(infos, cut), cut, at_least=5, beside=reference)
+    killed_at = kill_mid_run(_train(infos, cut), cut, at_least=5, beside=lambda: in_process(ref))
     saved = _load(cut)
     assert saved["iteration"] == 4 and 5 <= killed_at < TOTAL
     queue = saved["model"][QUEUE]
@@ -47,7 +48,7 @@ def test_diffusiondrive_resume_after_sigkill_is_bit_identical(infos, tmp_path):
     assert int(queue["ego_period"].min()) == 4
     assert all(saved["model"][k]["cached_feature"] is not None for k in BANKS)
     assert saved["model"][BANKS[0]]["cached_feature"].shape == (2, 12, 32)
-    run(_train(infos, cut, "--resume"), timeout=300)
+    in_process(cut, resume=True)
     a, b = _load(ref), _load(cut)
     assert a["iteration"] == b["iteration"] == TOTAL
     tensors = [k for k in a["model"] if isinstance(a["model"][k], torch.Tensor)]
