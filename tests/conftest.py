@@ -7,11 +7,13 @@ each worker runs torch on one thread, so two workers share the two cores without
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 from typing import Callable
 
 import pytest
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 #: The slowest test files, slowest first (seconds of one worker on this 2-core machine, 2026-12-24). Run in this
 #: order, with `make test`'s --no-loadscope-reorder (which otherwise sorts files by their test count), the two
@@ -36,6 +38,13 @@ def pytest_configure(config) -> None:
         import torch
 
         torch.set_num_threads(1)
+    elif sys.dont_write_bytecode:
+        # PYTHONDONTWRITEBYTECODE (set here): every `python -m ddeval` the tests start would compile ddeval and its
+        # plugins again (0.3 s of CPU each); compiled once here, they load from __pycache__ (still up to date)
+        import compileall
+
+        for package in ("ddeval", "plugins"):
+            compileall.compile_dir(os.path.join(ROOT, package), quiet=1, workers=0)
 
 
 def shared_folder(tmp_path_factory, name: str, make: Callable[[Path], None]) -> Path:
