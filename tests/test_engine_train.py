@@ -142,22 +142,6 @@ def _one_process(config: str, work_dir: str, sets: tuple = ()) -> None:
         train(load_config(config, list(sets)), work_dir, device="cpu", progress=False)
 
 
-def test_two_processes_match_one_process(infos, tmp_path):
-    # train_valid: every waypoint valid, so a per-rank mean of the L1 loss equals the global mean
-    sets = (f"data.infos_dir={infos}", "data.train_split=train_valid", "data.batch_size=4", "train.iterations=12",
-            "train.log_interval=1", "train.warmup_iters=2", "model.hidden=32")
-    one, two = str(tmp_path / "one"), str(tmp_path / "two")
-    _one_process(EGO_MLP, one, sets)
-    run_ranks(["train", EGO_MLP, "--work-dir", two, *[a for s in sets for a in ("--set", s)], "--device", "cpu"])
-    c1 = [r["loss"] for r in read_jsonl(os.path.join(one, "log.jsonl"), "train")]
-    c2 = [r["loss"] for r in read_jsonl(os.path.join(two, "log.jsonl"), "train")]
-    assert len(c1) == len(c2) == 12
-    assert c2 == pytest.approx(c1, rel=1e-5, abs=1e-6)
-    a, b = final_weights(one), final_weights(two)
-    assert all(torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-6) for k in a)
-    assert torch.load(os.path.join(two, "iter_0000012.pt"), weights_only=True)["world_size"] == 2
-
-
 def _optimizer_steps(work_dir, iteration, name):
     """AdamW's step count of parameter ``name`` in the checkpoint of ``iteration`` (0 when it has no state)."""
     obj = torch.load(ck.WorkDir(work_dir).checkpoint(iteration), weights_only=True)["optimizer"]
@@ -172,8 +156,11 @@ def _records(wd, event, key):
 def test_a_parameter_without_gradient_trains_the_same_on_two_processes(infos, tmp_path):
     """`extra` is used on even iterations only. Under DDP (find_unused_parameters) it keeps grad None on the odd
     ones on both processes, so AdamW gives it no update there (no momentum step, no weight decay), exactly as one
-    process does; before DDP the hand-made average filled in zeros and decayed it on 2 processes only."""
-    cfg = model_config_file(str(tmp_path), infos, "BranchSkipConfig()", find_unused_parameters=True)
+    process does; before DDP the hand-made average filled in zeros and decayed it on 2 processes only. Also the
+    suite's test that 2 processes train as 1 (losses, gradient norms and weights, with a warm-up): the rest of the
+    model is an ego MLP on `train_valid` (every waypoint valid, so a per-rank mean of the L1 loss equals the global
+    mean)."""
+    cfg = model_config_file(str(tmp_path), infos, "BranchSkipConfig()", find_unused_parameters=True, warmup_iters=2)
     one, two = str(tmp_path / "one"), str(tmp_path / "two")
     _one_process(cfg, one)
     run_ranks(["train", cfg, "--work-dir", two, "--device", "cpu"])
@@ -187,6 +174,7 @@ def test_a_parameter_without_gradient_trains_the_same_on_two_processes(infos, tm
     assert _records(two, "train", "grad_norm") == pytest.approx(_records(one, "train", "grad_norm"), rel=1e-5)
     a, b = final_weights(one), final_weights(two)
     assert a.keys() == b.keys() and all(torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-6) for k in a)
+    assert torch.load(ck.WorkDir(two).latest(), weights_only=True)["world_size"] == 2
 
 
 def test_a_parameter_without_gradient_needs_find_unused_parameters(infos, tmp_path):
