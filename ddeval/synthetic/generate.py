@@ -137,16 +137,28 @@ def _small_tables(logs: List[dict], map_tokens: Dict[str, str]) -> Dict[str, Lis
 
 
 def _write_maps(root: str, seed: int) -> Dict[str, str]:
-    import cv2
-
     tokens = {}
     for location in LOCATIONS:
-        city = _city(location, seed)
+        expansion, prior = _map_files(location, seed)
         with open(os.path.join(root, "maps", "expansion", f"{location}.json"), "w") as f:
-            f.write(json.dumps(city_to_map_json(city)))  # dumps: the C encoder (dump streams in Python)
+            f.write(expansion)
         tokens[location] = token("map", location, seed)
-        cv2.imwrite(os.path.join(root, "maps", f"{tokens[location]}.png"), semantic_prior_mask(city))
+        with open(os.path.join(root, "maps", f"{tokens[location]}.png"), "wb") as f:
+            f.write(prior)
     return tokens
+
+
+@lru_cache(maxsize=8)
+def _map_files(location: str, seed: int) -> Tuple[str, bytes]:
+    """The map-expansion JSON text and the semantic-prior PNG of a city, made once per process (0.9 s a location:
+    a second dataset of the same seed in one process, as in the tests, writes the same maps again)."""
+    import cv2
+
+    city = _city(location, seed)
+    ok, png = cv2.imencode(".png", semantic_prior_mask(city))
+    if not ok:
+        raise RuntimeError(f"cv2 could not encode the semantic prior of {location} as PNG")
+    return json.dumps(city_to_map_json(city)), png.tobytes()  # dumps: the C encoder (dump streams in Python)
 
 
 def _run_jobs(jobs, workers: int, progress: bool) -> Iterator[EncodedScene]:
