@@ -78,9 +78,10 @@ def test_stage2_two_processes_match_one_process(tiny_root, tmp_path_factory, tmp
     which swaps the pairs' motion targets (docs/stage2.md)."""
     infos = engine_infos(tiny_root, tmp_path_factory)
     # AdamW's first steps are ~lr in size whatever the gradient's magnitude, so a float-rounding difference in a
-    # near-zero gradient becomes an lr-sized weight difference: a small lr keeps that below the tolerance
+    # near-zero gradient becomes an lr-sized weight difference: a small lr keeps that below the tolerance; one
+    # checkpoint (the final weights) per run, as nothing reads the others (a 0.9 s save each)
     sets = SMALL + HEAD + FROZEN + DETERMINISTIC_MATH + [f"data.infos_dir={infos}", "train.iterations=3",
-                                                "model.init_from=none", "train.lr=1e-5"]
+                                                "model.init_from=none", "train.lr=1e-5", "train.checkpoint_interval=3"]
     one, two = str(tmp_path / "one"), str(tmp_path / "two")
     monkeypatch.setattr(targets, "_assign", rounded_assign)
     with torch_threads(1):

@@ -57,11 +57,11 @@ def _load(wd: str) -> Dict[str, Any]:
 def test_stage2_test_two_processes_write_what_one_writes(infos, tmp_path):
     """Both tiny scenes (`both` split): each of the 2 processes runs one whole scene with its queue and banks; the
     results (plans, candidates, detection, map and motion rows) equal the 1-process file's exactly. The weights
-    come from a 2-iteration run (any weights prove it); the 1-process side runs in this process."""
+    come from a 1-iteration run (any trained weights prove it); the 1-process side runs in this process."""
     sets = SMALL + HEAD + FROZEN + [f"data.infos_dir={infos}", "model.init_from=none"]
     wd, one, two = str(tmp_path / "w"), str(tmp_path / "one.json"), str(tmp_path / "two.json")
     with torch_threads(1):
-        train(load_config(STAGE2, sets + ["train.iterations=2"]), wd, device="cpu", progress=False)
+        train(load_config(STAGE2, sets + ["train.iterations=1"]), wd, device="cpu", progress=False)
         run_test(load_config(STAGE2, sets), one, checkpoint=wd, split="both", device="cpu", progress=False)
     run_ranks(["test", STAGE2, "--data", infos, "--checkpoint", wd, "--split", "both", "--out", two,
                "--device", "cpu", *_sets(sets)], timeout=400)
