@@ -89,3 +89,21 @@ def infos(tiny_root, tmp_path_factory) -> str:
     from engine_utils import engine_infos
 
     return engine_infos(tiny_root, tmp_path_factory)
+
+
+@pytest.fixture(scope="session")
+def small_stage1(infos, tmp_path_factory) -> str:
+    """A stage-1 work dir after 1 iteration of the reduced tiny model (`test_two_stage.SMALL`), trained once per run
+    for test_two_stage and test_feature_cache (each trained the same one before)."""
+    from engine_utils import torch_threads
+    from test_two_stage import SMALL, STAGE1
+
+    from ddeval.config import load_config
+    from ddeval.engine.train import train
+
+    def make(folder: Path) -> None:
+        with torch_threads(1):
+            train(load_config(STAGE1, SMALL + [f"data.infos_dir={infos}", "train.iterations=1"]), str(folder / "s1"),
+                  device="cpu", progress=False)
+
+    return str(shared_folder(tmp_path_factory, "small-stage1", make) / "s1")

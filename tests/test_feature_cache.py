@@ -22,7 +22,6 @@ from ddeval.engine.train import train
 from ddeval.errors import InputError
 from ddeval_plugins.motion_planning.losses import head_losses
 
-STAGE1 = os.path.join(ROOT, "configs", "tiny_stage1.py")
 STAGE2 = os.path.join(ROOT, "configs", "tiny_stage2.py")
 #: The reduced tiny perception of tests/test_two_stage.py (0.2 s per stage-1 iteration on one core).
 SMALL = ["model.embed_dims=32", "model.det_encoder_dims=(16,4,4,8)", "model.num_det_anchors=24",
@@ -41,17 +40,8 @@ def _features(infos: str, cache: str, *extra: str):
 
 
 @pytest.fixture(scope="module")
-def stage1(infos, tmp_path_factory):
-    wd = str(tmp_path_factory.mktemp("fc_stage1") / "s1")
-    with torch_threads(1):
-        train(load_config(STAGE1, SMALL[:-2] + [f"data.infos_dir={infos}", "train.iterations=1"]), wd, device="cpu",
-              progress=False)
-    return wd
-
-
-@pytest.fixture(scope="module")
-def cache(infos, stage1, tmp_path_factory):
-    return cache_splits(_exp(infos), stage1, str(tmp_path_factory.mktemp("fc_cache") / "features"))
+def cache(infos, small_stage1, tmp_path_factory):
+    return cache_splits(_exp(infos), small_stage1, str(tmp_path_factory.mktemp("fc_cache") / "features"))
 
 
 @pytest.fixture(scope="module")
@@ -62,9 +52,9 @@ def features_run(infos, cache, tmp_path_factory):
     return wd
 
 
-def _stage1_model(infos, stage1):
+def _stage1_model(infos, small_stage1):
     model = _exp(infos).model.build()
-    ck.load_init_weights(model, ck.WorkDir(stage1).latest())
+    ck.load_init_weights(model, ck.WorkDir(small_stage1).latest())
     return model.eval()
 
 
@@ -90,11 +80,11 @@ def test_cache_layout_and_sample_order(infos, cache):
     assert m["bytes"] == sum(os.path.getsize(os.path.join(split, e["file"])) for e in m["samples"])
 
 
-def test_round_trip_cached_planner_inputs_equal_live_ones(infos, stage1, cache):
+def test_round_trip_cached_planner_inputs_equal_live_ones(infos, small_stage1, cache):
     """Every cached field equals the live `planner_inputs` of the same frame (float32 / int64 / float64 exactly, the
     maps to float16 rounding), and the planner's losses and plans from the cache equal the live ones up to the
     float16 maps' effect; detection decoded from the cache is the live one."""
-    model = _stage1_model(infos, stage1)
+    model = _stage1_model(infos, small_stage1)
     source = build_source(_exp(infos).data, "val", train=False)
     opened = fc.open_feature_cache(cache, "val")
     live_losses, live_plans, live_boxes = [], [], []
@@ -145,7 +135,7 @@ def test_a_version_1_cache_is_refused_with_the_reason(tmp_path):
         fc.open_feature_cache(str(tmp_path / "features"), "val")
 
 
-def test_damaged_or_mismatched_caches_are_refused(infos, stage1, cache, tmp_path):
+def test_damaged_or_mismatched_caches_are_refused(infos, small_stage1, cache, tmp_path):
     import shutil
 
     copy = str(tmp_path / "features")
@@ -169,7 +159,7 @@ def test_damaged_or_mismatched_caches_are_refused(infos, stage1, cache, tmp_path
     with pytest.raises(InputError, match=r"split 'test': expected a feature cache .*found caches of splits"):
         fc.open_feature_cache(copy, "test")
     opened = fc.open_feature_cache(cache, "val")
-    model = _stage1_model(infos, stage1)
+    model = _stage1_model(infos, small_stage1)
     fc.check_compatible(opened, _exp(infos), model)  # the config and weights it was made with
     with pytest.raises(InputError, match=r"expected one made with this config's perception .*model\.det_num_output: "
                                          r"24 -> 20"):
@@ -180,8 +170,8 @@ def test_damaged_or_mismatched_caches_are_refused(infos, stage1, cache, tmp_path
         fc.check_compatible(opened, _exp(infos), model)
 
 
-def test_training_on_features_changes_only_the_planner(infos, stage1, cache, features_run):
-    s1 = torch.load(ck.WorkDir(stage1).latest(), weights_only=True)["model"]
+def test_training_on_features_changes_only_the_planner(infos, small_stage1, cache, features_run):
+    s1 = torch.load(ck.WorkDir(small_stage1).latest(), weights_only=True)["model"]
     s2 = torch.load(ck.WorkDir(features_run).latest(), weights_only=True)
     weights = {k: v for k, v in s2["model"].items() if not k.endswith("_extra_state")}
     perception = [k for k in weights if not k.startswith("motion_plan_head.")]

@@ -44,26 +44,16 @@ def _stage2(infos: str, *extra: str):
 
 
 @pytest.fixture(scope="module")
-def stage1(infos, tmp_path_factory):
-    """A stage-1 work dir after 1 iteration of the reduced tiny model."""
-    wd = str(tmp_path_factory.mktemp("stage1") / "s1")
-    exp = load_config(STAGE1, SMALL + [f"data.infos_dir={infos}", "train.iterations=1"])
-    with torch_threads(1):
-        train(exp, wd, device="cpu", progress=False)
-    return wd
-
-
-@pytest.fixture(scope="module")
-def stage2(infos, stage1, tmp_path_factory):
-    """A stage-2 run of 2 iterations from `stage1` (checkpoints after 1 and 2)."""
+def stage2(infos, small_stage1, tmp_path_factory):
+    """A stage-2 run of 2 iterations from `small_stage1` (checkpoints after 1 and 2)."""
     wd = str(tmp_path_factory.mktemp("stage2") / "s2")
     with torch_threads(1):
-        train(_stage2(infos, f"model.init_from={stage1}", "train.iterations=2"), wd, device="cpu", progress=False)
+        train(_stage2(infos, f"model.init_from={small_stage1}", "train.iterations=2"), wd, device="cpu", progress=False)
     return wd
 
 
-def test_init_from_loads_perception_and_only_the_head_is_new(infos, stage1, stage2):
-    path = ck.WorkDir(stage1).latest()
+def test_init_from_loads_perception_and_only_the_head_is_new(infos, small_stage1, stage2):
+    path = ck.WorkDir(small_stage1).latest()
     s1 = {k: v for k, v in torch.load(path, weights_only=True)["model"].items() if not k.endswith("_extra_state")}
     model = _stage2(infos).model.build()
     head = {k: v.clone() for k, v in model.state_dict().items() if k.startswith("motion_plan_head.")
@@ -77,8 +67,8 @@ def test_init_from_loads_perception_and_only_the_head_is_new(infos, stage1, stag
     assert record["missing"] == sorted(head) and record["sha256"] == info["sha256"] and record["iter"] == 0
 
 
-def test_init_from_refuses_other_mismatches(infos, stage1, tmp_path):
-    state = torch.load(ck.WorkDir(stage1).latest(), weights_only=True)["model"]
+def test_init_from_refuses_other_mismatches(infos, small_stage1, tmp_path):
+    state = torch.load(ck.WorkDir(small_stage1).latest(), weights_only=True)["model"]
     model = _stage2(infos).model.build()
     gone = sorted(k for k in state if k.startswith("det_head.") and not k.endswith("_extra_state"))[0]
     dropped = {k: v for k, v in state.items() if k != gone}
@@ -110,10 +100,10 @@ def test_stage2_without_init_from_refuses_to_start_unless_none(infos, tmp_path):
     assert not read_jsonl(os.path.join(wd, "log.jsonl"), "init_from")
 
 
-def test_resume_is_exact_and_does_not_apply_init_from_again(infos, stage1, stage2, tmp_path):
+def test_resume_is_exact_and_does_not_apply_init_from_again(infos, small_stage1, stage2, tmp_path):
     """Resume the stage-2 run from its first checkpoint with init_from pointing nowhere: it is not read, the
     final weights are bit-identical to the uninterrupted run's, and the sha256 travels on."""
-    sha = sha256_file(ck.WorkDir(stage1).latest())
+    sha = sha256_file(ck.WorkDir(small_stage1).latest())
     cut = str(tmp_path / "cut")
     os.makedirs(cut)
     shutil.copy(ck.WorkDir(stage2).checkpoint(1), cut)
@@ -131,7 +121,7 @@ def test_resume_is_exact_and_does_not_apply_init_from_again(infos, stage1, stage
     assert torch.equal(a["model"][queue]["anchor_queue"][-1], b["model"][queue]["anchor_queue"][-1])
 
 
-def test_ddeval_test_one_pass_motion_rows_and_init_sha(infos, stage1, stage2, tmp_path, monkeypatch):
+def test_ddeval_test_one_pass_motion_rows_and_init_sha(infos, small_stage1, stage2, tmp_path, monkeypatch):
     from ddeval_plugins.motion_planning.model import SparseDrivePlanner
 
     calls = []
@@ -144,7 +134,7 @@ def test_ddeval_test_one_pass_motion_rows_and_init_sha(infos, stage1, stage2, tm
         pred = json.load(f)
     assert len(calls) == pred["meta"]["num_samples"] == 10  # one perception pass per frame
     assert pred["meta"]["tasks"] == ["planning", "detection", "map", "motion"]
-    assert pred["meta"]["init_from"]["sha256"] == sha256_file(ck.WorkDir(stage1).latest())
+    assert pred["meta"]["init_from"]["sha256"] == sha256_file(ck.WorkDir(small_stage1).latest())
     for r in pred["results"].values():
         traj, prob = np.asarray(r["motion"]["trajectories"]), np.asarray(r["motion"]["probabilities"])
         assert traj.shape == (len(r["detection"]), 6, 12, 2) and prob.shape == traj.shape[:2]
