@@ -23,6 +23,7 @@ from ddeval.engine.inference import build_model
 from ddeval.errors import InputError
 from ddeval.fileio import sha256_file
 from test_architecture_parity import ram_dir  # noqa: F401  (fixture: a folder in /dev/shm for the 300 MB files)
+from test_tools import _tool
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY1 = os.path.join(ROOT, "configs", "tiny_stage1.py")
@@ -244,10 +245,7 @@ def test_not_a_checkpoint_is_one_line(tmp_path, capsys):
 def test_tools_wrapper_defaults_to_sparsedrive(tmp_path, stage2_ref):
     src = _save_mmcv(tmp_path / "ref.pth", stage2_ref)
     out = str(tmp_path / "o.pt")
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "convert_checkpoint.py"), src, "--config",
-                           TINY2, "--out", out], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr
+    proc = _tool("convert_checkpoint.py", src, "--config", TINY2, "--out", out)  # as python runs it, in this process
     assert proc.stdout.startswith(f"wrote {out}: SparseDrivePlanner ")
     assert ck.load_checkpoint(out)["format"] == WEIGHTS_FORMAT
 
