@@ -15,17 +15,18 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-#: The slowest test files, slowest first (seconds of one worker on this 2-core machine, 2026-12-24). Run in this
-#: order, with `make test`'s --no-loadscope-reorder (which otherwise sorts files by their test count), the two
-#: workers never end on one long file while the other idles; the first two need no dataset, so the first worker
-#: runs them while the second builds the session's tiny dataset. Every other file follows in collection order.
-SLOW_FIRST = ("test_synthetic_seeds", "test_engine_train", "test_synthetic_trainval", "test_synthetic_dataset",
-              "test_tools", "test_two_stage_engine", "test_diffusion_engine", "test_visualize",
-              "test_sparse_perception_model",
-              "test_feature_cache", "test_two_stage_dist", "test_two_stage", "test_cli_errors",
-              "test_convert_checkpoint", "test_diffusion_features", "test_sigkill_writers",
-              "test_architecture_parity", "test_stage2_checkable", "test_engine_test_perception", "test_gt_perception",
-              "test_demo")
+#: The slowest test files, slowest first (seconds of one worker on this 2-core machine, 2026-12-24, measured with
+#: other trainings running: the order, not the seconds, is what counts). Run in this order, with `make test`'s
+#: --no-loadscope-reorder (which otherwise sorts files by their test count), the two workers never end on one long
+#: file while the other idles (the two workers' sums differed by 6 s of 585); the first needs no dataset, so the
+#: first worker runs it while the second builds the session's tiny dataset. Every other file follows in
+#: collection order.
+SLOW_FIRST = ("test_synthetic_seeds", "test_engine_train", "test_synthetic_dataset", "test_sparse_perception_model",
+              "test_visualize", "test_feature_cache", "test_two_stage_engine", "test_tools", "test_diffusion_engine",
+              "test_convert_checkpoint", "test_two_stage", "test_two_stage_dist", "test_diffusion_features",
+              "test_sigkill_writers", "test_architecture_parity", "test_diffusion_model", "test_stage2_checkable",
+              "test_synthetic_trainval", "test_engine_test_perception", "test_anchors_pipeline", "test_demo",
+              "test_convert", "test_metrics_windowed", "test_cli_errors")
 
 
 def pytest_collection_modifyitems(config, items) -> None:
