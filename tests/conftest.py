@@ -7,23 +7,26 @@ each worker runs torch on one thread, so two workers share the two cores without
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 from typing import Callable
 
 import pytest
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-#: The slowest test files, slowest first (seconds of one worker on this 2-core machine, 2026-12-24). Run in this
-#: order, with `make test`'s --no-loadscope-reorder (which otherwise sorts files by their test count), the two
-#: workers never end on one long file while the other idles; the first two need no dataset, so the first worker
-#: runs them while the second builds the session's tiny dataset. Every other file follows in collection order.
-SLOW_FIRST = ("test_synthetic_seeds", "test_engine_train", "test_synthetic_trainval", "test_synthetic_dataset",
-              "test_tools", "test_two_stage_engine", "test_diffusion_engine", "test_visualize",
-              "test_sparse_perception_model",
-              "test_feature_cache", "test_two_stage_dist", "test_two_stage", "test_cli_errors",
-              "test_convert_checkpoint", "test_diffusion_features", "test_sigkill_writers",
-              "test_architecture_parity", "test_stage2_checkable", "test_engine_test_perception", "test_gt_perception",
-              "test_demo")
+#: The slowest test files, slowest first (seconds of one worker on this 2-core machine, 2026-12-24, measured with
+#: other trainings running: the order, not the seconds, is what counts). Run in this order, with `make test`'s
+#: --no-loadscope-reorder (which otherwise sorts files by their test count), the two workers never end on one long
+#: file while the other idles (the two workers' sums differed by 6 s of 585); the first needs no dataset, so the
+#: first worker runs it while the second builds the session's tiny dataset. Every other file follows in
+#: collection order.
+SLOW_FIRST = ("test_synthetic_seeds", "test_engine_train", "test_synthetic_dataset", "test_sparse_perception_model",
+              "test_visualize", "test_feature_cache", "test_two_stage_engine", "test_tools", "test_diffusion_engine",
+              "test_convert_checkpoint", "test_two_stage", "test_two_stage_dist", "test_diffusion_features",
+              "test_sigkill_writers", "test_architecture_parity", "test_diffusion_model", "test_stage2_checkable",
+              "test_synthetic_trainval", "test_engine_test_perception", "test_anchors_pipeline", "test_demo",
+              "test_convert", "test_metrics_windowed", "test_cli_errors")
 
 
 def pytest_collection_modifyitems(config, items) -> None:
@@ -36,6 +39,13 @@ def pytest_configure(config) -> None:
         import torch
 
         torch.set_num_threads(1)
+    elif sys.dont_write_bytecode:
+        # PYTHONDONTWRITEBYTECODE (set here): every `python -m ddeval` the tests start would compile ddeval and its
+        # plugins again (0.3 s of CPU each); compiled once here, they load from __pycache__ (still up to date)
+        import compileall
+
+        for package in ("ddeval", "plugins"):
+            compileall.compile_dir(os.path.join(ROOT, package), quiet=1, workers=0)
 
 
 def shared_folder(tmp_path_factory, name: str, make: Callable[[Path], None]) -> Path:
@@ -80,3 +90,21 @@ def infos(tiny_root, tmp_path_factory) -> str:
     from engine_utils import engine_infos
 
     return engine_infos(tiny_root, tmp_path_factory)
+
+
+@pytest.fixture(scope="session")
+def small_stage1(infos, tmp_path_factory) -> str:
+    """A stage-1 work dir after 1 iteration of the reduced tiny model (`test_two_stage.SMALL`), trained once per run
+    for test_two_stage and test_feature_cache (each trained the same one before)."""
+    from engine_utils import torch_threads
+    from test_two_stage import SMALL, STAGE1
+
+    from ddeval.config import load_config
+    from ddeval.engine.train import train
+
+    def make(folder: Path) -> None:
+        with torch_threads(1):
+            train(load_config(STAGE1, SMALL + [f"data.infos_dir={infos}", "train.iterations=1"]), str(folder / "s1"),
+                  device="cpu", progress=False)
+
+    return str(shared_folder(tmp_path_factory, "small-stage1", make) / "s1")
