@@ -26,8 +26,9 @@ from ddeval.data.summary import dataset_summary, format_summary
 
 log = logging.getLogger(__name__)
 BASELINES = ("constant_velocity", "gt_oracle", "ego_mlp")
-#: The planner the demo ends in (a configs/gt_track/ file) and its training length in the demo: about 3 minutes on
-#: 2 cores. It is the end of the path, not a converged planner (docs/gt_perception.md: 1,500 iterations).
+#: The planner the demo ends in (a configs/gt_track/ file) and its training length in the demo: about 2.5 minutes on
+#: 2 cores (torch's default threads: 0.5 s an iteration here, twice one thread's speed). It is the end of the path,
+#: not a converged planner (docs/gt_perception.md: 1,500 iterations).
 PLANNER, DEMO_ITERATIONS = "diffusiondrive_ego", 300
 COMPARE_PROTOCOLS = ("sparsedrive", "vad")
 
@@ -140,7 +141,7 @@ def _has_data_block(metrics: str) -> bool:
 def _baseline(name: str, configs: str, infos: str, out: str, quiet: bool) -> str:
     """Predictions and metrics of one baseline (training it first when it has something to learn)."""
     return _evaluated(os.path.join(configs, f"{name}.py"), os.path.join(out, "baselines", name), infos, quiet,
-                      trained=name == "ego_mlp")
+                      trained=name == "ego_mlp", train_options=["--threads", "1"])
 
 
 def _planner(configs: str, infos: str, anchor_dir: Optional[str], out: str, iterations: int, quiet: bool) -> str:
@@ -158,9 +159,10 @@ def _planner(configs: str, infos: str, anchor_dir: Optional[str], out: str, iter
 
 
 def _evaluated(config: str, folder: str, infos: str, quiet: bool, trained: bool = False,
-               sets: Sequence[str] = ()) -> str:
+               sets: Sequence[str] = (), train_options: Sequence[str] = ()) -> str:
     """metrics.json of `config` under `folder` (train/ when `trained`, predictions.json, score/), running what is
-    missing; metrics older than the GT cache or without a ``data`` block are recomputed from the predictions."""
+    missing; metrics older than the GT cache or without a ``data`` block are recomputed from the predictions.
+    `sets`: --set values of every command; `train_options`: more `ddeval train` options."""
     pred = os.path.join(folder, "predictions.json")
     metrics = os.path.join(folder, "score", "metrics.json")
     score = ["score", "--pred", pred, "--gt", infos, "--protocol", "all", "--out", os.path.dirname(metrics),
@@ -174,7 +176,7 @@ def _evaluated(config: str, folder: str, infos: str, quiet: bool, trained: bool 
     test = ["test", config, "--data", infos, "--out", pred, "--overwrite"] + options
     if trained:
         work = os.path.join(folder, "train")
-        _ddeval(["train", config, "--work-dir", work, "--overwrite", "--threads", "1",
+        _ddeval(["train", config, "--work-dir", work, "--overwrite", *train_options,
                  "--set", f"data.infos_dir={infos}"] + options, quiet)
         test += ["--checkpoint", work]
     _ddeval(test, quiet)
