@@ -203,11 +203,3 @@ def paired_intervals(card: PlanningProtocol, a: pd.DataFrame, b: pd.DataFrame, r
         fig["distinguishable"] = [bool(lo > 0 or hi < 0) for lo, hi in zip(fig["lo"], fig["hi"])]
         out["figures"][key] = fig
     return out
-
-
-def interval_of(entry: Mapping[str, Any], key: str, column: int) -> Optional[Tuple[float, float]]:
-    """(lo, hi) of one figure column in a ``protocol_intervals`` group entry, or None."""
-    fig = entry.get(key)
-    if not fig:
-        return None
-    return float(fig["lo"][column]), float(fig["hi"][column])
