@@ -26,9 +26,9 @@ from ddeval.data.summary import dataset_summary, format_summary
 
 log = logging.getLogger(__name__)
 BASELINES = ("constant_velocity", "gt_oracle", "ego_mlp")
-#: The planner the demo ends in (a configs/gt_track/ file) and its training length in the demo: about 2 minutes on
-#: 2 cores (torch's default threads: 0.5 s an iteration here, twice one thread's speed). It is the end of the path,
-#: not a converged planner (docs/gt_perception.md: 1,500 iterations).
+#: The planner the demo ends in (a configs/gt_track/ file) and its training length in the demo: about 2.5 minutes on
+#: 2 cores (torch's default threads: 0.5-0.8 s an iteration here, against 0.75-1.0 s on one thread). It is the end
+#: of the path, not a converged planner (docs/gt_perception.md: 1,500 iterations).
 PLANNER, DEMO_ITERATIONS = "diffusiondrive_ego", 200
 COMPARE_PROTOCOLS = ("sparsedrive", "vad")
 
