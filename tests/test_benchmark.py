@@ -219,6 +219,30 @@ def test_planner_fit_recovers_known_costs_and_the_rows_are_the_issues():
     assert fit["rms_residual_ms"] < 1e-9 and tool.predict(fit, 20, 20) == pytest.approx(12 + 20 * 8)
 
 
+def test_planners_record_the_denoising_loop_of_each_call():
+    """A call that opens `sampling` (two `denoise` calls inside) and one that does not: per timed call the
+    sampling span is recorded (slept 20 ms: measured 20-40 ms) with its decoder-call count, warm-up calls
+    excluded; a call without the span gets no sampling entry."""
+    tool = _bench_tool("planners_time")
+
+    def diffusion() -> None:
+        time.sleep(5 * MS)
+        with section("sampling"):
+            for _ in range(2):
+                with section("denoise"):
+                    time.sleep(10 * MS)
+
+    recorded = {}
+    with SpanRecorder(Clock(torch.device("cpu"))) as recorder:
+        calls = tool.recording({"dd": diffusion, "sd": lambda: time.sleep(MS)}, recorder, recorded)
+        times = tool.time_interleaved(calls, 1, 3, 2)
+    assert {k: len(v) for k, v in recorded.items()} == {"dd": 4, "sd": 4} and len(times["dd"]) == 3
+    entry = tool._sampling_entry(recorded["dd"][-3:])
+    assert entry["decoder_calls"] == 2 and 20 <= entry["sampling_ms"]["median"] < 40
+    assert tool._sampling_entry(recorded["sd"][-3:]) == {}
+    assert tool.span_ms([("interaction", 3.0), ("sampling", 7.0), ("sampling/denoise", 2.0)], "sampling") == (7.0, 1)
+
+
 def test_deformable_memory_fit_and_single_sample_agreement():
     tool = _bench_tool("deformable_scale")
     rows = [{"batch": b, "working_mib": 5 + 3 * b, "input_mib": 2 * b} for b in (1, 2, 4, 8)]

@@ -36,7 +36,7 @@ PY=${PYTHON:-$ROOT/.venv/bin/python}
 DDEVAL=("$PY" -m ddeval --quiet)
 CHECK=("$PY" "$ROOT/tools/benchmarks/device_check.py")
 FRESH=(--set model.det_anchors=None --set model.map_anchors=None --set model.motion_anchors=None
-       --set model.plan_anchors=None --set model.init_from=None)
+       --set model.plan_anchors=None --set model.init_from=none)
 case "$SIZE" in
   reference) DD=$ROOT/configs/diffusiondrive_small_stage2.py; FRESH+=(--set model.pretrained=None) ;;
   tiny) DD=$ROOT/configs/tiny_stage2_diffusiondrive.py ;;

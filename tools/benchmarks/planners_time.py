@@ -9,11 +9,16 @@ pre-hook while the base model runs `--frames` frames (synthetic frames of the co
 ones); every planner's head (built from its config, fresh weights: the time does not depend on them) is then
 called on them: `--warmup` untimed calls, `--runs` timed ones, the planners interleaved in blocks of `--block`.
 
-Fit (least squares over the DiffusionDrive rows, which share the 2-layer decoder):
-``t = base + steps * (per_step + per_sample * n_infer)``: the cost outside the sampling loop (part 1's
-interaction, context), the cost of a decoder call that does not grow with the samples, and of one sample in one
-call; the residual is printed (RMS and the largest, ms). The vanilla row is then predicted from the fit (20 x 20)
-as a check, and the ratio vanilla 20 steps / DiffusionDrive 2 steps is taken from this run's medians.
+Each timed call also records the diffusion heads' `sampling` span (`ddeval.profiling.section`): the denoising
+loop alone (noise, the decoder calls, the schedule's arithmetic), which is what the paper's "Plan Module Time"
+counts (step time x steps, Tab. 1); the whole module adds part 1's interaction and the context, the same for every
+diffusion row. Both are reported, with both ratios.
+
+Fit (least squares over the DiffusionDrive rows, which share the 2-layer decoder), of the module time and of the
+sampling time: ``t = base + steps * (per_step + per_sample * n_infer)``: the cost outside the decoder calls, the
+cost of a decoder call that does not grow with the samples, and of one sample in one call; the residual is printed
+(RMS and the largest, ms). The vanilla row is then predicted from the module fit (20 x 20) as a check, and the
+ratios vanilla 20 steps / DiffusionDrive 2 steps are taken from this run's medians.
 
     python tools/benchmarks/planners_time.py --threads 1 --runs 20 --out work/planners.json
 """
@@ -37,7 +42,7 @@ from ddeval.config import load_config
 from ddeval.engine.bench_frames import real_stream, synthetic_stream
 from ddeval.engine.inputs import restricted_batch
 from ddeval.errors import InputError
-from ddeval.profiling import CPU_CLOCKS, check_clock
+from ddeval.profiling import CPU_CLOCKS, Clock, SpanRecorder, check_clock
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 FRESH = ["model.det_anchors=None", "model.map_anchors=None", "model.motion_anchors=None", "model.plan_anchors=None",
@@ -121,10 +126,37 @@ def _bound(head: nn.Module, call_args: tuple, call_kwargs: dict) -> Callable[[],
     return lambda: head(*call_args, **call_kwargs)
 
 
-def fit_costs(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
-    """Least squares of median ms on [1, steps, steps x samples]: base, per_step, per_sample (ms), residuals."""
+SAMPLING = "sampling"  # the diffusion heads' denoising-loop span (plugins: DiffusionPlanningHead.forward)
+
+
+def span_ms(spans: Sequence[Tuple[str, float]], name: str) -> Tuple[Optional[float], int]:
+    """(ms summed over the top-level spans called `name`, or None if there is none; how many `name/denoise`
+    decoder calls they hold) of one call's spans."""
+    top = [ms for path, ms in spans if path == name]
+    calls = sum(1 for path, _ in spans if path == f"{name}/denoise")
+    return (sum(top) if top else None), calls
+
+
+def recording(calls: Mapping[str, Callable[[], Any]], recorder: SpanRecorder,
+              out: Dict[str, List[Tuple[Optional[float], int]]]) -> Dict[str, Callable[[], Any]]:
+    """Each call wrapped so that its `sampling` span (ms, decoder calls) is appended to out[name] per call."""
+    def wrapped(name: str, call: Callable[[], Any]) -> Callable[[], Any]:
+        def run_one() -> Any:
+            recorder.begin()
+            result = call()
+            out[name].append(span_ms(recorder.end(), SAMPLING))
+            return result
+        return run_one
+    for name in calls:
+        out[name] = []
+    return {name: wrapped(name, call) for name, call in calls.items()}
+
+
+def fit_costs(rows: Sequence[Mapping[str, Any]], key: str = "time_ms") -> Dict[str, Any]:
+    """Least squares of the rows' `key` median (ms) on [1, steps, steps x samples]: base, per_step, per_sample
+    (ms), residuals."""
     x = np.array([[1.0, r["steps"], r["steps"] * r["samples"]] for r in rows])
-    y = np.array([r["time_ms"]["median"] for r in rows])
+    y = np.array([r[key]["median"] for r in rows])
     coef, *_ = np.linalg.lstsq(x, y, rcond=None)
     resid = y - x @ coef
     return {"base_ms": float(coef[0]), "per_step_ms": float(coef[1]), "per_sample_step_ms": float(coef[2]),
@@ -140,16 +172,20 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     torch.set_num_threads(args.threads)
     rows = planners(args.steps, args.samples)
     prepared = prepare(args, rows)
-    with torch.inference_mode():
-        times = time_interleaved({n: p["call"] for n, p in prepared.items()}, args.warmup, args.runs, args.block,
-                                 CPU_CLOCKS[args.clock])
-    models = {n: dict(p["entry"], name=n, time_ms=summary(times[n]), runs=len(times[n])) for n, p in prepared.items()}
-    fit = fit_costs([m for m in models.values() if m["fit"]])
+    recorded: Dict[str, List[Tuple[Optional[float], int]]] = {}
+    with torch.inference_mode(), SpanRecorder(Clock(torch.device("cpu"), args.clock)) as recorder:
+        calls = recording({n: p["call"] for n, p in prepared.items()}, recorder, recorded)
+        times = time_interleaved(calls, args.warmup, args.runs, args.block, CPU_CLOCKS[args.clock])
+    models = {n: dict(p["entry"], name=n, time_ms=summary(times[n]), runs=len(times[n]),
+                      **_sampling_entry(recorded[n][-len(times[n]):])) for n, p in prepared.items()}
+    fit_rows = [m for m in models.values() if m["fit"]]
+    fit, sampling_fit = fit_costs(fit_rows), fit_costs(fit_rows, "sampling_ms")
     for m in models.values():
         if m["steps"] is not None:
             m["fit_ms"] = predict(fit, m["steps"], m["samples"])
     vanilla, truncated = models["vanilla_dp_20steps"], models.get("diffusiondrive_s2_n6")
     ratio = vanilla["time_ms"]["median"] / truncated["time_ms"]["median"] if truncated else None
+    sampling_ratio = (vanilla["sampling_ms"]["median"] / truncated["sampling_ms"]["median"]) if truncated else None
     return {"schema": "ddeval.planners_time", "schema_version": 1,
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "settings": {"threads": args.threads, "clock": args.clock, "warmup": args.warmup, "runs": args.runs,
@@ -160,7 +196,19 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
                             "cpu": _cpu(), "cpu_count": os.cpu_count(),
                             "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
                             "command": " ".join(sys.argv)},
-            "models": models, "fit": fit, "ratio_vanilla20_over_truncated2": ratio}
+            "models": models, "fit": fit, "sampling_fit": sampling_fit, "ratio_vanilla20_over_truncated2": ratio,
+            "sampling_ratio_vanilla20_over_truncated2": sampling_ratio}
+
+
+def _sampling_entry(recorded: Sequence[Tuple[Optional[float], int]]) -> Dict[str, Any]:
+    """{"sampling_ms": summary, "decoder_calls": per call} of a diffusion row's timed calls; {} for a row without
+    a sampling span (SparseDrive's planner)."""
+    if not recorded or recorded[0][0] is None:
+        return {}
+    calls = {c for _, c in recorded}
+    if len(calls) != 1:
+        raise RuntimeError(f"the decoder-call count changed between calls: {sorted(calls)}")
+    return {"sampling_ms": summary([ms for ms, _ in recorded]), "decoder_calls": calls.pop()}
 
 
 def _cpu() -> str:
@@ -175,19 +223,26 @@ def table(doc: Mapping[str, Any]) -> str:
              f"thread(s), median of "
              f"{s['runs']} runs after {s['warmup']} warm-up, interleaved blocks of {s['block']}; "
              f"{s['frames_kind']} frames; {doc['date']}, load average {doc['environment']['load_average_1_5_15'][0]}",
-             "", "| planner | steps | samples | parameters | median ms | p10 ms | p90 ms | fit ms |",
-             "|---|---|---|---|---|---|---|---|"]
+             "", "| planner | steps | samples | parameters | module median ms | p10 ms | p90 ms | fit ms | "
+             "sampling median ms | decoder calls | ms per call |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, m in doc["models"].items():
         t = m["time_ms"]
         fit = f"{m['fit_ms']:.1f}" if "fit_ms" in m else ""
+        loop = (f"{m['sampling_ms']['median']:.1f} | {m['decoder_calls']} | "
+                f"{m['sampling_ms']['median'] / m['decoder_calls']:.1f}") if "sampling_ms" in m else " | | "
         lines.append(f"| {name} | {m['steps'] or ''} | {m['samples'] or ''} | {m['parameters']:,} | "
-                     f"{t['median']:.1f} | {t['p10']:.1f} | {t['p90']:.1f} | {fit} |")
-    lines += ["", f"fit over the {len(f['rows'])} DiffusionDrive rows: t = {f['base_ms']:.1f} ms + steps x "
-              f"({f['per_step_ms']:.2f} ms + {f['per_sample_step_ms']:.3f} ms x samples); residual RMS "
-              f"{f['rms_residual_ms']:.2f} ms, largest {f['max_abs_residual_ms']:.2f} ms"]
-    ratio = doc["ratio_vanilla20_over_truncated2"]
-    if ratio is not None:
-        lines.append(f"vanilla DP 20 steps / DiffusionDrive 2 steps (medians of this run): {ratio:.1f}x")
+                     f"{t['median']:.1f} | {t['p10']:.1f} | {t['p90']:.1f} | {fit} | {loop} |")
+    lines.append("")
+    for label, f in (("module", doc["fit"]), ("sampling", doc.get("sampling_fit"))):
+        if f:
+            lines.append(f"{label} fit over the {len(f['rows'])} DiffusionDrive rows: t = {f['base_ms']:.1f} ms + "
+                         f"steps x ({f['per_step_ms']:.2f} ms + {f['per_sample_step_ms']:.3f} ms x samples); "
+                         f"residual RMS {f['rms_residual_ms']:.2f} ms, largest {f['max_abs_residual_ms']:.2f} ms")
+    for label, key in (("module", "ratio_vanilla20_over_truncated2"),
+                       ("sampling (denoising loop)", "sampling_ratio_vanilla20_over_truncated2")):
+        if doc.get(key) is not None:
+            lines.append(f"vanilla DP 20 steps / DiffusionDrive 2 steps, {label} (medians of this run): "
+                         f"{doc[key]:.1f}x")
     return "\n".join(lines)
 
 
