@@ -243,6 +243,29 @@ def test_planners_record_the_denoising_loop_of_each_call():
     assert tool.span_ms([("interaction", 3.0), ("sampling", 7.0), ("sampling/denoise", 2.0)], "sampling") == (7.0, 1)
 
 
+def test_gpu_check_loss_falls_judges_the_terms_on_from_the_start(tmp_path):
+    """gpu_check step 4: the score-gated terms (0 at iteration 1) may rise from 0 while the model learns; the check
+    sums the terms on from the start (the total "loss" left out) and fails when they rise or any loss is not
+    finite."""
+    import argparse
+
+    tool = _bench_tool("device_check")
+
+    def verdict(on, gated) -> int:
+        log = tmp_path / "log.jsonl"
+        rows = [{"event": "train", "iter": i, "loss": a + b, "loss_cls": a, "loss_box": b}
+                for i, (a, b) in enumerate(zip(on, gated))]
+        log.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+        return tool.loss_falls(argparse.Namespace(log=str(log)))
+
+    rising = [0.0] + [0.5 * i for i in range(1, 12)]
+    assert tool.loss_terms([{"loss": 3.0, "loss_cls": 2.0, "loss_box": 0.0}]) == (["loss_cls"], ["loss_box"])
+    assert verdict([2.0 - 0.1 * i for i in range(12)], rising) == 0
+    assert verdict([1.0 + 0.1 * i for i in range(12)], [0.0] * 12) == 1
+    assert verdict([2.0 - 0.1 * i for i in range(11)] + [math.nan], rising) == 1
+    assert verdict([2.0, 1.0], [0.0, 0.0]) == 1  # fewer than 10 iterations
+
+
 def test_deformable_memory_fit_and_single_sample_agreement():
     tool = _bench_tool("deformable_scale")
     rows = [{"batch": b, "working_mib": 5 + 3 * b, "input_mib": 2 * b} for b in (1, 2, 4, 8)]

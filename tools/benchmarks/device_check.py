@@ -9,7 +9,9 @@ check, 2 on bad input):
 * `train-config BASE --infos INFOS --out CONFIG.py [--set K=V ...]`: a config file for 20 iterations on one
   repeated training sample (the first of the train split, its own one-record split), AMP on, no augmentation, no
   GridMask, no lr warm-up, a log line per iteration.
-* `loss-falls LOG.jsonl`: every logged loss finite and the mean of the last 5 iterations below that of the first 5.
+* `loss-falls LOG.jsonl`: every logged loss finite and, summed over the terms on from the first iteration (the
+  score-gated box / line terms start at 0 and rise as the classifier learns: reported, not judged), the mean of
+  the last 5 iterations below that of the first 5.
 * `plans-equal A.json B.json [--tol M]`: two predictions files of the same samples write the same plans.
 """
 from __future__ import annotations
@@ -20,7 +22,7 @@ import math
 import os
 import pickle
 import sys
-from typing import Any, Dict, List, Mapping, Optional, Sequence
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -172,20 +174,35 @@ def train_config(args: argparse.Namespace) -> int:
 
 # ----- loss-falls / plans-equal -----------------------------------------------------------------------------------
 
+def loss_terms(train: Sequence[Mapping[str, Any]]) -> Tuple[List[str], List[str]]:
+    """The logged loss terms (the total "loss" left out) split into those on from the first iteration and the
+    gated ones that start at 0 (the box / line losses count only predictions whose score passes
+    `cls_threshold_to_reg`: they switch on as the classifier learns, so they rise from 0 on a repeated sample)."""
+    terms = [k for k in train[0] if k.startswith("loss_") and isinstance(train[0][k], (int, float))]
+    on = [k for k in terms if train[0][k] > 0]
+    return on, [k for k in terms if k not in on]
+
+
 def loss_falls(args: argparse.Namespace) -> int:
     with open(args.log) as f:
         records = [json.loads(line) for line in f if line.strip()]
     train = [r for r in records if r.get("event") == "train"]
-    totals = [sum(v for k, v in r.items() if "loss" in k and isinstance(v, (int, float))) for r in train]
     skipped = [r for r in records if r.get("event") in ("nonfinite", "overflow")]
-    if len(totals) < 10:
-        print(f"loss-falls: expected at least 10 logged iterations, found {len(totals)}")
+    if len(train) < 10:
+        print(f"loss-falls: expected at least 10 logged iterations, found {len(train)}")
         return 1
-    finite = all(math.isfinite(t) for t in totals)
-    first, last = float(np.mean(totals[:5])), float(np.mean(totals[-5:]))
-    print(f"{len(totals)} iterations logged, skipped steps {len(skipped)}; total loss first 5 mean {first:.4f}, "
-          f"last 5 mean {last:.4f}; all finite: {finite}")
-    print("losses: " + " ".join(f"{t:.3f}" for t in totals))
+    on, gated = loss_terms(train)
+    finite = all(math.isfinite(v) for r in train for k, v in r.items() if k.startswith("loss") and
+                 isinstance(v, (int, float)))
+    sums = [sum(r[k] for k in on) for r in train]
+    first, last = float(np.mean(sums[:5])), float(np.mean(sums[-5:]))
+    print(f"{len(train)} iterations logged, skipped steps {len(skipped)}; every loss finite: "
+          f"{finite}; the {len(on)} terms on from iteration 1, summed: first 5 mean {first:.4f}, last 5 mean "
+          f"{last:.4f}")
+    print("summed: " + " ".join(f"{t:.3f}" for t in sums))
+    if gated:
+        print("gated terms (0 at iteration 1, on once scores pass the threshold; not judged): "
+              + ", ".join(f"{k} {train[0][k]:.3f} -> {train[-1][k]:.3f}" for k in gated))
     return 0 if finite and last < first else 1
 
 

@@ -11,12 +11,13 @@
 # script itself is checked; the CPU-vs-device comparisons are then CPU against CPU (fp16 autocast on the CPU).
 #
 #   bash tools/benchmarks/gpu_check.sh [--device cuda|cpu] [--size reference|tiny] [--out DIR] [--iters N]
+#                                      [--warmup N] [--from STEP]   (--from 4: steps 4-5 only, same --out)
 #   (environment: PYTHON, THREADS=N torch threads, CLOCK=thread-cpu for the CPU benchmarks)
 set -euo pipefail
 
 usage() { echo "usage: bash tools/benchmarks/gpu_check.sh [--device cuda|cpu] [--size reference|tiny] [--out DIR]" \
-               "[--iters N] [--warmup N]"; }
-DEVICE=cuda SIZE=reference OUT=work/gpu_check ITERS=20 WARMUP=5 THREADS=${THREADS:-}
+               "[--iters N] [--warmup N] [--from STEP]"; }
+DEVICE=cuda SIZE=reference OUT=work/gpu_check ITERS=20 WARMUP=5 FROM=1 THREADS=${THREADS:-}
 while [ $# -gt 0 ]; do
   case "$1" in
     --device) DEVICE=$2; shift 2 ;;
@@ -24,12 +25,14 @@ while [ $# -gt 0 ]; do
     --out) OUT=$2; shift 2 ;;
     --iters) ITERS=$2; shift 2 ;;
     --warmup) WARMUP=$2; shift 2 ;;
+    --from) FROM=$2; shift 2 ;;
     -h|--help) usage; exit 0 ;;
-    *) echo "gpu_check.sh: error: unknown option $1 (expected --device, --size, --out, --iters, --warmup)" >&2
+    *) echo "gpu_check.sh: error: unknown option $1 (expected --device, --size, --out, --iters, --warmup, --from)" >&2
        usage >&2; exit 2 ;;
   esac
 done
 case "$DEVICE" in cpu|cuda) ;; *) echo "gpu_check.sh: error: --device: expected cpu or cuda, found $DEVICE" >&2; exit 2 ;; esac
+case "$FROM" in [1-5]) ;; *) echo "gpu_check.sh: error: --from: expected a step 1-5, found $FROM" >&2; exit 2 ;; esac
 ROOT=$(cd "$(dirname "$0")/../.." && pwd)
 PY=${PYTHON:-$ROOT/.venv/bin/python}
 [ -x "$PY" ] || PY=python
@@ -48,6 +51,7 @@ CLOCK_ARGS=(); [ -n "${CLOCK:-}" ] && CLOCK_ARGS=(--clock "$CLOCK")
 mkdir -p "$OUT"
 START=$(date +%s)
 step() { echo; echo "== [$(( $(date +%s) - START )) s] $*"; }
+runs() { [ "$FROM" -le "$1" ] || { echo "(skipped: --from $FROM)"; false; }; }  # step $1 runs unless --from is later
 
 step "machine"
 date -u; uptime
@@ -62,29 +66,37 @@ if [ ! -f "$OUT/infos/val.pkl" ]; then
 fi
 
 step "2. ddeval benchmark $(basename "$DD") on $DEVICE: fp32 / fp16, eager / compiled"
-for variant in fp32 fp16 compiled_fp32 compiled_fp16; do
-  extra=()
-  case $variant in *fp16) extra+=(--amp --amp-dtype float16) ;; esac
-  case $variant in compiled*) extra+=(--compile) ;; esac
-  "${DDEVAL[@]}" benchmark "$DD" "${FRESH[@]}" --data "$OUT/infos" --device "$DEVICE" --iters "$ITERS" \
-    --warmup "$WARMUP" "${THREAD_ARGS[@]}" "${CLOCK_ARGS[@]}" "${extra[@]}" --out "$OUT/bench_$variant.json" --overwrite
-done
-"${CHECK[@]}" fps "$OUT"/bench_fp32.json "$OUT"/bench_fp16.json "$OUT"/bench_compiled_fp32.json \
-  "$OUT"/bench_compiled_fp16.json
+if runs 2; then
+  for variant in fp32 fp16 compiled_fp32 compiled_fp16; do
+    extra=()
+    case $variant in *fp16) extra+=(--amp --amp-dtype float16) ;; esac
+    case $variant in compiled*) extra+=(--compile) ;; esac
+    "${DDEVAL[@]}" benchmark "$DD" "${FRESH[@]}" --data "$OUT/infos" --device "$DEVICE" --iters "$ITERS" \
+      --warmup "$WARMUP" "${THREAD_ARGS[@]}" "${CLOCK_ARGS[@]}" "${extra[@]}" --out "$OUT/bench_$variant.json" --overwrite
+  done
+  "${CHECK[@]}" fps "$OUT"/bench_fp32.json "$OUT"/bench_fp16.json "$OUT"/bench_compiled_fp32.json \
+    "$OUT"/bench_compiled_fp16.json
+fi
 
 step "3. $DEVICE vs CPU: same weights, frames and start noise"
-"${CHECK[@]}" agree "$DD" "${FRESH[@]}" --device "$DEVICE" --data "$OUT/infos" --frames 3
+if runs 3; then
+  "${CHECK[@]}" agree "$DD" "${FRESH[@]}" --device "$DEVICE" --data "$OUT/infos" --frames 3
+fi
 
 step "4. ddeval train, 20 iterations on $DEVICE with AMP on one repeated sample"
-"${CHECK[@]}" train-config "$DD" "${FRESH[@]}" --infos "$OUT/infos" --out "$OUT/train_check.py"
-"${DDEVAL[@]}" train "$OUT/train_check.py" --work-dir "$OUT/train" --device "$DEVICE" --overwrite "${THREAD_ARGS[@]}"
-"${CHECK[@]}" loss-falls "$OUT/train/log.jsonl"
+if runs 4; then
+  "${CHECK[@]}" train-config "$DD" "${FRESH[@]}" --infos "$OUT/infos" --out "$OUT/train_check.py"
+  "${DDEVAL[@]}" train "$OUT/train_check.py" --work-dir "$OUT/train" --device "$DEVICE" --overwrite "${THREAD_ARGS[@]}"
+  "${CHECK[@]}" loss-falls "$OUT/train/log.jsonl"
+fi
 
 step "5. ddeval test on $DEVICE and on the CPU with the trained weights (noise drawn on the CPU generator)"
-"${DDEVAL[@]}" test "$OUT/train_check.py" --checkpoint "$OUT/train" --data "$OUT/infos" --device "$DEVICE" \
-  --out "$OUT/test_$DEVICE.json" --overwrite "${THREAD_ARGS[@]}"
-"${DDEVAL[@]}" test "$OUT/train_check.py" --checkpoint "$OUT/train" --data "$OUT/infos" --device cpu \
-  --out "$OUT/test_cpu_ref.json" --overwrite "${THREAD_ARGS[@]}"
-"${CHECK[@]}" plans-equal "$OUT/test_$DEVICE.json" "$OUT/test_cpu_ref.json" --tol 1e-3
+if runs 5; then
+  "${DDEVAL[@]}" test "$OUT/train_check.py" --checkpoint "$OUT/train" --data "$OUT/infos" --device "$DEVICE" \
+    --out "$OUT/test_$DEVICE.json" --overwrite "${THREAD_ARGS[@]}"
+  "${DDEVAL[@]}" test "$OUT/train_check.py" --checkpoint "$OUT/train" --data "$OUT/infos" --device cpu \
+    --out "$OUT/test_cpu_ref.json" --overwrite "${THREAD_ARGS[@]}"
+  "${CHECK[@]}" plans-equal "$OUT/test_$DEVICE.json" "$OUT/test_cpu_ref.json" --tol 1e-3
+fi
 
 step "done in $(( $(date +%s) - START )) s: tables in $OUT/bench_*.md"
