@@ -163,6 +163,40 @@ def test_deformable_sampling_stays_fp32_under_autocast():
     assert torch.allclose(got, want, atol=0.1)
 
 
+def test_projection_stays_fp32_under_fp16_autocast():
+    """A point 80 m ahead of a 1266 px focal camera: its homogeneous pixel x (7.2e4) overflows fp16; under
+    fp16 autocast the projection is still the fp32 one, exactly."""
+    from ddeval_plugins.sparse_perception.deformable import project_points
+
+    intrinsic = torch.tensor([[1266.0, 0.0, 816.0, 0.0], [0.0, 1266.0, 491.0, 0.0], [0.0, 0.0, 1.0, 0.0],
+                              [0.0, 0.0, 0.0, 1.0]])
+    to_cam = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    proj = (intrinsic @ to_cam)[None, None]  # (1, 1, 4, 4) lidar x forward -> camera z
+    points = torch.tensor([[[[80.0, -5.0, 0.5], [10.0, 2.0, 0.0]]]])  # (1, 1, 2, 3)
+    wh = torch.tensor([[[1600.0, 900.0]]])
+    want = project_points(points, proj, wh)
+    with torch.autocast("cpu", dtype=torch.float16):
+        got = project_points(points, proj, wh)
+        half = torch.einsum("bnij,bakj->bnaki", proj[..., :3, :], torch.cat([points, torch.ones(1, 1, 2, 1)], -1))
+    assert half.dtype == torch.float16 and not torch.isfinite(half).all()  # what fp16 would have done
+    assert got.dtype == torch.float32 and torch.equal(got, want) and torch.isfinite(got).all()
+    assert want[0, 0, 0, 0].tolist() == pytest.approx([(816 + 1266 * 5 / 80) / 1600, (491 - 1266 * 0.5 / 80) / 900])
+
+
+def test_device_check_differences_fail_on_nan_and_match_boxes_by_position():
+    """gpu_check step 3: a NaN is an infinite difference (not 0); boxes are matched to the closest box of their
+    class, so near-tied scores that swap two boxes' ranks do not count as a difference."""
+    tool = _bench_tool("device_check")
+    assert tool.max_diff(torch.tensor([1.0, 2.0]), torch.tensor([1.0, math.nan])) == math.inf
+    assert tool.max_diff(None, torch.zeros(1)) == math.inf and tool.max_diff(None, None) == 0.0
+    assert tool.max_diff(torch.tensor([1.0, 2.0]), torch.tensor([1.5, 2.0])) == 0.5
+    boxes = torch.tensor([[0.0, 0, 0, 1, 1, 1, 0], [5.0, 0, 0, 2, 1, 1, 0], [9.0, 9, 0, 1, 1, 1, 0]])
+    names = ["car", "car", "pedestrian"]
+    swapped, swapped_names = boxes[[1, 0, 2]] + 0.01, [names[i] for i in (1, 0, 2)]
+    assert tool.box_match_diff(boxes, names, swapped, swapped_names) == pytest.approx(0.01, abs=1e-6)
+    assert tool.box_match_diff(boxes, names, boxes[:2], names[:2]) == math.inf  # no pedestrian on one side
+
+
 CV = "configs/baselines/constant_velocity.py"
 
 

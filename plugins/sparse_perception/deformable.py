@@ -29,12 +29,17 @@ def project_points(key_points: torch.Tensor, projection_mat: torch.Tensor, image
 
     Returns:
         (B, N, A, K, 2) normalised image coordinates (u, v) = pixel / (W, H); depth is clamped to >= 1e-5
-        before the division, so points behind a camera land far out of range.
+        before the division, so points behind a camera land far out of range. Computed in at least float32 with
+        autocast off, like the sampling: in fp16 both the homogeneous pixel coordinates (focal x metres, 7e4 for a
+        point 80 m out at a 1266 px focal) and the division by a depth clamped to 1e-5 overflow fp16's 65504; an
+        infinite sampling location makes grid_sample read NaN, and a zero weight does not cancel a NaN.
     """
-    homo = torch.cat([key_points, torch.ones_like(key_points[..., :1])], dim=-1)
-    cam = torch.einsum("bnij,bakj->bnaki", projection_mat[..., :3, :], homo)
-    uv = cam[..., :2] / cam[..., 2:3].clamp(min=1e-5)
-    return uv / image_wh[:, :, None, None, :]
+    with torch.autocast(device_type=key_points.device.type, enabled=False):
+        key_points, projection_mat = at_least_fp32(key_points), at_least_fp32(projection_mat)
+        homo = torch.cat([key_points, torch.ones_like(key_points[..., :1])], dim=-1)
+        cam = torch.einsum("bnij,bakj->bnaki", projection_mat[..., :3, :], homo)
+        uv = cam[..., :2] / cam[..., 2:3].clamp(min=1e-5)
+        return uv / at_least_fp32(image_wh)[:, :, None, None, :]
 
 
 def aggregate(feature_maps: Sequence[torch.Tensor], points_2d: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:

@@ -83,27 +83,47 @@ def run_frames(model: torch.nn.Module, frames: Sequence[Mapping[str, Any]], devi
 
 
 def max_diff(a: Optional[torch.Tensor], b: Optional[torch.Tensor]) -> float:
-    if a is None or b is None:
+    """max |a - b| (0 for two Nones); inf when only one is None, the shapes differ or any difference is not finite
+    (a NaN must fail the tolerance, not vanish in max())."""
+    if a is None and b is None:
         return 0.0
-    return float((torch.as_tensor(a).double() - torch.as_tensor(b).double()).abs().max())
+    if a is None or b is None:
+        return math.inf
+    d = (torch.as_tensor(a).double() - torch.as_tensor(b).double())
+    if d.numel() == 0:
+        return 0.0
+    return float(d.abs().max()) if bool(torch.isfinite(d).all()) else math.inf
+
+
+def box_match_diff(boxes_a: torch.Tensor, names_a: Sequence[str], boxes_b: torch.Tensor,
+                   names_b: Sequence[str], top: int = 20) -> float:
+    """For each of A's first `top` boxes, the max abs difference (centre and size, m) to the closest box of B of
+    the same class; the largest over them (inf if one has no counterpart). Matching by position, not by rank: the
+    scores of near-tied boxes may swap their order between devices or precisions."""
+    a, b = torch.as_tensor(boxes_a).double()[:, :6], torch.as_tensor(boxes_b).double()[:, :6]
+    worst = 0.0
+    for i in range(min(top, len(names_a))):
+        same = [j for j, name in enumerate(names_b) if name == names_a[i]]
+        if not same:
+            return math.inf
+        d = (b[same] - a[i]).abs().amax(dim=1)
+        worst = max(worst, float(d.min()) if bool(torch.isfinite(d).all()) else math.inf)
+    return worst
 
 
 def differences(ref: Sequence[Any], other: Sequence[Any]) -> Dict[str, float]:
-    """Max abs differences over the frames: plan, plan scores, detection scores (sorted), boxes of the top 20
-    detections where both orders name the same class."""
+    """Max abs differences over the frames: plan, plan scores, detection scores (sorted), and the boxes of the top
+    20 detections, each against the closest box of the other run with the same class (`box_match_diff`)."""
     out = {"plan_m": 0.0, "plan_scores": 0.0, "det_scores": 0.0, "det_boxes_m": 0.0}
     for a, b in zip(ref, other):
-        if a.plan is not None:
-            out["plan_m"] = max(out["plan_m"], max_diff(a.plan.plan, b.plan.plan))
-            out["plan_scores"] = max(out["plan_scores"], max_diff(a.plan.scores, b.plan.scores))
+        if a.plan is not None or b.plan is not None:
+            out["plan_m"] = max(out["plan_m"], max_diff(a.plan and a.plan.plan, b.plan and b.plan.plan))
+            out["plan_scores"] = max(out["plan_scores"], max_diff(a.plan and a.plan.scores, b.plan and b.plan.scores))
         for da, db in zip(a.detection or [], b.detection or []):
             sa, sb = torch.as_tensor(da.scores).sort(descending=True).values, torch.as_tensor(db.scores).sort(
                 descending=True).values
             out["det_scores"] = max(out["det_scores"], max_diff(sa, sb))
-            same = [i for i in range(min(20, len(da.names), len(db.names))) if da.names[i] == db.names[i]]
-            if same:
-                out["det_boxes_m"] = max(out["det_boxes_m"], max_diff(torch.as_tensor(da.boxes)[same, :6],
-                                                                      torch.as_tensor(db.boxes)[same, :6]))
+            out["det_boxes_m"] = max(out["det_boxes_m"], box_match_diff(da.boxes, da.names, db.boxes, db.names))
     return out
 
 
