@@ -42,7 +42,7 @@ from ddeval.config import load_config
 from ddeval.engine.bench_frames import real_stream, synthetic_stream
 from ddeval.engine.inputs import restricted_batch
 from ddeval.errors import InputError
-from ddeval.profiling import CPU_CLOCKS, Clock, SpanRecorder, check_clock
+from ddeval.profiling import CPU_CLOCKS, Clock, SpanRecorder, check_clock, per_iteration_totals
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 FRESH = ["model.det_anchors=None", "model.map_anchors=None", "model.motion_anchors=None", "model.plan_anchors=None",
@@ -132,9 +132,9 @@ SAMPLING = "sampling"  # the diffusion heads' denoising-loop span (plugins: Diff
 def span_ms(spans: Sequence[Tuple[str, float]], name: str) -> Tuple[Optional[float], int]:
     """(ms summed over the top-level spans called `name`, or None if there is none; how many `name/denoise`
     decoder calls they hold) of one call's spans."""
-    top = [ms for path, ms in spans if path == name]
-    calls = sum(1 for path, _ in spans if path == f"{name}/denoise")
-    return (sum(top) if top else None), calls
+    totals = per_iteration_totals(spans)
+    top = totals.get(name)
+    return (top[0] if top else None), totals.get(f"{name}/denoise", (0.0, 0))[1]
 
 
 def recording(calls: Mapping[str, Callable[[], Any]], recorder: SpanRecorder,
