@@ -187,7 +187,7 @@ def _add_vehicles(city: City, agents: List[Agent], rng: np.random.Generator, dur
         return
     categories = (["vehicle.car"] * 14 + ["vehicle.truck"] * 2
                   + ["vehicle.bus.rigid", "vehicle.motorcycle", "vehicle.construction", "vehicle.trailer"])
-    placed: List[np.ndarray] = [agents[k].route.position(agents[k].s0) for k in range(len(agents))]
+    placed = np.array([agents[k].route.position(agents[k].s0) for k in range(len(agents))])  # (P, 2) metres
     ego = agents[0]
     ego_ahead = ego.route.position(ego.s0 + np.arange(0.0, 300.0, 2.0))  # keep the ego's own way clear
     for _ in range(count * 3):
@@ -196,7 +196,7 @@ def _add_vehicles(city: City, agents: List[Agent], rng: np.random.Generator, dur
         lane = lanes[int(rng.integers(len(lanes)))]
         s0 = float(rng.uniform(0, max(1.0, len(lane.points) * 0.5 - 5)))
         pos = lane.points[min(int(s0 * 2), len(lane.points) - 1)]
-        if min(np.linalg.norm(p - pos) for p in placed) < 14.0:
+        if np.sqrt(np.square(placed - pos).sum(axis=1)).min() < 14.0:
             continue
         if np.min(np.linalg.norm(ego_ahead - pos, axis=1)) < 2.5:
             continue
@@ -206,7 +206,7 @@ def _add_vehicles(city: City, agents: List[Agent], rng: np.random.Generator, dur
         seq = random_lane_walk(city, lane.token, v0 * (duration + WARMUP) + 100.0 + s0, rng)
         route = lane_sequence_route(city, seq)
         agents.append(Agent(-1, category, _size(category, rng), "vehicle", route, s0=s0, v0=v0))
-        placed.append(pos)
+        placed = np.vstack([placed, pos])
 
 
 def _offset_route(route: Route, offset: float) -> Route:

@@ -369,12 +369,22 @@ class RouteBank:
         u = self._axis(s, rows)
         return np.stack([np.interp(u, self.s, self.x), np.interp(u, self.s, self.y)], axis=-1)
 
-    def heading(self, s: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        d = self.position(s + 0.5, rows) - self.position(s - 0.5, rows)
-        return np.arctan2(d[..., 1], d[..., 0])
+    def pose(self, s: np.ndarray, rows: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """Positions (N, 2) and headings (N,) rad of agents `rows` (N,) at arc lengths s (N,); the heading is that
+        of the chord from s - 0.5 to s + 0.5 m. One interpolation for the three arc lengths of every agent."""
+        n = len(s)
+        xy = self.position(np.concatenate([s, s + 0.5, s - 0.5]), np.concatenate([rows, rows, rows]))
+        d = xy[n:2 * n] - xy[2 * n:]
+        return xy[:n], np.arctan2(d[:, 1], d[:, 0])
 
     def speed_limit(self, s: np.ndarray, rows: np.ndarray) -> np.ndarray:
         return np.interp(self._axis(s, rows), self.s, self.limit)
+
+    def along(self, s: np.ndarray, rows: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """Positions (..., 2) and speed limits (...) of agents `rows` at arc lengths s (broadcast together)."""
+        u = self._axis(s, rows)
+        xy = np.stack([np.interp(u, self.s, self.x), np.interp(u, self.s, self.y)], axis=-1)
+        return xy, np.interp(u, self.s, self.limit)
 
 
 def simulate(agents: List[Agent], duration: float, signals: Signals) -> Trajectories:
@@ -406,14 +416,15 @@ def simulate(agents: List[Agent], duration: float, signals: Signals) -> Trajecto
     for k, t in enumerate(times):
         signals.update(t, s[0] + 0.5 * shape["length"][0], v[0])  # agent 0 is the ego
         lights = signals.table(t)
-        pos, head = bank.position(s, everyone), bank.heading(s, everyone)
+        pos, head = bank.pose(s, everyone)
         pos[static_rows], head[static_rows] = static_pose[:, :2], static_pose[:, 2]  # (S, 2), (S,); S may be 0
         xy[:, k], yaw[:, k], speed[:, k] = pos, head, v
         a = np.zeros(n)
-        gap, lead_v = _nearest_obstacles(drivers, bank, s, pos, head, v, shape)
+        ahead, ahead_limit = bank.along(s[drivers, None] + LOOKAHEAD[None], drivers[:, None])  # (R, L, 2), (R, L)
+        gap, lead_v = _nearest_obstacles(drivers, ahead, pos, head, v, shape)
         gap, lead_v = _red_lights(stops, stops.green(lights), s[drivers], v[drivers], shape["length"][drivers],
                                   gap, lead_v)
-        cap = _speed_caps(drivers, bank, s, v0)
+        cap = np.minimum(np.minimum(v0[drivers], bank.speed_limit(s[drivers], drivers)), _reachable(ahead_limit))
         a[drivers] = _idm(v[drivers], cap, gap, lead_v)
         waiting = _waiting(crossings, crossings.green(lights), s[walkers])
         a[walkers] = np.clip((np.where(waiting, 0.0, v0[walkers]) - v[walkers]) / 0.5, -3.0, 1.0)
@@ -423,21 +434,21 @@ def simulate(agents: List[Agent], duration: float, signals: Signals) -> Trajecto
     return Trajectories(times, xy, yaw, speed, accel)
 
 
-def _speed_caps(rows: np.ndarray, bank: RouteBank, s: np.ndarray, v0: np.ndarray) -> np.ndarray:
-    """Desired speeds (R,): v0, lowered so that the curve limits ahead can be met with comfortable braking."""
-    ahead = s[rows, None] + LOOKAHEAD[None]
-    limit = bank.speed_limit(ahead, np.broadcast_to(rows[:, None], ahead.shape))
-    reachable = np.sqrt(limit**2 + 2 * 1.5 * LOOKAHEAD[None]).min(axis=1)
-    return np.minimum(np.minimum(v0[rows], bank.speed_limit(s[rows], rows)), reachable)
+def _reachable(limit_ahead: np.ndarray) -> np.ndarray:
+    """(R,) m/s: the highest speed from which every curve limit ahead, (R, L) at LOOKAHEAD metres, can be met with
+    comfortable braking (1.5 m/s^2); the desired speed is capped by it and by the limit where the agent is."""
+    return np.sqrt(limit_ahead**2 + 2 * 1.5 * LOOKAHEAD[None]).min(axis=1)
 
 
-def _nearest_obstacles(rows: np.ndarray, bank: RouteBank, s: np.ndarray, pos: np.ndarray, head: np.ndarray,
-                       v: np.ndarray, shape: dict) -> Tuple[np.ndarray, np.ndarray]:
+def _nearest_obstacles(rows: np.ndarray, ahead: np.ndarray, pos: np.ndarray, head: np.ndarray, v: np.ndarray,
+                       shape: dict) -> Tuple[np.ndarray, np.ndarray]:
     """Gap (m, bumper to bumper) to, and speed of, the nearest obstacle in each agent's path corridor: (R,), (R,).
 
     Oncoming vehicles pass by; everything else in the corridor (ahead, crossing, people, static objects) blocks.
     Only agents that can reach the corridor (within the look-ahead plus both half sizes) are tested, pairwise;
     the nearest of equal gaps is the lowest agent index. No obstacle: gap inf, speed 0.
+    rows: (R,) the drivers; ahead: (R, L, 2) their path points LOOKAHEAD metres ahead; pos, head, v: (A,) every
+    agent's position (m), heading (rad) and speed (m/s).
     """
     width, length = shape["width"], shape["length"]
     bound = LOOKAHEAD[-1] + 0.5 * width[rows, None] + shape["reach"][None] + 1.15  # (R, A) metres, + a margin
@@ -446,12 +457,12 @@ def _nearest_obstacles(rows: np.ndarray, bank: RouteBank, s: np.ndarray, pos: np
     in_front = np.einsum("rad,rd->ra", offset, forward) > 0
     rel = head[None] - head[rows, None]  # (R, A)
     oncoming = (np.cos(rel) < -0.2) & shape["moving"][None]
-    candidate = (np.linalg.norm(offset, axis=-1) < bound) & in_front & ~oncoming
+    distance = np.sqrt(offset[..., 0] ** 2 + offset[..., 1] ** 2)  # (R, A); what np.linalg.norm sums, in its order
+    candidate = (distance < bound) & in_front & ~oncoming
     candidate[np.arange(len(rows)), rows] = False
     r, a = np.nonzero(candidate)  # pairs (P,) that may block: driver row, agent
     me, rel = rows[r], rel[r, a]
-    ahead_s = s[rows, None] + LOOKAHEAD[None]
-    ahead = bank.position(ahead_s, np.broadcast_to(rows[:, None], ahead_s.shape)).astype(np.float32)  # (R, L, 2)
+    ahead = ahead.astype(np.float32)  # (R, L, 2): the points of each driver's path LOOKAHEAD metres ahead
     pos32 = pos.astype(np.float32)
     dx = ahead[r, :, 0] - pos32[a, None, 0]  # (P, L)
     dy = ahead[r, :, 1] - pos32[a, None, 1]
