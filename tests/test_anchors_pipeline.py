@@ -205,7 +205,7 @@ def test_cli_writes_npz_npy_png_and_coverage(tmp_path, kind, k, shape):
     # same seed again -> identical anchors; existing outputs are refused without --overwrite
     with pytest.raises(OutputExistsError):
         cli.run(_args(tmp_path, kind=kind, k=k, npy=True))
-    cli.run(_args(tmp_path, kind=kind, k=k, npy=True, overwrite=True))
+    cli.run(_args(tmp_path, kind=kind, k=k, npy=True, overwrite=True, no_plot=True))  # the plot is drawn above
     assert np.array_equal(load_anchors(out / f"{stem}.npz").anchors, af.anchors)
 
 

@@ -171,9 +171,11 @@ def test_small_config_reference_sizes_and_forward_backward(tmp_path):
         assert counts["backbone"] == 23_508_032 and counts["neck"] == 3_344_384 and counts["depth_net"] == 771
         assert round(counts["det_head"] / 1e4) == 2130 and round(counts["map_head"] / 1e4) == 2752
         assert round(counts["total"] / 1e5) == 757
-        # forward / backward at the reference widths, but 2 layers and 20 map anchors: the full map decoder samples
-        # 100 x 300 key points x 6 cameras x 4 levels per layer (about 60 s of CPU for one step)
-        model = dataclasses.replace(cfg, num_decoder=2, det_anchors=str(det), num_map_anchors=20, map_anchors=None,
+        # forward / backward at the reference widths, but 2 layers, 300 det and 20 map anchors: the full map decoder
+        # samples 100 x 300 key points x 6 cameras x 4 levels per layer (about 60 s of CPU for one step), and 900 det
+        # anchors cost twice the 300's CPU (17.9 against 8.3 s on a loaded core, 2026-12-24) for the same code path
+        model = dataclasses.replace(cfg, num_decoder=2, det_anchors=None, num_det_anchors=300,
+                                    num_det_temp_instances=200, num_map_anchors=20, map_anchors=None,
                                     pretrained=None).build().train()
         losses = model.loss(_fake_batch())
         assert len(losses) == 2 * 4 + 2 * 2 + 1 and all(torch.isfinite(v) for v in losses.values())
