@@ -201,3 +201,10 @@ def test_a_nan_on_one_rank_skips_the_step_on_every_rank(infos, tmp_path):
     assert _records(two, "train", "loss") == pytest.approx(_records(one, "train", "loss"), rel=1e-5, abs=1e-6)
     a, b = final_weights(one), final_weights(two)
     assert all(torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-6) for k in a)
+
+
+def test_amp_on_the_cpu_says_it_trains_in_float32(infos, tmp_path, caplog):
+    exp = _experiment(infos, iterations=1, amp=True, checkpoint_interval=1)
+    with torch_threads(1), caplog.at_level("WARNING", logger="ddeval"):
+        train(exp, str(tmp_path / "w"), device="cpu", progress=False)
+    assert "train.amp=True has no effect on cpu" in caplog.text and "float32" in caplog.text
