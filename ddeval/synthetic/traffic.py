@@ -366,7 +366,10 @@ class RouteBank:
 
     def position(self, s: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """Positions (..., 2) of agents `rows` at arc lengths s (same shape as rows, broadcast)."""
-        u = self._axis(s, rows)
+        return self._xy(self._axis(s, rows))
+
+    def _xy(self, u: np.ndarray) -> np.ndarray:
+        """Positions (..., 2) at points u (...) of the shared arc-length axis."""
         return np.stack([np.interp(u, self.s, self.x), np.interp(u, self.s, self.y)], axis=-1)
 
     def pose(self, s: np.ndarray, rows: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
@@ -383,8 +386,7 @@ class RouteBank:
     def along(self, s: np.ndarray, rows: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """Positions (..., 2) and speed limits (...) of agents `rows` at arc lengths s (broadcast together)."""
         u = self._axis(s, rows)
-        xy = np.stack([np.interp(u, self.s, self.x), np.interp(u, self.s, self.y)], axis=-1)
-        return xy, np.interp(u, self.s, self.limit)
+        return self._xy(u), np.interp(u, self.s, self.limit)
 
 
 def simulate(agents: List[Agent], duration: float, signals: Signals) -> Trajectories:
@@ -424,7 +426,7 @@ def simulate(agents: List[Agent], duration: float, signals: Signals) -> Trajecto
         gap, lead_v = _nearest_obstacles(drivers, ahead, pos, head, v, shape)
         gap, lead_v = _red_lights(stops, stops.green(lights), s[drivers], v[drivers], shape["length"][drivers],
                                   gap, lead_v)
-        cap = np.minimum(np.minimum(v0[drivers], bank.speed_limit(s[drivers], drivers)), _reachable(ahead_limit))
+        cap = _speed_caps(v0[drivers], bank.speed_limit(s[drivers], drivers), ahead_limit)
         a[drivers] = _idm(v[drivers], cap, gap, lead_v)
         waiting = _waiting(crossings, crossings.green(lights), s[walkers])
         a[walkers] = np.clip((np.where(waiting, 0.0, v0[walkers]) - v[walkers]) / 0.5, -3.0, 1.0)
@@ -434,10 +436,11 @@ def simulate(agents: List[Agent], duration: float, signals: Signals) -> Trajecto
     return Trajectories(times, xy, yaw, speed, accel)
 
 
-def _reachable(limit_ahead: np.ndarray) -> np.ndarray:
-    """(R,) m/s: the highest speed from which every curve limit ahead, (R, L) at LOOKAHEAD metres, can be met with
-    comfortable braking (1.5 m/s^2); the desired speed is capped by it and by the limit where the agent is."""
-    return np.sqrt(limit_ahead**2 + 2 * 1.5 * LOOKAHEAD[None]).min(axis=1)
+def _speed_caps(v0: np.ndarray, limit_here: np.ndarray, limit_ahead: np.ndarray) -> np.ndarray:
+    """Desired speeds (R,) m/s: v0 (R,), lowered to the speed limit where the agent is (R,) and so that every curve
+    limit ahead, (R, L) at LOOKAHEAD metres, can be met with comfortable braking (1.5 m/s^2)."""
+    reachable = np.sqrt(limit_ahead**2 + 2 * 1.5 * LOOKAHEAD[None]).min(axis=1)
+    return np.minimum(np.minimum(v0, limit_here), reachable)
 
 
 def _nearest_obstacles(rows: np.ndarray, ahead: np.ndarray, pos: np.ndarray, head: np.ndarray, v: np.ndarray,
