@@ -205,6 +205,7 @@ def test_a_nan_on_one_rank_skips_the_step_on_every_rank(infos, tmp_path):
 
 def test_amp_on_the_cpu_says_it_trains_in_float32(infos, tmp_path, caplog):
     exp = _experiment(infos, iterations=1, amp=True, checkpoint_interval=1)
-    with torch_threads(1), caplog.at_level("WARNING", logger="ddeval"):
+    with torch_threads(1), caplog.at_level("INFO", logger="ddeval"):
         train(exp, str(tmp_path / "w"), device="cpu", progress=False)
-    assert "train.amp=True has no effect on cpu" in caplog.text and "float32" in caplog.text
+    said = [r for r in caplog.records if "train.amp=True has no effect on cpu" in r.getMessage()]
+    assert len(said) == 1 and said[0].levelname == "INFO" and "float32" in said[0].getMessage()

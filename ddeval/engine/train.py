@@ -146,8 +146,9 @@ class Trainer:
         self.scheduler = WarmupCosineLR(self.optimizer, self.lr, schedule)
         self.use_amp = bool(self.cfg.amp) and ctx.device.type == "cuda"
         if self.cfg.amp and not self.use_amp and ctx.is_main:
-            log.warning("train.amp=True has no effect on %s: mixed precision runs on CUDA only, so this run trains in "
-                        "float32", ctx.device.type)
+            # info, not a warning: amp is on by default, and every CPU run would warn
+            log.info("train.amp=True has no effect on %s: mixed precision runs on CUDA only, so this run trains in "
+                     "float32", ctx.device.type)
         self.amp_dtype = torch.float16 if self.cfg.amp_dtype == "float16" else torch.bfloat16
         self.scaler = torch.amp.GradScaler(ctx.device.type, enabled=self.use_amp and self.amp_dtype == torch.float16)
         self.source = build_source(experiment.data, experiment.data.train_split, train=True, seed=self.cfg.seed)
