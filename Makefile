@@ -8,18 +8,33 @@ DEMO_DIR ?= data/synthetic-mini
 # two pytest workers share the 2 cores (tests/conftest.py: one torch thread each); TEST_WORKERS=0 runs in one process
 TEST_WORKERS ?= 2
 
+# The .venv and this tree are make's: Python may cache bytecode in them (__pycache__, gitignored) even where the
+# environment says otherwise; without the cache every `ddeval` and test process compiles torch again (~15 s of CPU)
+unexport PYTHONDONTWRITEBYTECODE
+define WARM_IMPORTS
+import importlib, pkgutil, imageio, pytest, xdist, torch._dynamo, ddeval, ddeval_plugins
+for package in (ddeval, ddeval_plugins):
+    for module in pkgutil.walk_packages(package.__path__, package.__name__ + "."):
+        if not module.name.endswith("__main__"):
+            importlib.import_module(module.name)
+endef
+export WARM_IMPORTS
+
 .PHONY: setup demo test lint clean
 
 setup: $(STAMP)
 
 $(STAMP): setup.cfg pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
+	@# pip >= 21.3 installs a pyproject package in editable mode (PEP 660); an older one is upgraded first
+	$(PY) -c "import sys, pip; sys.exit(tuple(map(int, pip.__version__.split('.')[:2])) < (21, 3))" \
+		|| $(PY) -m pip install --quiet --upgrade pip
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet --no-compile "$(TORCH_SPEC)"
 	$(PY) -m pip install --quiet --no-compile -e ".[dev,video]"
-	@# byte-compile on every core (pip does it on one: half of the set-up time); the few files of other Python
-	@# versions that do not compile (torch's py312 test helpers) are compiled by no one, as pip skips them too
-	$(PY) -m compileall -q -j 0 $(VENV)/lib > /dev/null 2>&1 || true
+	@# bytecode of what ddeval runs on, written by importing it: every module of ddeval and its plugins (and so
+	@# torch, numpy, the devkit, ...), torch._dynamo (the optimizers import it) and the test runner. That is 1,650 of
+	@# the .venv's 12,600 files, a third of the CPU of compiling them all; anything else is cached when first imported
+	$(PY) -c "$$WARM_IMPORTS"
 	touch $(STAMP)
 
 demo: setup
