@@ -9,7 +9,8 @@ DEMO_DIR ?= data/synthetic-mini
 TEST_WORKERS ?= 2
 
 # The .venv and this tree are make's: Python may cache bytecode in them (__pycache__, gitignored) even where the
-# environment says otherwise; without the cache every `ddeval` and test process compiles torch again (~15 s of CPU)
+# environment says otherwise; without the cache every `ddeval` and test process compiles what it imports again (torch,
+# numpy, matplotlib, the devkit, diffusers: ~16 CPU-s per process)
 unexport PYTHONDONTWRITEBYTECODE
 define WARM_IMPORTS
 import importlib, pkgutil, imageio, pytest, xdist, torch._dynamo, ddeval, ddeval_plugins
@@ -27,13 +28,14 @@ setup: $(STAMP)
 $(STAMP): setup.cfg pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@# pip >= 21.3 installs a pyproject package in editable mode (PEP 660); an older one is upgraded first
-	$(PY) -c "import sys, pip; sys.exit(tuple(map(int, pip.__version__.split('.')[:2])) < (21, 3))" \
+	$(PY) -c "import sys, pip; sys.exit(tuple(map(int, pip.__version__.split('.')[:2])) < (21, 3))" 2>/dev/null \
 		|| $(PY) -m pip install --quiet --upgrade pip
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet --no-compile "$(TORCH_SPEC)"
 	$(PY) -m pip install --quiet --no-compile -e ".[dev,video]"
 	@# bytecode of what ddeval runs on, written by importing it: every module of ddeval and its plugins (and so
-	@# torch, numpy, the devkit, ...), torch._dynamo (the optimizers import it) and the test runner. That is 1,650 of
-	@# the .venv's 12,600 files, a third of the CPU of compiling them all; anything else is cached when first imported
+	@# torch, numpy, the devkit, ...), torch._dynamo (the optimizers import it) and the test runner. With pip's own
+	@# and the torch check's, the set-up caches about 3,600 of the .venv's 12,600 files in a third of the CPU of
+	@# compiling them all; anything else is cached when first imported
 	$(PY) -c "$$WARM_IMPORTS"
 	touch $(STAMP)
 
