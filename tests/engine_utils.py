@@ -10,8 +10,6 @@ import pickle
 import signal
 import socket
 import subprocess
-import sys
-import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -19,6 +17,7 @@ from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional
 
 import torch
 from ddeval_plugins.baselines.planners import EgoMLP
+from forked_cli import CliProcess, run_cli
 from torch import nn
 
 from ddeval.engine.features import cache_features
@@ -71,61 +70,40 @@ def env(**extra: str) -> Dict[str, str]:
     return e
 
 
-def ddeval_cmd(*args: str, nproc: int = 1) -> List[str]:
-    """`python -m ddeval ...`, or the same under `torch.distributed.run --nproc_per_node nproc`."""
-    if nproc == 1:
-        return [sys.executable, "-m", "ddeval", "--quiet", *args]
-    return [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
-            "-m", "ddeval", "--quiet", *args]
-
-
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-def _read_back(f) -> str:
-    f.seek(0)
-    text = f.read()
-    f.close()
-    return text
-
-
 def run_ranks(args: List[str], nproc: int = 2, timeout: float = 240, check: bool = True) -> subprocess.CompletedProcess:
-    """`ddeval ARGS` as ``nproc`` processes of one run, started with the environment torchrun gives its workers
-    (RANK, LOCAL_RANK, WORLD_SIZE, MASTER_ADDR/PORT on a free port) but without torchrun's launcher process: one
-    torch import less per test. torchrun itself runs in test_tools' `dist_train.sh` / `dist_test.sh` test. If one
-    process fails or the run outlives ``timeout``, every process is killed; stdout/stderr are the ranks' joined."""
-    port, cmd = str(_free_port()), ddeval_cmd(*args)
-    files = [(tempfile.TemporaryFile("w+"), tempfile.TemporaryFile("w+")) for _ in range(nproc)]  # no pipe to fill
-    procs = [subprocess.Popen(cmd, cwd=ROOT, text=True, stdout=out, stderr=err,
-                              env=env(RANK=str(r), LOCAL_RANK=str(r), WORLD_SIZE=str(nproc),
-                                      LOCAL_WORLD_SIZE=str(nproc), MASTER_ADDR="127.0.0.1", MASTER_PORT=port))
-             for r, (out, err) in enumerate(files)]
+    """`ddeval ARGS` as ``nproc`` processes of one run (forked, `forked_cli`), each with the environment torchrun
+    gives its workers (RANK, LOCAL_RANK, WORLD_SIZE, MASTER_ADDR/PORT on a free port) but without torchrun's launcher
+    process. torchrun itself runs in test_tools' `dist_train.sh` / `dist_test.sh` test. If one process fails or the
+    run outlives ``timeout``, every process is killed; stdout/stderr are the ranks' joined."""
+    port = str(_free_port())
+    procs = [CliProcess(args, env(RANK=str(r), LOCAL_RANK=str(r), WORLD_SIZE=str(nproc), LOCAL_WORLD_SIZE=str(nproc),
+                                  MASTER_ADDR="127.0.0.1", MASTER_PORT=port)) for r in range(nproc)]
     deadline = time.time() + timeout
     while any(p.poll() is None for p in procs) and time.time() < deadline:
         if any(p.returncode not in (None, 0) for p in procs):
             break  # a failed rank: the others would wait for it until the collective timeout
         time.sleep(0.05)
     for p in procs:
-        if p.poll() is None:
-            p.kill()
+        p.kill()
     for p in procs:
-        p.wait()
-    outs = [tuple(_read_back(f) for f in pair) for pair in files]
+        p.wait(timeout=60)
+    outs = [p.output() for p in procs]
     code = next((p.returncode for p in procs if p.returncode != 0), 0)
-    proc = subprocess.CompletedProcess(cmd, code, "".join(o for o, _ in outs), "".join(e for _, e in outs))
+    out, err = "".join(o for o, _ in outs), "".join(e for _, e in outs)
     if check and code != 0:
-        raise AssertionError(f"{nproc} x {' '.join(cmd)} -> {code}\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
-    return proc
+        raise AssertionError(f"{nproc} x ddeval {' '.join(args)} -> {code}\n{out[-3000:]}\n{err[-3000:]}")
+    return subprocess.CompletedProcess(["ddeval", *args], code, out, err)
 
 
-def run(cmd: List[str], timeout: float = 180, check: bool = True) -> subprocess.CompletedProcess:
-    proc = subprocess.run(cmd, cwd=ROOT, env=env(), capture_output=True, text=True, timeout=timeout)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"{' '.join(cmd)} -> {proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
-    return proc
+def run(args: List[str], timeout: float = 180, check: bool = True) -> subprocess.CompletedProcess:
+    """`ddeval ARGS` in a process of its own (forked, `forked_cli`), with the tests' subprocess environment."""
+    return run_cli(args, env(), timeout=timeout, check=check)
 
 
 def final_weights(work_dir: str, iteration: Optional[int] = None) -> Dict[str, torch.Tensor]:
@@ -166,12 +144,12 @@ def last_logged_iter(wd: str) -> int:
         return -1
 
 
-def kill_mid_run(cmd: List[str], wd: str, at_least: int, beside: Optional[Callable[[], Any]] = None) -> int:
-    """Start `cmd` and SIGKILL it once its log shows iteration >= at_least; returns the last logged iteration.
-    ``beside`` (the uninterrupted reference run, in this process: one torch import less) runs meanwhile, while a
+def kill_mid_run(args: List[str], wd: str, at_least: int, beside: Optional[Callable[[], Any]] = None) -> int:
+    """Start `ddeval ARGS` (forked, `forked_cli`) and SIGKILL it once its log shows iteration >= at_least; returns
+    the last logged iteration. ``beside`` (the uninterrupted reference run, in this process) runs meanwhile, while a
     thread watches the log; each run is one thread, so on 2 cores they overlap without changing each other's
     numbers."""
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = CliProcess(args, env())
     watcher = threading.Thread(target=_kill_at, args=(proc, wd, at_least), daemon=True)
     watcher.start()
     try:
@@ -180,11 +158,12 @@ def kill_mid_run(cmd: List[str], wd: str, at_least: int, beside: Optional[Callab
     finally:
         watcher.join(timeout=180)
         proc.wait(timeout=60)
-    assert proc.returncode == -signal.SIGKILL, f"run ended before the kill: {proc.returncode}"
+    err = proc.output()[1]
+    assert proc.returncode == -signal.SIGKILL, f"run ended before the kill: {proc.returncode}\n{err[-3000:]}"
     return last_logged_iter(wd)
 
 
-def _kill_at(proc: subprocess.Popen, wd: str, at_least: int) -> None:
+def _kill_at(proc: CliProcess, wd: str, at_least: int) -> None:
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
         if last_logged_iter(wd) >= at_least:

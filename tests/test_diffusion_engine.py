@@ -7,7 +7,7 @@ import os
 from typing import List
 
 import torch
-from engine_utils import ddeval_cmd, kill_mid_run, torch_threads
+from engine_utils import kill_mid_run, torch_threads
 from test_two_stage import FROZEN, HEAD, ROOT, SMALL
 from test_two_stage_engine import BANKS, QUEUE, TOTAL, _curve, _equal, _load, _sets
 
@@ -23,7 +23,7 @@ def _settings(infos: str) -> List[str]:
 
 
 def _train(infos: str, wd: str) -> List[str]:
-    return ddeval_cmd("train", DIFFUSION, "--work-dir", wd, "--device", "cpu", *_sets(_settings(infos)))
+    return ["train", DIFFUSION, "--work-dir", wd, "--device", "cpu", *_sets(_settings(infos))]
 
 
 def test_diffusiondrive_resume_after_sigkill_is_bit_identical(infos, tmp_path):

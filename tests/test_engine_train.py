@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import pytest
 import torch
 from ddeval_plugins.baselines.planners import EgoMLP
-from engine_utils import (EGO_MLP, GT_ORACLE, ddeval_cmd, final_weights, kill_mid_run, model_config_file,
+from engine_utils import (EGO_MLP, GT_ORACLE, final_weights, kill_mid_run, model_config_file,
                           run, run_ranks, torch_threads)
 
 from ddeval.config import ConfigError, load_config
@@ -115,8 +115,8 @@ def _sigkill_sets(infos, iterations):
 
 
 def _train_args(infos, wd, iterations, extra=()):
-    return ddeval_cmd("train", EGO_MLP, "--work-dir", wd, *[a for s in _sigkill_sets(infos, iterations)
-                                                            for a in ("--set", s)], "--device", "cpu", *extra)
+    return ["train", EGO_MLP, "--work-dir", wd, *[a for s in _sigkill_sets(infos, iterations) for a in ("--set", s)],
+            "--device", "cpu", *extra]
 
 
 def test_resume_after_sigkill_is_bit_identical(infos, tmp_path):

@@ -2,7 +2,7 @@
 processes writes what 1 process writes, motion rows included (each process runs one whole scene with its queue and
 banks). This is also the 2-process inference test of stage 1 (the model holds stage 1's heads and banks). The
 exact resume after SIGKILL of this model family is `test_diffusion_engine.py`'s (DiffusionDrive: the same heads,
-queue and banks, plus the diffusion noise); its helpers (`_train`, `_equal`, `_load`, `_curve`) live here."""
+queue and banks, plus the diffusion noise); its helpers (`_equal`, `_load`, `_curve`) live here."""
 from __future__ import annotations
 
 import json
@@ -10,7 +10,7 @@ import os
 from typing import Any, Dict, List, Sequence
 
 import torch
-from engine_utils import ddeval_cmd, run_ranks, torch_threads
+from engine_utils import run_ranks, torch_threads
 from test_two_stage import FROZEN, HEAD, SMALL, STAGE2
 
 from ddeval.config import load_config
@@ -26,13 +26,6 @@ BANKS = ("det_head.instance_bank._extra_state", "map_head.instance_bank._extra_s
 
 def _sets(items: Sequence[str]) -> List[str]:
     return [a for item in items for a in ("--set", item)]
-
-
-def _train(infos: str, wd: str, *more: str) -> List[str]:
-    """`ddeval train` of the reduced stage-2 model (dropout, GridMask and augmentation on), checkpoints every 2."""
-    return ddeval_cmd("train", STAGE2, "--work-dir", wd, "--device", "cpu",
-                      *_sets(SMALL + HEAD + FROZEN + [f"data.infos_dir={infos}", f"train.iterations={TOTAL}",
-                                             "train.checkpoint_interval=2", "model.init_from=none"]), *more)
 
 
 def _curve(wd: str) -> List[tuple]:
