@@ -32,7 +32,8 @@ _CACHE: Dict[str, str] = {}
 
 def engine_infos(tiny_root: str, tmp_path_factory) -> str:
     """INFOS_DIR with train.pkl / val.pkl from `create_data` (tiny: 1 scene of 10 samples each), plus
-    both.pkl (train + val: 2 scenes) and train_valid.pkl (train with every ego-future mask set to 1); made once
+    both.pkl (train + val: 2 scenes), both6.pkl (the first 6 keyframes of each: enough for a full motion queue of 4
+    frames to roll once) and train_valid.pkl (train with every ego-future mask set to 1); made once
     per run (shared by xdist workers, see conftest.shared_folder)."""
     if tiny_root in _CACHE:
         return _CACHE[tiny_root]
@@ -45,6 +46,7 @@ def engine_infos(tiny_root: str, tmp_path_factory) -> str:
         create_data(tiny_root, "v1.0-mini", out, workers=1, progress=False)
         data = {s: _read(os.path.join(out, f"{s}.pkl")) for s in ("train", "val")}
         _write(os.path.join(out, "both.pkl"), data["train"]["infos"] + data["val"]["infos"], data["train"])
+        _write(os.path.join(out, "both6.pkl"), data["train"]["infos"][:6] + data["val"]["infos"][:6], data["train"])
         valid = [dict(i, gt_ego_fut_masks=[1.0] * 6) for i in data["train"]["infos"]]
         _write(os.path.join(out, "train_valid.pkl"), valid, data["train"])
 

@@ -208,12 +208,14 @@ def test_tiny_training_loss_falls_on_one_sample(tiny_root, tmp_path_factory):
 
     infos = engine_infos(tiny_root, tmp_path_factory)
     exp = load_config(TINY)
-    # half the config's 352 x 128 input: the same model, 28.5 s of CPU for the 20 steps against 69 s (2026-12-23)
+    # half the config's 352 x 128 input: the same model, 28.5 s of CPU for the 20 steps against 69 s (2026-12-23);
+    # stem and layer1-3 frozen (layer4, the neck and both heads learn): backward skips the high-resolution
+    # convolutions, 1.34 s of CPU per step against 2.02 (2026-12-24, back to back)
     ds = NuScenesE2EDataset(os.path.join(infos, "train.pkl"), DatasetConfig(input_wh=(176, 64)), train=True, seed=0)
     batch = collate([ds[{"index": 3, "aug_seed": 0}]])
     assert len(batch["gt_labels_3d"][0]) > 0 and len(batch["gt_map_labels"][0]) > 0
     torch.manual_seed(0)
-    model = dataclasses.replace(exp.model, grid_mask_prob=0.0).build().train()
+    model = dataclasses.replace(exp.model, grid_mask_prob=0.0, frozen_stages=3).build().train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=0.0)
     totals, cls_depth, cpu = [], [], []
     for _ in range(20):

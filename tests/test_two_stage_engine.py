@@ -48,19 +48,20 @@ def _load(wd: str) -> Dict[str, Any]:
 
 
 def test_stage2_test_two_processes_write_what_one_writes(infos, tmp_path):
-    """Both tiny scenes (`both` split): each of the 2 processes runs one whole scene with its queue and banks; the
-    results (plans, candidates, detection, map and motion rows) equal the 1-process file's exactly. The weights
+    """Both tiny scenes, their first 6 keyframes (`both6` split: the motion queue of 4 frames fills and rolls once):
+    each of the 2 processes runs one whole scene with its queue and banks; the results (plans, candidates, detection,
+    map and motion rows) equal the 1-process file's exactly. The weights
     come from a 1-iteration run (any trained weights prove it); the 1-process side runs in this process."""
     sets = SMALL + HEAD + FROZEN + [f"data.infos_dir={infos}", "model.init_from=none"]
     wd, one, two = str(tmp_path / "w"), str(tmp_path / "one.json"), str(tmp_path / "two.json")
     with torch_threads(1):
         train(load_config(STAGE2, sets + ["train.iterations=1"]), wd, device="cpu", progress=False)
-        run_test(load_config(STAGE2, sets), one, checkpoint=wd, split="both", device="cpu", progress=False)
-    run_ranks(["test", STAGE2, "--data", infos, "--checkpoint", wd, "--split", "both", "--out", two,
+        run_test(load_config(STAGE2, sets), one, checkpoint=wd, split="both6", device="cpu", progress=False)
+    run_ranks(["test", STAGE2, "--data", infos, "--checkpoint", wd, "--split", "both6", "--out", two,
                "--device", "cpu", *_sets(sets)], timeout=400)
     p1, p2 = (json.load(open(path)) for path in (one, two))
     assert p1["meta"]["world_size"] == 1 and p2["meta"]["world_size"] == 2
-    assert p1["meta"]["num_samples"] == p2["meta"]["num_samples"] == 20
+    assert p1["meta"]["num_samples"] == p2["meta"]["num_samples"] == 12
     rows = [r["motion"]["trajectories"] for r in p1["results"].values()]
     assert sum(len(m) for m in rows) > 0 and all(len(m) == len(r["detection"]) for m, r in
                                                  zip(rows, p1["results"].values()))
