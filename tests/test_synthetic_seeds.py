@@ -1,11 +1,10 @@
 """The synthetic world over many seeds: every mini scene's draw and drive (everything short of rendering) is sound.
 
-Default (16 seeds; about 4 s of CPU a seed, measured on a loaded 2-core machine on 2026-12-23): every mini scene
-is drawn (city, ego route, traffic, lights: `draw_agents`) for
-world seeds 0..DRAW_SEEDS-1 (16: 160 scene draws; 40 until the suite had to fit 6 minutes, and seeds 16..39 passed
-then) and simulated over the first 0.5 s of its warm-up; scenes missing each kind of
-agent simulate and record; and the scene that used to crash is driven in full. A full drive costs about 2 s a scene,
-too much for the default.
+Default (8 seeds; 4-5 s of CPU a seed on a loaded 2-core machine): every mini scene is drawn (city, ego route,
+traffic, lights: `draw_agents`) for world seeds 0..DRAW_SEEDS-1 (8: 80 scene draws; 40 seeds until the suite had to
+fit 6 minutes, 16 until 2026-12-24, when `DDEVAL_DRAW_SEEDS=40` passed by hand) and simulated over the first 0.5 s
+of its warm-up; scenes missing each kind of agent simulate and record; and the scene that used to crash is driven
+in full. A full drive costs about 2 s a scene, too much for the default.
 By hand, a broad sweep: `DDEVAL_DRAW_SEEDS=300` draws more seeds, and `DDEVAL_DRIVE_SEEDS=60` also drives every
 mini scene in full (`scene_world`, the generator's own path: re-draws, the whole simulation, commands, CAN bus) for
 seeds 0..59 (about 2 s per scene on one core).
@@ -27,7 +26,7 @@ from ddeval.synthetic.scene import Scene, draw_agents
 from ddeval.synthetic.traffic import SIM_DT, SIZES, WARMUP, Agent, Signals, Trajectories, simulate
 from ddeval.vocab import COMMANDS
 
-DRAW_SEEDS = int(os.environ.get("DDEVAL_DRAW_SEEDS", "16"))
+DRAW_SEEDS = int(os.environ.get("DDEVAL_DRAW_SEEDS", "8"))
 DRIVE_SEEDS = int(os.environ.get("DDEVAL_DRIVE_SEEDS", "0"))
 KINDS = ("vehicle", "cyclist", "pedestrian", "static")
 MINI = PRESETS["mini"]

@@ -145,7 +145,8 @@ def test_cache_features_writes_the_split_cache(infos, tmp_path):
 
 @pytest.mark.skipif(shutil.which("torchrun", path=os.path.dirname(sys.executable)) is None,
                     reason="torchrun is not installed next to this python")
-def test_dist_train_and_dist_test_run_two_processes(infos, tmp_path):
+def test_dist_train_runs_two_processes_under_torchrun(infos, tmp_path):
+    """The suite's one run of the real torchrun: launcher and 2 fresh interpreters of tools/train.py (gloo)."""
     work = str(tmp_path / "dist")
     _run("bash", os.path.join(ROOT, "tools", "dist_train.sh"), EGO_MLP, "2", "--work-dir", work, *_train_args(infos),
          "--quiet", timeout=180)
@@ -153,15 +154,29 @@ def test_dist_train_and_dist_test_run_two_processes(infos, tmp_path):
     import torch
 
     assert torch.load(os.path.join(work, "iter_0000002.pt"), weights_only=True)["world_size"] == 2
-    # dist_test.sh: 2 processes write one file of the split (that 2 processes write what 1 writes is
-    # test_engine_test.py::test_two_processes_write_the_same_predictions)
-    two = str(tmp_path / "pred2.json")
-    test_args = ["--data", infos, "--device", "cpu", "--cfg-options", "model.hidden=16", "--quiet"]
-    _run("bash", os.path.join(ROOT, "tools", "dist_test.sh"), EGO_MLP, work, "2", "--out", two, *test_args,
-         timeout=180)
-    written = json.load(open(two))
-    assert written["meta"]["world_size"] == 2 and len(written["results"]) == written["meta"]["num_samples"] == 10
-    refused = _run("bash", os.path.join(ROOT, "tools", "dist_test.sh"), EGO_MLP, work, "2", "--eval", check=False)
+
+
+def test_dist_test_hands_its_arguments_to_torchrun(tmp_path):
+    """dist_test.sh's command line, read from a stand-in interpreter (PYTHON). The pieces it joins run for real
+    elsewhere: torchrun starting 2 tools/*.py processes (the dist_train.sh test above), tools/test.py
+    (test_train_test_score_compare) and 2 processes of `ddeval test` writing what 1 writes
+    (test_engine_test.py::test_two_processes_write_the_same_predictions)."""
+    argv_file = tmp_path / "argv.txt"
+    stand_in = tmp_path / "python"
+    stand_in.write_text(f'#!/usr/bin/env bash\nprintf "%s\\n" "$@" > {str(argv_file)!r}\n')
+    stand_in.chmod(0o755)
+    script = os.path.join(ROOT, "tools", "dist_test.sh")
+    env = dict(os.environ, PYTHON=str(stand_in))
+    done = subprocess.run(["bash", script, EGO_MLP, "work", "2", "--out", "p.json", "--data", "infos"], cwd=ROOT,
+                          env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert argv_file.read_text().splitlines() == [
+        "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", os.path.join(ROOT, "tools", "test.py"),
+        EGO_MLP, "work", "--out", "p.json", "--data", "infos"]
+    done = subprocess.run(["bash", script, EGO_MLP, "work", "2"], cwd=ROOT, env=dict(env, PORT="29533"),
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and argv_file.read_text().splitlines()[2] == "--master_port=29533"
+    refused = _run("bash", script, EGO_MLP, "work", "2", "--eval", check=False)
     assert refused.returncode == 2 and "--eval" in refused.stderr
 
 
