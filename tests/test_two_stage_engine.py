@@ -1,7 +1,7 @@
 """The engine on the reduced stage-2 model (`test_two_stage.SMALL + HEAD`, from scratch): `ddeval test` under 2
 processes writes what 1 process writes, motion rows included (each process runs one whole scene with its queue and
 banks). This is also the 2-process inference test of stage 1 (the model holds stage 1's heads and banks). The
-exact resume after SIGKILL of this model family is `test_diffusion_engine.py`'s (DiffusionDrive: the same heads,
+exact resume of this model family is `test_diffusion_engine.py`'s (DiffusionDrive: the same heads,
 queue and banks, plus the diffusion noise); its helpers (`_equal`, `_load`, `_curve`) live here."""
 from __future__ import annotations
 
