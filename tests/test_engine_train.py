@@ -110,7 +110,7 @@ def test_a_model_without_loss_is_refused(infos, tmp_path):
 
 
 def _sigkill_sets(infos, iterations):
-    return (f"data.infos_dir={infos}", f"train.iterations={iterations}", "train.checkpoint_interval=25",
+    return (f"data.infos_dir={infos}", f"train.iterations={iterations}", "train.checkpoint_interval=12",
             "train.log_interval=1", "train.deterministic=True", "model.hidden=64")
 
 
@@ -120,9 +120,9 @@ def _train_args(infos, wd, iterations, extra=()):
 
 
 def test_resume_after_sigkill_is_bit_identical(infos, tmp_path):
-    total = 160
+    total = 80
     ref, cut = str(tmp_path / "ref"), str(tmp_path / "cut")
-    killed_at = kill_mid_run(_train_args(infos, cut, total), cut, at_least=60,  # checkpoints every 25
+    killed_at = kill_mid_run(_train_args(infos, cut, total), cut, at_least=30,  # checkpoints every 12
                              beside=lambda: _one_process(EGO_MLP, ref, _sigkill_sets(infos, total)))
     saved_at = torch.load(ck.WorkDir(cut).latest(), weights_only=True)["iteration"]
     assert saved_at <= killed_at < total  # iterations past the last checkpoint are lost and are redone

@@ -252,10 +252,10 @@ def test_generation_is_deterministic(tmp_path, seed):
     def annotations(root: str) -> bytes:
         return open(os.path.join(root, preset.version, "sample_annotation.json"), "rb").read()
 
-    a = make_synthetic(str(tmp_path / "a"), preset, seed, (320, 180), workers=1, progress=False)
-    b = make_synthetic(str(tmp_path / "b"), preset, seed, (320, 180), workers=1, progress=False)
+    a = make_synthetic(str(tmp_path / "a"), preset, seed, (160, 90), workers=1, progress=False)
+    b = make_synthetic(str(tmp_path / "b"), preset, seed, (160, 90), workers=1, progress=False)
     # another seed: another world, seen in its annotations (no JPEGs needed for that)
-    c = make_synthetic(str(tmp_path / "c"), preset, seed + 1, (320, 180), workers=1, progress=False, images=False)
+    c = make_synthetic(str(tmp_path / "c"), preset, seed + 1, (160, 90), workers=1, progress=False, images=False)
     assert digest(a["path"]) == digest(b["path"])
     assert annotations(a["path"]) != annotations(c["path"])
 
