@@ -17,7 +17,7 @@ from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional
 
 import torch
 from ddeval_plugins.baselines.planners import EgoMLP
-from forked_cli import CliProcess, run_cli
+from forked_cli import CliProcess, finish, run_cli
 from torch import nn
 
 from ddeval.engine.features import cache_features
@@ -79,28 +79,13 @@ def _free_port() -> int:
 
 
 def run_ranks(args: List[str], nproc: int = 2, timeout: float = 240, check: bool = True) -> subprocess.CompletedProcess:
-    """`ddeval ARGS` as ``nproc`` processes of one run (forked, `forked_cli`), each with the environment torchrun
-    gives its workers (RANK, LOCAL_RANK, WORLD_SIZE, MASTER_ADDR/PORT on a free port) but without torchrun's launcher
-    process. torchrun itself runs in test_tools' `dist_train.sh` / `dist_test.sh` test. If one process fails or the
-    run outlives ``timeout``, every process is killed; stdout/stderr are the ranks' joined."""
+    """`ddeval ARGS` as ``nproc`` processes of one run (forked, `forked_cli.finish`), each with the environment
+    torchrun gives its workers (RANK, LOCAL_RANK, WORLD_SIZE, MASTER_ADDR/PORT on a free port) but without torchrun's
+    launcher process; torchrun itself runs in test_tools' `dist_train.sh` test."""
     port = str(_free_port())
-    procs = [CliProcess(args, env(RANK=str(r), LOCAL_RANK=str(r), WORLD_SIZE=str(nproc), LOCAL_WORLD_SIZE=str(nproc),
-                                  MASTER_ADDR="127.0.0.1", MASTER_PORT=port)) for r in range(nproc)]
-    deadline = time.time() + timeout
-    while any(p.poll() is None for p in procs) and time.time() < deadline:
-        if any(p.returncode not in (None, 0) for p in procs):
-            break  # a failed rank: the others would wait for it until the collective timeout
-        time.sleep(0.05)
-    for p in procs:
-        p.kill()
-    for p in procs:
-        p.wait(timeout=60)
-    outs = [p.output() for p in procs]
-    code = next((p.returncode for p in procs if p.returncode != 0), 0)
-    out, err = "".join(o for o, _ in outs), "".join(e for _, e in outs)
-    if check and code != 0:
-        raise AssertionError(f"{nproc} x ddeval {' '.join(args)} -> {code}\n{out[-3000:]}\n{err[-3000:]}")
-    return subprocess.CompletedProcess(["ddeval", *args], code, out, err)
+    return finish([CliProcess(args, env(RANK=str(r), LOCAL_RANK=str(r), WORLD_SIZE=str(nproc),
+                                        LOCAL_WORLD_SIZE=str(nproc), MASTER_ADDR="127.0.0.1", MASTER_PORT=port))
+                   for r in range(nproc)], timeout, check)
 
 
 def run(args: List[str], timeout: float = 180, check: bool = True) -> subprocess.CompletedProcess:

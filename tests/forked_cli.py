@@ -1,17 +1,17 @@
 """`ddeval` commands in processes of their own, forked from a warm zygote instead of started as fresh interpreters.
 
 A fresh `python -m ddeval train ...` spends 6-7 CPU-s importing torch and torch._dynamo (the optimizers import it)
-before its first step, `ddeval test` 3-5 s more on the devkit, and the engine tests start about twenty such
-processes. Here each pytest worker starts one zygote on first use (the standard library's forkserver; it imports
-torch, torch._dynamo, the devkit and every module of ddeval and its plugins once, about 10 CPU-s: `_preload`) and
-every command is a fork of it: a separate process with its own memory, pid, environment, working directory,
-stdout/stderr and exit status (-9 after SIGKILL, as `subprocess` reports it), running `ddeval.cli.main` as
-`python -m ddeval` does. What a fork does not re-create: a fresh interpreter's string-hash seed (the forks of one
-zygote share it) and the torch thread count that a fresh torch reads from OMP_NUM_THREADS at import (set here from
-the command's environment with `torch.set_num_threads`). Fresh interpreters still run where they are the point:
-torchrun and the dist_*.sh wrappers (test_tools), `python -m ddeval --version` (test_packaging_cli), the pipe test
-of test_cli_errors, and test_sigkill_writers, whose script patches `ddeval.fileio` before the command modules
-import it (in a fork of the zygote they are imported already).
+before its first step (`ddeval test` of a perception model 3-5 s more on the devkit), and the engine tests start
+about twenty such processes (counted from their call sites). Here each pytest worker starts one zygote on first
+use (the standard library's forkserver; it imports torch, torch._dynamo, the devkit and every module of ddeval and
+its plugins once, about 10 CPU-s: `_preload`) and every command is a fork of it: a separate process with its own
+memory, pid, environment, working directory, stdout/stderr and exit status (-9 after SIGKILL, as `subprocess`
+reports it), running `ddeval.cli.main` as `python -m ddeval` does. What a fork does not re-create: a fresh
+interpreter's string-hash seed (the forks of one zygote share it) and the torch thread count that a fresh torch
+reads from OMP_NUM_THREADS at import (set here from the command's environment with `torch.set_num_threads`).
+Fresh interpreters still run where they are the point: torchrun under dist_train.sh (test_tools), `python -m
+ddeval --version` (test_packaging_cli), the pipe test of test_cli_errors, and test_sigkill_writers, whose script
+patches `ddeval.fileio` before the command modules import it (in a fork of the zygote they are imported already).
 """
 from __future__ import annotations
 
@@ -97,20 +97,31 @@ class CliProcess:
         return texts[0], texts[1]
 
 
+def finish(procs: List[CliProcess], timeout: float, check: bool) -> subprocess.CompletedProcess:
+    """Wait for the processes of one run; if one fails or the run outlives ``timeout``, kill them all. Returns the
+    first non-zero exit status (else 0) and their stdout / stderr joined; AssertionError with them when ``check``
+    and the run failed."""
+    deadline = time.time() + timeout
+    while any(p.poll() is None for p in procs) and time.time() < deadline:
+        if any(p.returncode not in (None, 0) for p in procs):
+            break  # a failed rank: the others would wait for it until the collective timeout
+        time.sleep(0.02)
+    for p in procs:
+        p.kill()
+    codes = [p.wait(timeout=60) for p in procs]
+    outs = [p.output() for p in procs]
+    code = next((c for c in codes if c != 0), 0)
+    out, err = "".join(o for o, _ in outs), "".join(e for _, e in outs)
+    command = f"{len(procs)} x ddeval {' '.join(procs[0].args)}"
+    if check and code != 0:
+        raise AssertionError(f"{command} -> {code}\n{out[-3000:]}\n{err[-3000:]}")
+    return subprocess.CompletedProcess(["ddeval", *procs[0].args], code, out, err)
+
+
 def run_cli(args: List[str], env: Mapping[str, str], timeout: float = 180,
             check: bool = True) -> subprocess.CompletedProcess:
-    """`ddeval ARGS` in a forked process, to its end; AssertionError with its output when ``check`` and it fails."""
-    proc = CliProcess(args, env)
-    deadline = time.time() + timeout
-    while proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
-    proc.kill()
-    code = proc.wait(timeout=60)
-    out, err = proc.output()
-    done = subprocess.CompletedProcess(["ddeval", *proc.args], code, out, err)
-    if check and code != 0:
-        raise AssertionError(f"ddeval {' '.join(proc.args)} -> {code}\n{out[-3000:]}\n{err[-3000:]}")
-    return done
+    """`ddeval ARGS` in a forked process, to its end (`finish`)."""
+    return finish([CliProcess(args, env)], timeout, check)
 
 
 def _child(args: List[str], env: Mapping[str, str], paths: Tuple[str, str]) -> None:
