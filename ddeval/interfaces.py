@@ -108,7 +108,7 @@ class Detections:
     boxes (n, 9) [x, y, z, l, w, h, yaw, vx, vy]: geometric centre (m), index 3 = the extent along the heading
     (nuScenes l), index 4 = nuScenes w, raw nuScenes yaw (rad), velocity (m/s); scores (n,); names: n nuScenes
     detection names. `ddeval test` converts them to submission boxes in the global frame with the sample's poses
-    (`ddeval.metrics.detection.lidar_boxes_to_submission`). Tensors or numpy arrays.
+    (`ddeval.metrics.submission.lidar_boxes_to_submission`). Tensors or numpy arrays.
     """
 
     boxes: Array

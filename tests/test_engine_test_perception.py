@@ -15,7 +15,8 @@ from ddeval.data.info_file import load_infos
 from ddeval.cli import main
 from ddeval.config import load_config
 from ddeval.data.gt_cache import load_gt_cache
-from ddeval.eval.results import detection_class_range, perception_results
+from ddeval.data.nuscenes_tables import detection_class_range
+from ddeval.eval.results import perception_results
 from ddeval.eval.predictions import load_predictions, make_meta, write_predictions
 from ddeval.eval.score import score
 from ddeval.metrics.detection import evaluate_detection, ground_truth_submission

@@ -11,10 +11,14 @@ conversion. The converter only needs the tables, three lookups and two constants
 * :class:`CanBusReader`: ``NuScenesCanBus.get_messages`` (file name, scene-name check, no-CAN blacklist, lower-cased
   keys of dict messages).
 * :func:`split_scene_names`: the scene lists of ``nuscenes.utils.splits``.
+* :func:`detection_class_range` and :func:`detection_vocabulary`: the class ranges of a devkit detection config
+  (``config_factory``) and the detection and attribute names (``nuscenes.eval.detection.constants``); `ddeval test`
+  of a detection model filters its boxes by those ranges and checks those names as it writes them, and importing
+  the devkit for them cost that command 3-5 s.
 
-The two constants (the split lists and the CAN blacklist) are read from the *installed* devkit's source files (their
-top-level assignments are evaluated, nothing else of those modules runs); if that source ever stops having that
-shape, the real devkit modules are imported instead, so the answer is always the devkit's.
+The constants (the split lists, the CAN blacklist, the class ranges and the names) are read from the *installed* devkit's
+files (the top-level assignments of its source, nothing else of those modules runs; the config's JSON); if a file
+ever stops having that shape, the real devkit modules are imported instead, so the answer is always the devkit's.
 
 Not reproduced: the devkit's lidarseg / panoptic / image_annotations tables and map masks (the converter reads none
 of them; the map PNGs are checked by :mod:`ddeval.data.preflight`).
@@ -31,7 +35,7 @@ import re
 from contextlib import contextmanager
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Dict, List, Sequence, Union
+from typing import Any, Dict, List, Sequence, Tuple, Union
 
 #: The tables, in the devkit's load order.
 TABLE_NAMES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
@@ -209,3 +213,34 @@ def can_blacklist() -> frozenset:
     with tempfile.TemporaryDirectory() as tmp:  # its constructor only needs a can_bus/ folder
         os.mkdir(os.path.join(tmp, "can_bus"))
         return frozenset(NuScenesCanBus(dataroot=tmp).can_blacklist)
+
+
+def detection_class_range(config: str = "detection_cvpr_2019") -> Dict[str, float]:
+    """{detection class: range (m)} of the devkit's detection config ``config`` (``config_factory(config)
+    .class_range``), read from its JSON file: beyond it the devkit drops a box, measured in the ego's x-y plane."""
+    try:
+        with open(_devkit_file("eval", "detection", "configs", f"{config}.json")) as f:
+            ranges = json.load(f)["class_range"]
+        if isinstance(ranges, dict) and all(isinstance(v, (int, float)) for v in ranges.values()):
+            return dict(ranges)
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    from nuscenes.eval.common.config import config_factory  # the file changed shape: ask the devkit itself
+
+    return dict(config_factory(config).class_range)
+
+
+@lru_cache(maxsize=None)
+def detection_vocabulary() -> Tuple[Tuple[str, ...], Tuple[str, ...]]:
+    """(``DETECTION_NAMES``, ``ATTRIBUTE_NAMES``) of ``nuscenes.eval.detection.constants``: the names the devkit's
+    loader asserts a submission's boxes against."""
+    keys = ["DETECTION_NAMES", "ATTRIBUTE_NAMES"]
+    try:
+        values = _top_level_values(_devkit_file("eval", "detection", "constants.py"), keys)
+        if all(isinstance(v, list) and all(isinstance(n, str) for n in v) for v in values.values()):
+            return tuple(values[keys[0]]), tuple(values[keys[1]])
+    except (OSError, SyntaxError, KeyError, NameError, TypeError, ValueError):
+        pass
+    from nuscenes.eval.detection import constants  # the source changed shape: ask the devkit itself
+
+    return tuple(constants.DETECTION_NAMES), tuple(constants.ATTRIBUTE_NAMES)

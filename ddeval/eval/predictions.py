@@ -33,7 +33,7 @@ Each result (one per sample token):
 * ``detection`` (optional): list of boxes in the **nuScenes submission format, global frame** (what the devkit's
   ``DetectionEval`` reads): ``translation`` (3), ``size`` (3, w l h, > 0), ``rotation`` (4, quaternion w x y z),
   ``velocity`` (2, m/s, global), ``detection_name``, ``detection_score``, ``attribute_name`` ('' allowed); at most
-  500 boxes. ``ddeval.metrics.detection.lidar_boxes_to_submission`` converts lidar-frame boxes with the sample's poses;
+  500 boxes. ``ddeval.metrics.submission.lidar_boxes_to_submission`` converts lidar-frame boxes with the sample's poses;
 * ``map`` (optional): list of ``{"label": "ped_crossing" | "divider" | "boundary", "points": (N >= 2, 2), "score"}``,
   lidar frame;
 * ``motion`` (optional, needs ``detection``): ``{"trajectories": (D, K, 12, 2), "probabilities": (D, K)}`` with
@@ -54,6 +54,7 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ddeval.data.nuscenes_tables import detection_vocabulary
 from ddeval.errors import InputError
 from ddeval.fileio import atomic_write_json, OutputExistsError
 from ddeval.vocab import COMMANDS, MAP_CLASSES
@@ -79,13 +80,6 @@ TASKS: Tuple[str, ...] = ("planning", "detection", "map", "motion")
 #: result fields of each task (a field of a task the file's ``meta.tasks`` does not list is rejected)
 TASK_FIELDS: Dict[str, Tuple[str, ...]] = {"planning": ("plan", "candidates", "scores", "command"),
                                            "detection": ("detection",), "map": ("map",), "motion": ("motion",)}
-
-
-def _detection_vocab() -> Tuple[Tuple[str, ...], Tuple[str, ...]]:
-    """The devkit's detection and attribute names (the lists its loader asserts against)."""
-    from nuscenes.eval.detection.constants import ATTRIBUTE_NAMES, DETECTION_NAMES
-
-    return tuple(DETECTION_NAMES), tuple(ATTRIBUTE_NAMES)
 
 
 # ------------------------------------------------------------------------------------------ records
@@ -324,7 +318,7 @@ def _command(value: Any, where: str) -> int:
 
 
 def _detection(value: Any, where: str, token: str) -> List[Dict[str, Any]]:
-    names, attrs = _detection_vocab()
+    names, attrs = detection_vocabulary()  # the devkit's (its loader asserts them)
     if not isinstance(value, list):
         _fail(where, "a list of nuScenes submission boxes", f"<{type(value).__name__}>")
     if len(value) > MAX_BOXES:

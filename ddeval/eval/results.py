@@ -14,9 +14,11 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple
 import numpy as np
 import torch
 
+from ddeval.data.nuscenes_tables import detection_class_range
 from ddeval.errors import InputError
 from ddeval.eval.predictions import MAX_BOXES, MOTION_HORIZON, TASKS
 from ddeval.interfaces import Detections, PlanOutput, Prediction
+from ddeval.metrics.submission import lidar_boxes_to_submission
 
 
 def model_tasks(model: Any) -> Tuple[str, ...]:
@@ -109,8 +111,6 @@ def _submission_boxes(det: Detections, info: Mapping[str, Any],
                       class_range: Optional[Mapping[str, float]]) -> Tuple[List[Dict[str, Any]], np.ndarray]:
     """One sample's lidar-frame boxes -> at most MAX_BOXES submission boxes (global frame), best first, and the
     rows of ``det`` they come from (so that per-box outputs such as motion stay aligned)."""
-    from ddeval.metrics.detection import lidar_boxes_to_submission
-
     boxes, scores = _numpy(det.boxes).reshape(-1, 9), _numpy(det.scores).reshape(-1)
     names = list(det.names)
     rows = np.nonzero(_in_class_range(boxes, names, info, class_range))[0]
@@ -119,13 +119,6 @@ def _submission_boxes(det: Detections, info: Mapping[str, Any],
                                     info["ego2global_translation"], info["ego2global_rotation"], class_range=None)
     order = sorted(range(len(sub)), key=lambda j: -sub[j]["detection_score"])[:MAX_BOXES]
     return [sub[j] for j in order], rows[np.asarray(order, dtype=np.int64)]
-
-
-def detection_class_range() -> Dict[str, float]:
-    """The devkit config's class ranges (SparseDrive filters its boxes with them before writing)."""
-    from nuscenes.eval.common.config import config_factory
-
-    return dict(config_factory("detection_cvpr_2019").class_range)
 
 
 class ResultBuilder:
@@ -138,6 +131,7 @@ class ResultBuilder:
         self.tasks = tasks
         self.perception = any(t != "planning" for t in tasks)
         self.infos = {str(i["token"]): i for i in infos} if self.perception else {}
+        # SparseDrive filters its boxes with the devkit config's class ranges before writing them
         self.class_range = detection_class_range() if "detection" in tasks else None
         self.uses_command = uses_command
 

@@ -13,8 +13,9 @@ written into the dataset folder. With the tokens of a predefined split it gives 
 token must have an entry (possibly an empty list), and a class with no GT box in the subset gets AP 0 and TP errors 1
 (so a subset without, e.g., buses has mAP < 1 even for perfect boxes).
 
-Boxes are in the nuScenes submission format (global frame); :func:`lidar_boxes_to_submission` converts lidar-frame
-boxes the way SparseDrive's ``output_to_nusc_box`` + ``lidar_nusc_box_to_global`` do.
+Boxes are in the nuScenes submission format (global frame); :func:`lidar_boxes_to_submission` (from
+:mod:`ddeval.metrics.submission`, which needs no devkit) converts lidar-frame boxes the way SparseDrive's
+``output_to_nusc_box`` + ``lidar_nusc_box_to_global`` do.
 """
 from __future__ import annotations
 
@@ -29,13 +30,11 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 import numpy as np
 
 from ddeval.errors import InputError
-from ddeval.geometry import quat_from_yaw, quat_multiply, quat_to_matrix
+from ddeval.metrics.submission import lidar_boxes_to_submission
 from ddeval.vocab import DEFAULT_ATTRIBUTE
 
 __all__ = ["TokenSubsetDetectionEval", "evaluate_detection", "split_sample_tokens", "lidar_boxes_to_submission",
            "ground_truth_submission", "DEFAULT_ATTRIBUTE"]
-
-_MOVING_VEHICLES = ("car", "construction_vehicle", "bus", "truck", "trailer")
 
 
 def _devkit_eval_class():
@@ -153,64 +152,6 @@ def evaluate_detection(nusc: Any, detections: Mapping[str, Sequence[Mapping[str,
                                         "nuscenes.eval.detection.evaluate.DetectionEval (custom-split route)",
                            "num_samples": len(tokens)}
     return summary
-
-
-# -------------------------------------------------------------------------------------- conversions
-def _attributes(names: np.ndarray, speed: np.ndarray) -> List[str]:
-    """SparseDrive's attribute rule: moving above 0.2 m/s, per-class defaults otherwise."""
-    out = []
-    for name, moving in zip(names, speed > 0.2):
-        if moving and name in _MOVING_VEHICLES:
-            out.append("vehicle.moving")
-        elif moving and name in ("bicycle", "motorcycle"):
-            out.append("cycle.with_rider")
-        elif not moving and name == "pedestrian":
-            out.append("pedestrian.standing")
-        elif not moving and name == "bus":
-            out.append("vehicle.stopped")
-        else:
-            out.append(DEFAULT_ATTRIBUTE[name])
-    return out
-
-
-def lidar_boxes_to_submission(boxes: np.ndarray, scores: np.ndarray, names: Sequence[str],
-                              lidar2ego_translation: Sequence[float], lidar2ego_rotation: Sequence[float],
-                              ego2global_translation: Sequence[float], ego2global_rotation: Sequence[float],
-                              class_range: Optional[Mapping[str, float]] = None) -> List[Dict[str, Any]]:
-    """Lidar-frame boxes -> nuScenes submission boxes (global frame), as SparseDrive formats its detections.
-
-    Args:
-        boxes: (N, 9) ``[x, y, z, l, w, h, yaw, vx, vy]``, current LIDAR_TOP frame, geometric centre, l along yaw,
-            velocity in m/s in the lidar frame.
-        scores: (N,) detection scores.
-        names: N detection names.
-        lidar2ego_* / ego2global_*: the sample's calibrated-sensor and ego poses (translation, quaternion w x y z).
-        class_range: drop boxes whose ego-frame planar distance exceeds ``class_range[name]`` (SparseDrive passes
-            the detection config's ranges); None keeps every box.
-
-    Returns:
-        List of submission dicts (no ``sample_token``), attributes by SparseDrive's rule.
-    """
-    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 9)
-    names = np.asarray(list(names), dtype=object)
-    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
-    q_box = quat_from_yaw(b[:, 6])
-    vel = np.concatenate([b[:, 7:9], np.zeros((len(b), 1))], axis=1)
-    r1, t1 = quat_to_matrix(lidar2ego_rotation), np.asarray(lidar2ego_translation, dtype=np.float64)
-    r2, t2 = quat_to_matrix(ego2global_rotation), np.asarray(ego2global_translation, dtype=np.float64)
-    centre_ego = b[:, :3] @ r1.T + t1
-    keep = np.ones(len(b), dtype=bool)
-    if class_range is not None:
-        keep = np.linalg.norm(centre_ego[:, :2], axis=1) <= np.array([class_range[n] for n in names])
-    centre = centre_ego @ r2.T + t2
-    quat = quat_multiply(np.asarray(ego2global_rotation, dtype=np.float64),
-                         quat_multiply(np.asarray(lidar2ego_rotation, dtype=np.float64), q_box))
-    vel_g = vel @ (r2 @ r1).T
-    attrs = _attributes(names, np.linalg.norm(vel_g[:, :2], axis=1))
-    return [{"translation": centre[i].tolist(), "size": b[i, [4, 3, 5]].tolist(), "rotation": quat[i].tolist(),
-             "velocity": vel_g[i, :2].tolist(), "detection_name": str(names[i]),
-             "detection_score": float(scores[i]), "attribute_name": attrs[i]}
-            for i in np.nonzero(keep)[0]]
 
 
 def ground_truth_submission(nusc: Any, sample_tokens: Sequence[str], min_points: int = 1,
