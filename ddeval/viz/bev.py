@@ -32,40 +32,49 @@ def matplotlib_pyplot():
     return plt
 
 
+def _lines(ax, lines, **style) -> None:
+    """Polylines (each (n_i, 2)) as one LineCollection on ``ax``, drawn among the plotted lines (zorder 2) in the
+    order given: one artist, where a plot call per line made a Line2D each (a video frame had ~300)."""
+    from matplotlib.collections import LineCollection
+
+    lines = [np.asarray(line, dtype=np.float64) for line in lines]
+    if lines:
+        ax.add_collection(LineCollection(lines, zorder=2, **style), autolim=False)
+
+
 def draw_boxes(ax, boxes: np.ndarray, colour: str, fill: bool, alpha: float, lw: float = 0.8) -> None:
     """(M, 7) boxes [x, y, z, l, w, h, yaw] as footprints (lidar frame); a short line marks each heading."""
     if boxes is None or not len(boxes):
         return
-    corners = box_corners_2d(boxes[:, :2], boxes[:, 3], boxes[:, 4], boxes[:, 6])
-    for quad, box in zip(corners, boxes):
-        closed = np.vstack([quad, quad[:1]])
-        if fill:
-            ax.fill(closed[:, 0], closed[:, 1], color=colour, alpha=alpha, lw=0)
-        ax.plot(closed[:, 0], closed[:, 1], color=colour, lw=lw, alpha=min(1.0, alpha + 0.3))
-        front = 0.5 * (quad[0] + quad[3])
-        ax.plot([box[0], front[0]], [box[1], front[1]], color=colour, lw=lw)
+    from matplotlib.collections import PolyCollection
+
+    corners = box_corners_2d(boxes[:, :2], boxes[:, 3], boxes[:, 4], boxes[:, 6])  # (M, 4, 2)
+    if fill:
+        ax.add_collection(PolyCollection(corners, facecolors=colour, alpha=alpha, linewidths=0), autolim=False)
+    _lines(ax, [np.vstack([quad, quad[:1]]) for quad in corners], colors=colour, linewidths=lw,
+           alpha=min(1.0, alpha + 0.3))
+    fronts = 0.5 * (corners[:, 0] + corners[:, 3])
+    _lines(ax, [np.stack([box[:2], front]) for box, front in zip(boxes, fronts)], colors=colour, linewidths=lw)
 
 
 def draw_map(ax, view: SampleView) -> None:
     """The GT map polylines of the sample (ped crossings, dividers, boundaries)."""
     for name, style in MAP_STYLES.items():
-        for line in getattr(view.gt, name):
-            ax.plot(line[:, 0], line[:, 1], **style)
+        _lines(ax, getattr(view.gt, name), colors=style["color"], linewidths=style["lw"],
+               linestyles=style.get("ls", "-"))
 
 
 def draw_agents(ax, view: SampleView) -> None:
     """Current GT boxes with their valid GT futures, then predicted boxes and their most probable forecasts."""
     gt = view.gt
     draw_boxes(ax, gt.agent_boxes, "tab:blue", fill=True, alpha=0.35)
-    for fut, mask in zip(gt.agent_fut, gt.agent_fut_mask):
-        if mask.any():
-            ax.plot(fut[mask, 0], fut[mask, 1], color="tab:blue", lw=0.6, alpha=0.4)
+    _lines(ax, [fut[mask] for fut, mask in zip(gt.agent_fut, gt.agent_fut_mask) if mask.any()], colors="tab:blue",
+           linewidths=0.6, alpha=0.4)
     if view.det_boxes is not None:
         keep = view.det_scores >= 0.3 if view.det_scores is not None else slice(None)
         draw_boxes(ax, view.det_boxes[keep], "tab:orange", fill=False, alpha=0.7, lw=1.0)
         if view.forecasts is not None and len(view.forecasts) == len(view.det_boxes):
-            for fc in view.forecasts[keep]:
-                ax.plot(fc[:, 0], fc[:, 1], color="tab:orange", lw=0.7, alpha=0.6)
+            _lines(ax, list(view.forecasts[keep]), colors="tab:orange", linewidths=0.7, alpha=0.6)
 
 
 def draw_ego(ax) -> None:
@@ -91,15 +100,14 @@ def draw_plans(ax, view: SampleView) -> Optional[Tuple[float, float]]:
     Returns the candidates' score range when they have scores (for a colour bar), else None."""
     origin = np.zeros((1, 2))
     if view.anchors is not None:
-        for a in view.anchors:
-            ax.plot(*np.vstack([origin, a]).T, color="0.6", lw=0.6, alpha=0.5)
+        _lines(ax, [np.vstack([origin, a]) for a in view.anchors], colors="0.6", linewidths=0.6, alpha=0.5)
     span = None
     cands = view.pred.candidates
     if cands is not None and len(cands):
         colours, span = candidate_colours(view.pred.scores, len(cands))
         order = np.argsort(view.pred.scores) if view.pred.scores is not None else np.arange(len(cands))
-        for i in order:  # best score drawn last (on top)
-            ax.plot(*np.vstack([origin, cands[i]]).T, color=colours[i], lw=1.0, alpha=0.8)
+        # best score drawn last (on top)
+        _lines(ax, [np.vstack([origin, cands[i]]) for i in order], colors=colours[order], linewidths=1.0, alpha=0.8)
         span = span if view.pred.scores is not None else None
     gt, mask = view.gt.ego_fut, view.gt.ego_fut_mask
     ax.plot(*np.vstack([origin, gt[mask]]).T, "o-", color="tab:green", ms=3, lw=1.5, label="GT ego future")
