@@ -260,16 +260,43 @@ def test_generation_is_deterministic(tmp_path, seed):
     assert annotations(a["path"]) != annotations(c["path"])
 
 
-def test_mini_command_mix_covers_every_command():
-    """Each driving command covers at least 15% of the mini preset's keyframes (simulation only, no sensors)."""
-    from ddeval.synthetic.generate import scene_world
+def test_a_scene_is_redrawn_until_left_and_right_each_reach_the_share(monkeypatch):
+    """`drive_scene`'s rule, on scripted draws: attempt k draws with seed + 100003 k; the first draw whose left and
+    right commands each cover `min_share` of its keyframes is kept; after `attempts` draws, the most balanced
+    (the first of equals); `min_share` 0 keeps the first draw. The rule at work on the real mini preset, with its
+    share over all 404 keyframes, is `test_synthetic_seeds.py::test_every_mini_scene_drives` (by hand:
+    `DDEVAL_DRIVE_SEEDS=N`; seeds 0-5 passed on 2026-12-24); every make-synthetic prints and records its command mix."""
+    import dataclasses
 
-    commands = []
-    for name, _, _ in PRESETS["mini"].scenes:
-        commands += scene_world("mini", name, seed=0)[1].keyframe_commands()
-    assert len(commands) == 404
-    for name in ("right", "left", "straight"):
-        assert commands.count(name) / len(commands) >= 0.15, name
+    from ddeval.synthetic import scene as scene_mod
+    from ddeval.synthetic.generate import scene_spec
+
+    spec = scene_spec(PRESETS["mini"], 0, 0)
+    draws = {0: ["left"] * 2 + ["straight"] * 8,  # share 0
+             1: ["left"] * 2 + ["right"] * 1 + ["straight"] * 7,  # 0.1
+             2: ["left"] * 1 + ["right"] * 1 + ["straight"] * 8,  # 0.1, not more balanced than attempt 1
+             3: ["left"] * 3 + ["right"] * 2 + ["straight"] * 5}  # 0.2
+    seeds = []
+
+    class Drawn:
+        def __init__(self, attempt: int):
+            self.attempt = attempt
+
+        def keyframe_commands(self):
+            return draws[self.attempt]
+
+    def build(city, s):
+        seeds.append(s.seed)
+        assert dataclasses.replace(s, seed=spec.seed) == spec  # only the seed changes
+        return Drawn((s.seed - spec.seed) // 100_003)
+
+    monkeypatch.setattr(scene_mod, "build_scene", build)
+    assert scene_mod.drive_scene(None, spec, 0.15).attempt == 3
+    assert seeds == [spec.seed + 100_003 * k for k in range(4)]
+    seeds.clear()
+    assert scene_mod.drive_scene(None, spec, 0.15, attempts=3).attempt == 1 and len(seeds) == 3
+    seeds.clear()
+    assert scene_mod.drive_scene(None, spec, 0.0).attempt == 0 and seeds == [spec.seed]
 
 
 def test_map_node_tokens_are_the_shared_token_of_their_key():

@@ -7,7 +7,9 @@ of its warm-up; scenes missing each kind of agent simulate and record; and the s
 in full. A full drive costs about 2 s a scene, too much for the default.
 By hand, a broad sweep: `DDEVAL_DRAW_SEEDS=300` draws more seeds, and `DDEVAL_DRIVE_SEEDS=60` also drives every
 mini scene in full (`scene_world`, the generator's own path: re-draws, the whole simulation, commands, CAN bus) for
-seeds 0..59 (about 2 s per scene on one core).
+seeds 0..59 (about 2 s per scene on one core) and checks each seed's command mix (each command at least 15 % of the
+mini keyframes; in the default suite until 2026-12-24 for seed 0, 23-33 s a run; the default suite checks the
+re-draw rule on scripted draws, `test_synthetic_dataset.py`).
 """
 from __future__ import annotations
 
@@ -154,5 +156,12 @@ def test_seed_11_scene_0757_drives():
 @pytest.mark.skipif(DRIVE_SEEDS == 0, reason="broad sweep by hand: DDEVAL_DRIVE_SEEDS=N")
 @pytest.mark.parametrize("seed", range(DRIVE_SEEDS))
 def test_every_mini_scene_drives(seed):
+    """Every mini scene drives in full, and each command covers at least 15 % of the preset's 404 keyframes."""
+    commands = []
     for name, _, _ in MINI.scenes:
-        _check_scene(scene_world("mini", name, seed)[1])
+        scene = scene_world("mini", name, seed)[1]
+        _check_scene(scene)
+        commands += scene.keyframe_commands()
+    assert len(commands) == 404
+    for name in COMMANDS:
+        assert commands.count(name) / len(commands) >= 0.15, (name, commands.count(name))
