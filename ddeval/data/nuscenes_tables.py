@@ -1,8 +1,9 @@
-"""What ``create-data`` needs from the nuScenes devkit, without importing the devkit's heavy modules.
+"""What ``create-data`` and ``ddeval test`` need from the nuScenes devkit, without importing its heavy modules.
 
 ``import nuscenes`` (any submodule) runs ``nuscenes/__init__.py``, which imports the whole ``NuScenes`` class module
 and with it matplotlib, scikit-learn, SciPy, pandas, OpenCV and PIL: 1.5-3 s on the shared CPUs, a third of a mini
-conversion. The converter only needs the tables, three lookups and two constants, so this module provides them:
+conversion. The converter only needs the tables, three lookups and two constants, and `ddeval test` two more
+constants, so this module provides them:
 
 * :class:`NuScenesTables`: the 13 tables with the devkit's reverse index (``get``, ``getind``, ``sample['data']``,
   ``sample['anns']``, ``sample_annotation['category_name']``, ``sample_data['channel']`` / ``['sensor_modality']``,
@@ -16,9 +17,10 @@ conversion. The converter only needs the tables, three lookups and two constants
   of a detection model filters its boxes by those ranges and checks those names as it writes them, and importing
   the devkit for them cost that command 3-5 s.
 
-The constants (the split lists, the CAN blacklist, the class ranges and the names) are read from the *installed* devkit's
-files (the top-level assignments of its source, nothing else of those modules runs; the config's JSON); if a file
-ever stops having that shape, the real devkit modules are imported instead, so the answer is always the devkit's.
+The constants (the split lists, the CAN blacklist, the class ranges and the names) are read from the *installed*
+devkit's files (the top-level assignments of its source, nothing else of those modules runs; the config's JSON); if
+a file ever stops having that shape, the real devkit modules are imported instead, so the answer is always the
+devkit's.
 
 Not reproduced: the devkit's lidarseg / panoptic / image_annotations tables and map masks (the converter reads none
 of them; the map PNGs are checked by :mod:`ddeval.data.preflight`).
