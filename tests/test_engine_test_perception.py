@@ -54,11 +54,11 @@ def test_untrained_tiny_stage1_test_then_score(infos, tmp_path, capsys):
         centres = np.array([b["translation"][:2] for b in r.detection])
         assert np.linalg.norm(centres - ego, axis=1).max() < 80 and np.abs(ego).max() > 100
     capsys.readouterr()
-    assert main(["score", "--pred", out, "--gt", infos]) == 0
+    assert main(["score", "--pred", out, "--gt", infos, "--out", str(tmp_path / "m")]) == 0
     text = capsys.readouterr().out
     assert "no planning in the file's tasks" in text and "protocol " not in text
     assert "detection (nuscenes_detection" in text and "map (sparsedrive_map" in text
-    doc = score(out, infos, out_dir=str(tmp_path / "m"))
+    doc = json.loads((tmp_path / "m" / "metrics.json").read_text())  # what the command printed, as written
     assert doc["planning"] == {} and doc["tasks"] == ["detection", "map"]
     assert doc["gt"]["scored_parts"] == {"detection": 10, "map": 10, "motion": 0}
     assert 0 <= doc["detection"]["mAP"] < 0.05 and 0 <= doc["map"]["mAP"] < 0.05  # untrained: ~0
