@@ -8,7 +8,6 @@ import json
 import os
 import pickle
 import signal
-import socket
 import subprocess
 import threading
 import time
@@ -72,20 +71,23 @@ def env(**extra: str) -> Dict[str, str]:
     return e
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def run_ranks(args: List[str], nproc: int = 2, timeout: float = 240, check: bool = True) -> subprocess.CompletedProcess:
     """`ddeval ARGS` as ``nproc`` processes of one run (forked, `forked_cli.finish`), each with the environment
-    torchrun gives its workers (RANK, LOCAL_RANK, WORLD_SIZE, MASTER_ADDR/PORT on a free port) but without torchrun's
-    launcher process; torchrun itself runs in test_tools' `dist_train.sh` test."""
-    port = str(_free_port())
-    return finish([CliProcess(args, env(RANK=str(r), LOCAL_RANK=str(r), WORLD_SIZE=str(nproc),
-                                        LOCAL_WORLD_SIZE=str(nproc), MASTER_ADDR="127.0.0.1", MASTER_PORT=port))
-                   for r in range(nproc)], timeout, check)
+    torchrun gives its workers (RANK, LOCAL_RANK, WORLD_SIZE, MASTER_ADDR/PORT, and the rendezvous store hosted
+    outside the workers, here by this process as torchrun's agent hosts it: TORCHELASTIC_USE_AGENT_STORE) but
+    without torchrun's launcher process; torchrun itself runs in test_tools' `dist_train.sh` test. With the store
+    in rank 0 instead (no agent), a rank still leaving the process group after rank 0 had exited once never ended
+    (1 of ~9 suite runs, 2026-12-24: training done, the run killed at the timeout)."""
+    from torch.distributed import TCPStore
+
+    store = TCPStore("127.0.0.1", 0, nproc, is_master=True, wait_for_workers=False)
+    try:
+        return finish([CliProcess(args, env(RANK=str(r), LOCAL_RANK=str(r), WORLD_SIZE=str(nproc),
+                                            LOCAL_WORLD_SIZE=str(nproc), MASTER_ADDR="127.0.0.1",
+                                            MASTER_PORT=str(store.port), TORCHELASTIC_USE_AGENT_STORE="True"))
+                       for r in range(nproc)], timeout, check)
+    finally:
+        del store
 
 
 def run(args: List[str], timeout: float = 180, check: bool = True) -> subprocess.CompletedProcess:
