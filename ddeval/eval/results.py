@@ -18,7 +18,7 @@ from ddeval.data.nuscenes_tables import detection_class_range
 from ddeval.errors import InputError
 from ddeval.eval.predictions import MAX_BOXES, MOTION_HORIZON, TASKS
 from ddeval.interfaces import Detections, PlanOutput, Prediction
-from ddeval.metrics.submission import lidar_boxes_to_submission
+from ddeval.metrics.submission import in_class_range, lidar_boxes_to_submission
 
 
 def model_tasks(model: Any) -> Tuple[str, ...]:
@@ -96,24 +96,14 @@ def motion_extras(pred: Prediction, batch_size: int) -> List[Mapping[str, Any]]:
     return list(forecasts)
 
 
-def _in_class_range(boxes: np.ndarray, names: List[str], info: Mapping[str, Any],
-                    class_range: Optional[Mapping[str, float]]) -> np.ndarray:
-    """(N,) bool: the box centre's ego-frame planar distance is within its class range (all True without ranges)."""
-    if class_range is None:
-        return np.ones(len(boxes), dtype=bool)
-    from ddeval.geometry import quat_to_matrix
-
-    centre = boxes[:, :3] @ quat_to_matrix(info["lidar2ego_rotation"]).T + np.asarray(info["lidar2ego_translation"])
-    return np.linalg.norm(centre[:, :2], axis=1) <= np.array([class_range[n] for n in names], dtype=np.float64)
-
-
 def _submission_boxes(det: Detections, info: Mapping[str, Any],
                       class_range: Optional[Mapping[str, float]]) -> Tuple[List[Dict[str, Any]], np.ndarray]:
     """One sample's lidar-frame boxes -> at most MAX_BOXES submission boxes (global frame), best first, and the
     rows of ``det`` they come from (so that per-box outputs such as motion stay aligned)."""
     boxes, scores = _numpy(det.boxes).reshape(-1, 9), _numpy(det.scores).reshape(-1)
     names = list(det.names)
-    rows = np.nonzero(_in_class_range(boxes, names, info, class_range))[0]
+    rows = np.nonzero(in_class_range(boxes, names, info["lidar2ego_translation"], info["lidar2ego_rotation"],
+                                     class_range))[0]
     sub = lidar_boxes_to_submission(boxes[rows], scores[rows], [names[i] for i in rows],
                                     info["lidar2ego_translation"], info["lidar2ego_rotation"],
                                     info["ego2global_translation"], info["ego2global_rotation"], class_range=None)

@@ -33,13 +33,18 @@ def matplotlib_pyplot():
 
 
 def _lines(ax, lines, **style) -> None:
-    """Polylines (each (n_i, 2)) as one LineCollection on ``ax``, drawn among the plotted lines (zorder 2) in the
-    order given: one artist, where a plot call per line made a Line2D each (a video frame had ~300)."""
+    """Polylines (a sequence of (n_i, 2) arrays, or one (L, n, 2) array) as one LineCollection on ``ax``, drawn among
+    the plotted lines (zorder 2) in the order given: one artist, where a plot call per line made a Line2D each (a
+    video frame had ~300)."""
     from matplotlib.collections import LineCollection
 
-    lines = [np.asarray(line, dtype=np.float64) for line in lines]
-    if lines:
+    if len(lines):
         ax.add_collection(LineCollection(lines, zorder=2, **style), autolim=False)
+
+
+def _from_origin(paths: np.ndarray) -> np.ndarray:
+    """(K, T, 2) waypoints -> (K, T + 1, 2) polylines that start at the ego's origin."""
+    return np.concatenate([np.zeros((len(paths), 1, 2)), paths], axis=1)
 
 
 def draw_boxes(ax, boxes: np.ndarray, colour: str, fill: bool, alpha: float, lw: float = 0.8) -> None:
@@ -51,10 +56,10 @@ def draw_boxes(ax, boxes: np.ndarray, colour: str, fill: bool, alpha: float, lw:
     corners = box_corners_2d(boxes[:, :2], boxes[:, 3], boxes[:, 4], boxes[:, 6])  # (M, 4, 2)
     if fill:
         ax.add_collection(PolyCollection(corners, facecolors=colour, alpha=alpha, linewidths=0), autolim=False)
-    _lines(ax, [np.vstack([quad, quad[:1]]) for quad in corners], colors=colour, linewidths=lw,
-           alpha=min(1.0, alpha + 0.3))
+    _lines(ax, np.concatenate([corners, corners[:, :1]], axis=1), colors=colour, linewidths=lw,
+           alpha=min(1.0, alpha + 0.3))  # (M, 5, 2): closed outlines
     fronts = 0.5 * (corners[:, 0] + corners[:, 3])
-    _lines(ax, [np.stack([box[:2], front]) for box, front in zip(boxes, fronts)], colors=colour, linewidths=lw)
+    _lines(ax, np.stack([boxes[:, :2], fronts], axis=1), colors=colour, linewidths=lw)  # (M, 2, 2): headings
 
 
 def draw_map(ax, view: SampleView) -> None:
@@ -100,14 +105,14 @@ def draw_plans(ax, view: SampleView) -> Optional[Tuple[float, float]]:
     Returns the candidates' score range when they have scores (for a colour bar), else None."""
     origin = np.zeros((1, 2))
     if view.anchors is not None:
-        _lines(ax, [np.vstack([origin, a]) for a in view.anchors], colors="0.6", linewidths=0.6, alpha=0.5)
+        _lines(ax, _from_origin(np.asarray(view.anchors)), colors="0.6", linewidths=0.6, alpha=0.5)
     span = None
     cands = view.pred.candidates
     if cands is not None and len(cands):
         colours, span = candidate_colours(view.pred.scores, len(cands))
         order = np.argsort(view.pred.scores) if view.pred.scores is not None else np.arange(len(cands))
         # best score drawn last (on top)
-        _lines(ax, [np.vstack([origin, cands[i]]) for i in order], colors=colours[order], linewidths=1.0, alpha=0.8)
+        _lines(ax, _from_origin(np.asarray(cands)[order]), colors=colours[order], linewidths=1.0, alpha=0.8)
         span = span if view.pred.scores is not None else None
     gt, mask = view.gt.ego_fut, view.gt.ego_fut_mask
     ax.plot(*np.vstack([origin, gt[mask]]).T, "o-", color="tab:green", ms=3, lw=1.5, label="GT ego future")
