@@ -73,21 +73,19 @@ def env(**extra: str) -> Dict[str, str]:
 
 def run_ranks(args: List[str], nproc: int = 2, timeout: float = 240, check: bool = True) -> subprocess.CompletedProcess:
     """`ddeval ARGS` as ``nproc`` processes of one run (forked, `forked_cli.finish`), each with the environment
-    torchrun gives its workers (RANK, LOCAL_RANK, WORLD_SIZE, MASTER_ADDR/PORT, and the rendezvous store hosted
-    outside the workers, here by this process as torchrun's agent hosts it: TORCHELASTIC_USE_AGENT_STORE) but
-    without torchrun's launcher process; torchrun itself runs in test_tools' `dist_train.sh` test. With the store
-    in rank 0 instead (no agent), a rank still leaving the process group after rank 0 had exited once never ended
-    (1 of ~9 suite runs, 2026-12-24: training done, the run killed at the timeout)."""
+    torchrun gives its workers: RANK, LOCAL_RANK, WORLD_SIZE, MASTER_ADDR/PORT and TORCHELASTIC_USE_AGENT_STORE, the
+    rendezvous store being hosted outside the workers (here by this process, as torchrun's agent hosts it), but
+    without torchrun's launcher process; torchrun itself runs in test_tools' `dist_train.sh` test. Until 2026-12-24
+    rank 0 hosted the store; once that day (1 of ~9 suite runs) a 2-rank training whose log had reached its end did
+    not exit before the timeout. Hosting the store here removes that difference from torchrun; the hang did not
+    recur in 60 runs by hand, so its cause is not known."""
     from torch.distributed import TCPStore
 
-    store = TCPStore("127.0.0.1", 0, nproc, is_master=True, wait_for_workers=False)
-    try:
-        return finish([CliProcess(args, env(RANK=str(r), LOCAL_RANK=str(r), WORLD_SIZE=str(nproc),
-                                            LOCAL_WORLD_SIZE=str(nproc), MASTER_ADDR="127.0.0.1",
-                                            MASTER_PORT=str(store.port), TORCHELASTIC_USE_AGENT_STORE="True"))
-                       for r in range(nproc)], timeout, check)
-    finally:
-        del store
+    store = TCPStore("127.0.0.1", 0, nproc, is_master=True, wait_for_workers=False)  # lives until the run ends
+    return finish([CliProcess(args, env(RANK=str(r), LOCAL_RANK=str(r), WORLD_SIZE=str(nproc),
+                                        LOCAL_WORLD_SIZE=str(nproc), MASTER_ADDR="127.0.0.1",
+                                        MASTER_PORT=str(store.port), TORCHELASTIC_USE_AGENT_STORE="True"))
+                   for r in range(nproc)], timeout, check)
 
 
 def run(args: List[str], timeout: float = 180, check: bool = True) -> subprocess.CompletedProcess:
