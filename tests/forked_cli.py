@@ -1,7 +1,7 @@
 """`ddeval` commands in processes of their own, forked from a warm zygote instead of started as fresh interpreters.
 
 A fresh `python -m ddeval train ...` spends 6-7 CPU-s importing torch and torch._dynamo (the optimizers import it)
-before its first step (`ddeval test` of a perception model 3-5 s more on the devkit), and the engine tests start
+before its first step (`ddeval score` of detections 3-5 s more on the devkit), and the engine tests start
 about twenty such processes (counted from their call sites). Here each pytest worker starts one zygote on first
 use (the standard library's forkserver; it imports torch, torch._dynamo, the devkit and every module of ddeval and
 its plugins once, about 10 CPU-s: `_preload`) and every command is a fork of it: a separate process with its own
