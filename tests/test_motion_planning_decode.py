@@ -106,3 +106,19 @@ def test_decode_motion_is_cumsum_plus_centre():
     assert out[0]["trajectories"].shape == (1, 2, 4, 2) and out[0]["probabilities"].tolist() == [[0.5, 0.5]]
     assert np.allclose(out[0]["trajectories"][0, 1].numpy(), [[6, 6], [7, 6], [8, 6], [9, 6]])
     assert np.allclose(out[0]["trajectories"][0, 0].numpy(), [[5, 6]] * 4)
+
+
+def test_the_command_rows_scores_are_those_of_all_scores_bit_for_bit():
+    """`scores` is the command row of `all_scores` exactly: one sigmoid over every row. With a separate sigmoid of
+    the (B, K) row (before 2026-12-24) one number of the last bit differed here for K = 3 and for K = 17, and 3 of
+    a tiny stage-2 model's 60 scores in a `ddeval test` file: the vectorised and the scalar kernels round apart."""
+    g = torch.Generator().manual_seed(0)
+    for k in (1, 2, 3, 5, 6, 7, 8, 9, 17, 20):
+        cls = torch.randn(4, 1, 3 * k, generator=g) * 4
+        reg = torch.randn(4, 1, 3 * k, 6, 2, generator=g)
+        command = torch.tensor([0, 1, 2, 2])
+        out = decode_planning(cls, reg, command, torch.zeros(4, 1, 2), torch.zeros(4, 1, 2, 12, 2),
+                              torch.zeros(4, 1, 11), torch.full((4, 1, 3), -10.0), use_rescore=True)
+        rows = torch.arange(4)
+        assert torch.equal(out["scores"], out["all_scores"][rows, command]), k
+        assert torch.equal(out["candidates"], out["all_candidates"][rows, command]), k

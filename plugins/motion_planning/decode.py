@@ -155,8 +155,11 @@ def decode_planning(plan_cls: torch.Tensor, plan_reg: torch.Tensor, command: tor
         cls = rescore(cls, traj, motion_cls, motion_reg, det_boxes, conf, reference_bug)
     cls_all[rows, cmd] = cls
     mode = cls.argmax(dim=-1)
-    return {"plan": traj[rows, mode], "candidates": traj, "scores": cls.sigmoid(), "all_candidates": traj_all,
-            "all_scores": cls_all.sigmoid(), "mode": mode}
+    # one sigmoid over every row: the command row's scores are then those of all_scores bit for bit (a separate
+    # sigmoid over the (B, K) row can differ in the last bit where the vectorised and scalar kernels split it)
+    scores_all = cls_all.sigmoid()
+    return {"plan": traj[rows, mode], "candidates": traj, "scores": scores_all[rows, cmd], "all_candidates": traj_all,
+            "all_scores": scores_all, "mode": mode}
 
 
 def raw_motion_outputs(motion_cls: torch.Tensor, motion_reg: torch.Tensor, period: torch.Tensor,
