@@ -13,7 +13,7 @@ import torch
 from ddeval.config import load_config
 from ddeval.engine.convert_checkpoint import SPARSEDRIVE, build_for_conversion, match_keys
 from engine_utils import ROOT, torch_threads
-from test_motion_planning_model import _batch
+from test_motion_planning_model import _batch, tiny
 
 TINY = os.path.join(ROOT, "configs", "tiny_stage2_diffusion.py")
 
@@ -28,7 +28,7 @@ def _infer(model, seed, **fields):
 
 
 def test_tiny_planner_infer_noise_and_loss():
-    exp = load_config(TINY, ["model.n_infer=8"])
+    exp = tiny(TINY, "model.n_infer=8")
     with torch_threads(1):
         torch.manual_seed(0)
         model = exp.model.build().eval()
@@ -57,8 +57,8 @@ def test_tiny_planner_infer_noise_and_loss():
 def test_schedule_is_a_test_time_setting_and_stage1_weights_load():
     with torch_threads(1):
         torch.manual_seed(0)
-        trained = load_config(TINY).model.build()
-        ddim = load_config(TINY, ["model.schedule=ddim", "model.steps=3", "model.n_infer=12"]).model.build()
+        trained = tiny(TINY).model.build()
+        ddim = tiny(TINY, "model.schedule=ddim", "model.steps=3", "model.n_infer=12").model.build()
         ddim.load_state_dict(trained.state_dict())  # strict: the schedule owns no parameter
         head = ddim.motion_plan_head
         assert head.schedule.labels == (8, 5, 2) and head.n_infer == 12

@@ -14,10 +14,19 @@ from engine_utils import ROOT, torch_threads
 from test_sparse_perception_model import _fake_batch
 
 TINY = os.path.join(ROOT, "configs", "tiny_stage2.py")
+#: The stage-2 unit tests' frames are 176 x 64, half the tiny configs' 352 x 128 (a model call takes a third of the
+#: CPU: 0.32 s against 1.04 for tiny_stage2 in eval, 2026-12-24), so the ego query pools a 2 x 6 stride-32 map
+W, H = 176, 64
+SMALL_INPUT = ("model.ego_feature_map_scale=(2,6)",)
+
+
+def tiny(config: str = TINY, *overrides: str):
+    """The experiment of a tiny stage-2 config for `_batch`'s frames, with ``overrides``."""
+    return load_config(config, [*SMALL_INPUT, *overrides])
 
 
 def _batch(t=0.0):
-    b = _fake_batch(w=352, h=128, t=t)
+    b = _fake_batch(w=W, h=H, t=t)
     b.update({"command": torch.tensor([2]), "ego_status": torch.ones(1, 10),
               "ego_fut_trajs": torch.stack([torch.zeros(6), torch.arange(1.0, 7.0)], -1)[None],
               "ego_fut_masks": torch.ones(1, 6), "agent_fut_offsets": [torch.ones(1, 12, 2)],
@@ -26,7 +35,7 @@ def _batch(t=0.0):
 
 
 def test_tiny_planner_infer_and_loss():
-    exp = load_config(TINY)
+    exp = tiny()
     with torch_threads(1):
         torch.manual_seed(0)
         model = exp.model.build().eval()
@@ -52,7 +61,7 @@ def test_tiny_planner_infer_and_loss():
 
 
 def test_anchor_files_are_shape_checked_and_stage1_weights_load(tmp_path):
-    exp = load_config(TINY)
+    exp = tiny()
     meta = {"format_version": 1, "frame": "lidar", "dt": 0.5, "horizon": 6, "groups": None, "source": "test",
             "source_sha256": "", "seed": 0, "n_init": 1, "inertia": 0.0, "counts": [], "ddeval_version": "test"}
     bad = save_anchors(tmp_path / "kmeans_plan_4.npz", np.zeros((3, 4, 6, 2)), dict(meta, kind="plan", k=4,

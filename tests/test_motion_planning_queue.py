@@ -9,7 +9,7 @@ from ddeval.config import load_config
 from ddeval.errors import InputError
 from ddeval_plugins.motion_planning.instance_queue import EGO_ANCHOR, InstanceQueue, period_mask
 from engine_utils import torch_threads
-from test_motion_planning_model import TINY, _batch
+from test_motion_planning_model import TINY, _batch, tiny
 
 D = 4
 
@@ -166,7 +166,7 @@ def test_ego_status_embed_adds_the_encoded_status_to_the_ego_query():
 def test_ego_status_embed_config_declares_the_input_and_trains_the_encoder():
     with torch_threads(1):
         torch.manual_seed(0)
-        model = load_config(TINY, ["model.ego_status_embed=true"]).model.build().train()
+        model = tiny(TINY, "model.ego_status_embed=true").model.build().train()
         losses = model(_batch())
         sum(losses.values()).backward()
     assert model.inputs.ego_status and model.inputs.camera
@@ -174,5 +174,5 @@ def test_ego_status_embed_config_declares_the_input_and_trains_the_encoder():
     assert names and all(n.startswith("motion_plan_head.instance_queue.ego_status_encoder.") for n in names)
     encoder = model.motion_plan_head.instance_queue.ego_status_encoder
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in encoder.parameters())
-    plain = load_config(TINY).model.build()
+    plain = tiny().model.build()
     assert not any("ego_status_encoder" in n for n in plain.state_dict())

@@ -8,11 +8,10 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from ddeval.config import load_config
 from ddeval.errors import InputError
 from ddeval_plugins.motion_planning.instance_queue import EGO_SIZE
 from engine_utils import ROOT, torch_threads
-from test_motion_planning_model import _batch
+from test_motion_planning_model import _batch, tiny
 
 SPARSEDRIVE = os.path.join(ROOT, "configs", "tiny_stage2.py")
 DIFFUSION = os.path.join(ROOT, "configs", "tiny_stage2_diffusion.py")
@@ -26,7 +25,7 @@ def one_thread():
 
 def _model(config, *overrides):
     torch.manual_seed(0)
-    return load_config(config, list(overrides)).model.build()
+    return tiny(config, *overrides).model.build()
 
 
 def _count_calls(head):

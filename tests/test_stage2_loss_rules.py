@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from ddeval.config import load_config
 from engine_utils import ROOT, torch_threads
+from test_motion_planning_model import H, W, tiny
 from test_sparse_perception_model import _fake_batch
 
 SPARSEDRIVE = os.path.join(ROOT, "configs", "tiny_stage2.py")
@@ -29,7 +29,7 @@ def one_thread():
 def _batch():
     """Two frames: 3 and 2 GT agents with 12-step futures (one fully masked, others cut short), ego futures (the
     second masked after 4 steps), commands straight / right."""
-    b = _fake_batch(b=2, w=352, h=128)
+    b = _fake_batch(b=2, w=W, h=H)
     g = torch.Generator().manual_seed(4)
     boxes = [torch.tensor([[5.0, 10.0, -1.0, 4.0, 2.0, 1.5, 0.3, 1.0, 0.0], [-6.0, 15.0, -1.0, 1.0, 1.0, 1.8, 0, 0, 0],
                            [2.0, -8.0, -1.0, 4.5, 1.9, 1.6, 1.2, 0.0, 2.0]]),
@@ -51,7 +51,7 @@ def _batch():
 def _loss_call(config):
     """A `loss` call with the head outputs captured (the test's view of the forward), all in float64 numpy."""
     torch.manual_seed(0)
-    model = load_config(config).model.build().train()
+    model = tiny(config).model.build().train()
     seen = []
     forward = model.motion_plan_head.forward
     model.motion_plan_head.forward = lambda *a, **kw: seen.append(forward(*a, **kw)) or seen[-1]
