@@ -16,6 +16,7 @@ patches `ddeval.fileio` before the command modules import it (in a fork of the z
 from __future__ import annotations
 
 import atexit
+import faulthandler
 import multiprocessing
 import os
 import pkgutil
@@ -106,6 +107,10 @@ def finish(procs: List[CliProcess], timeout: float, check: bool) -> subprocess.C
         if any(p.returncode not in (None, 0) for p in procs):
             break  # a failed rank: the others would wait for it until the collective timeout
         time.sleep(0.02)
+    if any(p.poll() is None for p in procs) and time.time() >= deadline:
+        for p in procs:  # outlived the timeout: each live process writes its threads' stacks to its stderr
+            p.send_signal(signal.SIGUSR1)
+        time.sleep(1.0)
     for p in procs:
         p.kill()
     codes = [p.wait(timeout=60) for p in procs]
@@ -114,7 +119,7 @@ def finish(procs: List[CliProcess], timeout: float, check: bool) -> subprocess.C
     out, err = "".join(o for o, _ in outs), "".join(e for _, e in outs)
     command = f"{len(procs)} x ddeval {' '.join(procs[0].args)}"
     if check and code != 0:
-        raise AssertionError(f"{command} -> {code}\n{out[-3000:]}\n{err[-3000:]}")
+        raise AssertionError(f"{command} -> {code}\n{out[-3000:]}\n{err[-12000:]}")
     return subprocess.CompletedProcess(["ddeval", *procs[0].args], code, out, err)
 
 
@@ -136,6 +141,7 @@ def _child(args: List[str], env: Mapping[str, str], paths: Tuple[str, str]) -> N
     if env.get("PYTHONUNBUFFERED"):
         sys.stdout.reconfigure(write_through=True)
         sys.stderr.reconfigure(write_through=True)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # `finish` asks for the stacks of a run it times out
     code = 1
     try:
         import torch
