@@ -39,9 +39,9 @@ def test_untrained_tiny_stage1_test_then_score(infos, tmp_path, capsys):
     ckpt = str(tmp_path / "untrained.pt")
     torch.save(model.state_dict(), ckpt)
     out = str(tmp_path / "p.json")
-    with torch_threads(1):
+    with torch_threads(1):  # 176 x 64 frames, half the config's: what is checked does not depend on their size
         assert main(["--quiet", "test", TINY, "--data", infos, "--checkpoint", ckpt, "--out", out,
-                     "--device", "cpu"]) == 0
+                     "--set", "data.input_size=(176,64)", "--device", "cpu"]) == 0
     preds = load_predictions(out)
     assert preds.meta["tasks"] == ["detection", "map"] and preds.meta["num_samples"] == len(preds.results) == 10
     raw = json.loads(open(out).read())["results"]
