@@ -111,7 +111,8 @@ def test_decode_motion_is_cumsum_plus_centre():
 def test_the_command_rows_scores_are_those_of_all_scores_bit_for_bit():
     """`scores` is the command row of `all_scores` exactly: one sigmoid over every row. With a separate sigmoid of
     the (B, K) row (before 2026-12-24) one number of the last bit differed here for K = 3 and for K = 17, and 3 of
-    a tiny stage-2 model's 60 scores in a `ddeval test` file: the vectorised and the scalar kernels round apart."""
+    a tiny stage-2 model's 60 scores in a `ddeval test` file (torch's CPU sigmoid of one value can change in the
+    last bit with the length of the tensor it is computed in)."""
     g = torch.Generator().manual_seed(0)
     for k in (1, 2, 3, 5, 6, 7, 8, 9, 17, 20):
         cls = torch.randn(4, 1, 3 * k, generator=g) * 4

@@ -155,8 +155,9 @@ def decode_planning(plan_cls: torch.Tensor, plan_reg: torch.Tensor, command: tor
         cls = rescore(cls, traj, motion_cls, motion_reg, det_boxes, conf, reference_bug)
     cls_all[rows, cmd] = cls
     mode = cls.argmax(dim=-1)
-    # one sigmoid over every row: the command row's scores are then those of all_scores bit for bit (a separate
-    # sigmoid over the (B, K) row can differ in the last bit where the vectorised and scalar kernels split it)
+    # one sigmoid over every row: the command row's scores are then those of all_scores bit for bit (torch's CPU
+    # sigmoid of a value can differ in the last bit with the length of the tensor it is in: seen, a 5- to 9-long
+    # tensor gives the one-element result, a 24-long one a value one ulp away)
     scores_all = cls_all.sigmoid()
     return {"plan": traj[rows, mode], "candidates": traj, "scores": scores_all[rows, cmd], "all_candidates": traj_all,
             "all_scores": scores_all, "mode": mode}
