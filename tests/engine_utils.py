@@ -76,9 +76,9 @@ def run_ranks(args: List[str], nproc: int = 2, timeout: float = 240, check: bool
     torchrun gives its workers: RANK, LOCAL_RANK, WORLD_SIZE, MASTER_ADDR/PORT and TORCHELASTIC_USE_AGENT_STORE, the
     rendezvous store being hosted outside the workers (here by this process, as torchrun's agent hosts it), but
     without torchrun's launcher process; torchrun itself runs in test_tools' `dist_train.sh` test. Until 2026-12-24
-    rank 0 hosted the store; once that day (1 of ~9 suite runs) a 2-rank training whose log had reached its end did
-    not exit before the timeout. Hosting the store here removes that difference from torchrun; the hang did not
-    recur in 60 runs by hand, so its cause is not known."""
+    rank 0 hosted the store; in 2 of 9 suite runs that day a 2-rank training whose log had reached its end did not
+    exit before the timeout, for a cause not found. None has hung since the store moved here (9 suite runs and 36
+    more 2-rank runs that day); one that times out shows each rank's stacks (`finish`)."""
     from torch.distributed import TCPStore
 
     store = TCPStore("127.0.0.1", 0, nproc, is_master=True, wait_for_workers=False)  # lives until the run ends

@@ -99,9 +99,10 @@ class CliProcess:
 
 
 def finish(procs: List[CliProcess], timeout: float, check: bool) -> subprocess.CompletedProcess:
-    """Wait for the processes of one run; if one fails or the run outlives ``timeout``, kill them all. Returns the
-    first non-zero exit status (else 0) and their stdout / stderr joined; AssertionError with them when ``check``
-    and the run failed."""
+    """Wait for the processes of one run; if one fails or the run outlives ``timeout``, kill them all (after a
+    timeout each live one first writes its threads' Python stacks to its stderr, SIGUSR1 to `faulthandler`).
+    Returns the first non-zero exit status (else 0) and their stdout / stderr joined; AssertionError with them when
+    ``check`` and the run failed."""
     deadline = time.time() + timeout
     while any(p.poll() is None for p in procs) and time.time() < deadline:
         if any(p.returncode not in (None, 0) for p in procs):
