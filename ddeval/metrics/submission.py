@@ -38,9 +38,15 @@ def in_class_range(boxes: np.ndarray, names: Sequence[str], lidar2ego_translatio
     """(N,) bool: box ``i``'s centre, (N, >=3) lidar frame, lies within ``class_range[names[i]]`` metres of the ego
     in its x-y plane (all True when ``class_range`` is None)."""
     b = np.asarray(boxes, dtype=np.float64)
-    if class_range is None:
-        return np.ones(len(b), dtype=bool)
     centre_ego = b[:, :3] @ quat_to_matrix(lidar2ego_rotation).T + np.asarray(lidar2ego_translation, dtype=np.float64)
+    return _within_class_range(centre_ego, names, class_range)
+
+
+def _within_class_range(centre_ego: np.ndarray, names: Sequence[str],
+                        class_range: Optional[Mapping[str, float]]) -> np.ndarray:
+    """(N,) bool from (N, >=2) ego-frame centres: planar distance <= the name's range (all True without ranges)."""
+    if class_range is None:
+        return np.ones(len(centre_ego), dtype=bool)
     return np.linalg.norm(centre_ego[:, :2], axis=1) <= np.array([class_range[n] for n in names], dtype=np.float64)
 
 
@@ -69,8 +75,9 @@ def lidar_boxes_to_submission(boxes: np.ndarray, scores: np.ndarray, names: Sequ
     vel = np.concatenate([b[:, 7:9], np.zeros((len(b), 1))], axis=1)
     r1, t1 = quat_to_matrix(lidar2ego_rotation), np.asarray(lidar2ego_translation, dtype=np.float64)
     r2, t2 = quat_to_matrix(ego2global_rotation), np.asarray(ego2global_translation, dtype=np.float64)
-    keep = in_class_range(b, names, lidar2ego_translation, lidar2ego_rotation, class_range)
-    centre = (b[:, :3] @ r1.T + t1) @ r2.T + t2
+    centre_ego = b[:, :3] @ r1.T + t1
+    keep = _within_class_range(centre_ego, names, class_range)
+    centre = centre_ego @ r2.T + t2
     quat = quat_multiply(np.asarray(ego2global_rotation, dtype=np.float64),
                          quat_multiply(np.asarray(lidar2ego_rotation, dtype=np.float64), q_box))
     vel_g = vel @ (r2 @ r1).T
